@@ -1,0 +1,1 @@
+"""crowdsim package."""
