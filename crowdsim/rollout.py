@@ -1,0 +1,409 @@
+"""The Monte Carlo engine: thousands of traversals, each a `lax.scan` over frames, vmapped.
+
+A traversal is a (path, day, time) triple. For every traversal and Monte Carlo run the engine
+draws the pedestrians of each landmark from the demand profile, spawns them, and drives the car
+along the path with a driver until it arrives (or a horizon of a few times the free-flow travel
+time passes: such runs are flagged ``stalled``). Once per whole second it samples how many
+pedestrians are within ``near_radius_m`` of the car; collisions and the closest approach are
+reduced inside the loop, so no per-frame history is kept.
+
+Only landmarks whose pedestrians can come within ``relevance_margin_m`` of a path are simulated
+for it (pedestrians never leave the disc that holds their landmark's spawn points), which changes
+no result but saves the work on pedestrians that cannot matter.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from crowdsim import pedestrians as ped_lib
+from crowdsim import vehicle as veh_lib
+from crowdsim.demand import DAYS, TIMES, Demand, day_index, load_demand, time_index
+from crowdsim.driver import Driver, DriverInput, RuleDriverParams, make_rule_based_driver
+from crowdsim.geometry import box_disc_distance, point_polyline_distance, to_local
+from crowdsim.town import Town, TownError
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation settings (seconds, metres, m/s). Defaults follow the paper."""
+
+    fps: int = 15
+    near_radius_m: float = 20.0  # the paper counts pedestrians within 20 m
+    horizon_factor: float = 3.0  # horizon = this x the longest free-flow travel time
+    relevance_margin_m: float = 40.0  # > near radius and the driver's look-ahead
+    # Pedestrians wait rather than step beside the car (within the driver's corridor plus
+    # yield_margin_m) or in front of it (within yield_gap_m plus the distance it covers in
+    # yield_time_s). False: they walk on regardless of the car.
+    pedestrians_yield: bool = True
+    yield_margin_m: float = 0.3
+    yield_gap_m: float = 3.0
+    yield_time_s: float = 1.5
+    vehicle: veh_lib.VehicleParams = field(default_factory=veh_lib.VehicleParams)
+    rule_driver: RuleDriverParams = field(default_factory=RuleDriverParams)
+
+    def __post_init__(self):
+        checks = {
+            "fps": self.fps >= 1,
+            "near_radius_m": self.near_radius_m > 0,
+            "horizon_factor": self.horizon_factor >= 1.0,
+            "relevance_margin_m": self.relevance_margin_m >= self.near_radius_m,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"SimConfig.{name}: invalid value {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class TraversalGrid:
+    """The traversals to simulate: index arrays i32[T] into the town's paths, DAYS and TIMES."""
+
+    path_idx: np.ndarray
+    day_idx: np.ndarray
+    time_idx: np.ndarray
+    path_names: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.path_idx)
+
+    def label(self, t: int) -> str:
+        """'A Mon 07:00' for traversal t."""
+        p, d, h = self.path_idx[t], self.day_idx[t], self.time_idx[t]
+        return f"{self.path_names[p]} {DAYS[d]} {TIMES[h]}"
+
+
+def traversal_grid(town: Town, paths=None, days=None, times=None) -> TraversalGrid:
+    """All (path, day, time) combinations, path-major then day then time (147 by default)."""
+    names = town.path_names
+    paths = names if paths is None else paths
+    p_idx = []
+    for p in paths:
+        if p not in names:
+            raise TownError(f"path: unknown path {p!r}; this town has {list(names)}")
+        p_idx.append(names.index(p))
+    d_idx = [day_index(d) for d in (DAYS if days is None else days)]
+    t_idx = [time_index(t) for t in (TIMES if times is None else times)]
+    mesh = np.array([(p, d, t) for p in p_idx for d in d_idx for t in t_idx], dtype=np.int32)
+    return TraversalGrid(mesh[:, 0], mesh[:, 1], mesh[:, 2], names)
+
+
+@struct.dataclass
+class World:
+    """Device arrays of a town and its demand, shared by every run."""
+
+    routes: veh_lib.Route  # stacked over paths: xy f32[NP, W, 2], ...
+    slot_group: jax.Array  # i32[NP, P]: landmark of each pedestrian slot, -1 for padding
+    points: jax.Array  # f32[L, K, 2]: spawn/destination points per landmark, padded
+    n_points: jax.Array  # i32[L]
+    presence: jax.Array  # f32[L, 7, 7]: P(visitor present) per landmark, day, time
+
+
+@dataclass(frozen=True)
+class TraversalResult:
+    """Per-run outcomes of :func:`simulate_traversals` (NumPy arrays, T traversals x R runs)."""
+
+    near_counts: np.ndarray  # i32[T, R, S]: pedestrians within near_radius_m at each second
+    valid: np.ndarray  # bool[T, R, S]: that second lies within the traversal
+    collisions: np.ndarray  # i32[T, R]: pedestrians that started touching the car
+    duration_s: np.ndarray  # f32[T, R]: time to reach the end (horizon if stalled)
+    stalled: np.ndarray  # bool[T, R]: did not reach the end within the horizon
+    min_gap_m: np.ndarray  # f32[T, R]: closest approach of a pedestrian to the car body
+    max_speed: np.ndarray  # f32[T, R]: m/s
+    n_pedestrians: np.ndarray  # i32[T, R]: pedestrians simulated (relevant landmarks only)
+    grid: TraversalGrid
+    fps: int
+
+    @property
+    def pedestrian_steps(self) -> int:
+        """Active-pedestrian frames of unfinished traversals: the work actually simulated."""
+        frames = np.round(self.duration_s * self.fps).astype(np.int64)
+        return int(np.sum(frames * self.n_pedestrians))
+
+
+def relevant_landmarks(town: Town, path_name: str, margin_m: float) -> list[int]:
+    """Indices of landmarks whose pedestrians can come within `margin_m` of the path."""
+    wp = town.path(path_name).waypoints
+    keep = []
+    for i, lm in enumerate(town.landmarks):
+        centre = lm.spawn_points.mean(axis=0)
+        reach = float(np.max(np.linalg.norm(lm.spawn_points - centre, axis=1)))
+        gap = float(point_polyline_distance(centre[None], wp)[0]) - reach
+        if gap <= margin_m and lm.max_pedestrians > 0:
+            keep.append(i)
+    return keep
+
+
+def build_world(town: Town, demand: Demand, config: SimConfig) -> World:
+    """Pack a town and its demand into padded device arrays."""
+    n_route = max(int(math.ceil(p.length_m / veh_lib.ROUTE_SPACING_M)) + 1 for p in town.paths)
+    routes = [veh_lib.build_route(p.waypoints, n_route, config.vehicle) for p in town.paths]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *routes)
+    slots = []
+    for p in town.paths:
+        groups = []
+        for i in relevant_landmarks(town, p.name, config.relevance_margin_m):
+            groups += [i] * town.landmarks[i].max_pedestrians
+        slots.append(groups)
+    n_slots = max(1, max(len(s) for s in slots))
+    slot_group = np.full((len(slots), n_slots), -1, np.int32)
+    for i, s in enumerate(slots):
+        slot_group[i, : len(s)] = s
+    k = max(len(lm.spawn_points) for lm in town.landmarks)
+    points = np.zeros((len(town.landmarks), k, 2), np.float32)
+    n_points = np.zeros(len(town.landmarks), np.int32)
+    for i, lm in enumerate(town.landmarks):
+        points[i, : len(lm.spawn_points)] = lm.spawn_points
+        n_points[i] = len(lm.spawn_points)
+    return World(
+        routes=stacked,
+        slot_group=jnp.asarray(slot_group),
+        points=jnp.asarray(points),
+        n_points=jnp.asarray(n_points),
+        presence=jnp.asarray(demand.presence_probability(town), jnp.float32),
+    )
+
+
+def horizon_seconds(town: Town, config: SimConfig) -> int:
+    """Seconds simulated at most: horizon_factor x the longest free-flow travel time."""
+    longest = max(p.length_m for p in town.paths)
+    return int(math.ceil(config.horizon_factor * longest / config.rule_driver.cruise_speed))
+
+
+@struct.dataclass
+class _Carry:
+    car: veh_lib.Vehicle
+    peds: ped_lib.Pedestrians
+    touching: jax.Array  # bool[P]
+    collisions: jax.Array  # i32[]
+    frames: jax.Array  # i32[] frames driven before arrival
+    min_gap: jax.Array  # f32[]
+    max_speed: jax.Array  # f32[]
+
+
+def init_run(key, path_i, day_i, time_i, world: World):
+    """Draw one Monte Carlo run: (car, pedestrians, route) for traversal (path, day, time)."""
+    k_count, k_spawn = jax.random.split(key)
+    route = jax.tree.map(lambda x: x[path_i], world.routes)
+    slot = world.slot_group[path_i]
+    group = jnp.maximum(slot, 0)
+    presence = world.presence[group, day_i, time_i]
+    active = (slot >= 0) & (jax.random.uniform(k_count, slot.shape) < presence)
+    peds = ped_lib.spawn(k_spawn, group, active, world.points, world.n_points)
+    return veh_lib.start_on(route), peds, route
+
+
+def frame_step(carry: _Carry, route, world: World, driver: Driver, config: SimConfig) -> _Carry:
+    """One frame: the driver acts, car and pedestrians move, contacts are counted."""
+    vp = config.vehicle
+    dt = 1.0 / config.fps
+    was_arrived = carry.car.arrived
+    action = driver(DriverInput(car=carry.car, route=route, peds=carry.peds))
+    car = veh_lib.step(carry.car, veh_lib.throttle_of(action), route, vp, dt)
+    peds = ped_lib.step(carry.peds, world.points, world.n_points, dt)
+    if config.pedestrians_yield:
+        half_w = 0.5 * vp.width_m + config.rule_driver.corridor_margin_m + config.yield_margin_m
+        zone = (
+            0.5 * vp.length_m + config.yield_margin_m,
+            0.5 * vp.length_m + config.yield_gap_m + car.speed * config.yield_time_s,
+            half_w,
+            0.5 * vp.length_m,
+        )
+        peds = ped_lib.yield_to_car(carry.peds, peds, car.pos, car.yaw, zone, dt)
+    local = to_local(peds.pos, car.pos, car.yaw)
+    gap = box_disc_distance(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - ped_lib.RADIUS_M
+    touching = peds.active & (gap <= 0.0) & ~was_arrived
+    new_contacts = jnp.sum(touching & ~carry.touching, dtype=jnp.int32)
+    driving = ~was_arrived
+    return _Carry(
+        car=car,
+        peds=peds,
+        touching=touching,
+        collisions=carry.collisions + new_contacts,
+        frames=carry.frames + driving.astype(jnp.int32),
+        min_gap=jnp.where(
+            driving, jnp.minimum(carry.min_gap, jnp.min(jnp.where(peds.active, gap, jnp.inf))),
+            carry.min_gap,
+        ),
+        max_speed=jnp.where(driving, jnp.maximum(carry.max_speed, car.speed), carry.max_speed),
+    )
+
+
+def compact(peds: ped_lib.Pedestrians, n_slots: int) -> ped_lib.Pedestrians:
+    """Keep `n_slots` slots, active pedestrians first (none may be dropped: caller checks)."""
+    order = jnp.argsort(~peds.active, stable=True)
+    if n_slots > order.shape[0]:  # more slots than the path has: pad with inactive copies
+        order = jnp.concatenate([order, jnp.full(n_slots - order.shape[0], order[-1])])
+    order = order[:n_slots]
+    kept = jax.tree.map(lambda x: x[order], peds)
+    return kept.replace(active=kept.active & (jnp.arange(n_slots) < jnp.sum(peds.active)))
+
+
+def _active_count(key, path_i, day_i, time_i, world: World):
+    _, peds, _ = init_run(key, path_i, day_i, time_i, world)
+    return jnp.sum(peds.active, dtype=jnp.int32)
+
+
+def _run_one(key, path_i, day_i, time_i, world: World, *, driver, config, n_seconds, n_slots):
+    car, peds, route = init_run(key, path_i, day_i, time_i, world)
+    peds = compact(peds, n_slots)
+    carry = _Carry(
+        car=car,
+        peds=peds,
+        touching=jnp.zeros(peds.active.shape, bool),
+        collisions=jnp.int32(0),
+        frames=jnp.int32(0),
+        min_gap=jnp.float32(jnp.inf),
+        max_speed=jnp.float32(0.0),
+    )
+    near_r2 = config.near_radius_m**2
+
+    def one_second(state):
+        sec, carry, near, valid = state
+        d = carry.peds.pos - carry.car.pos
+        inside = carry.peds.active & (jnp.sum(d * d, axis=-1) <= near_r2)
+        running = ~carry.car.arrived
+        near = near.at[sec].set(jnp.where(running, jnp.sum(inside, dtype=jnp.int32), 0))
+        valid = valid.at[sec].set(running)
+
+        def frame(c, _):
+            return frame_step(c, route, world, driver, config), None
+
+        carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
+        return sec + 1, carry, near, valid
+
+    def not_done(state):
+        sec, carry, _, _ = state
+        return (sec < n_seconds) & ~carry.car.arrived
+
+    init = (jnp.int32(0), carry, jnp.zeros(n_seconds, jnp.int32), jnp.zeros(n_seconds, bool))
+    _, carry, near, valid = jax.lax.while_loop(not_done, one_second, init)
+    frames = carry.frames
+    return {
+        "near_counts": near,
+        "valid": valid,
+        "collisions": carry.collisions,
+        "duration_s": frames.astype(jnp.float32) / config.fps,
+        "stalled": ~carry.car.arrived,
+        "min_gap_m": carry.min_gap,
+        "max_speed": carry.max_speed,
+        "n_pedestrians": jnp.sum(carry.peds.active, dtype=jnp.int32),
+    }
+
+
+_RUN_AXES = (0, 0, 0, 0, None)
+_count_active = jax.jit(jax.vmap(_active_count, in_axes=_RUN_AXES))
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_chunk(driver: Driver, config: SimConfig, n_seconds: int, n_slots: int) -> Callable:
+    fn = functools.partial(
+        _run_one, driver=driver, config=config, n_seconds=n_seconds, n_slots=n_slots
+    )
+    return jax.jit(jax.vmap(fn, in_axes=_RUN_AXES))
+
+
+SLOT_QUANTUM = 32
+
+
+def slot_bucket(n_active: int) -> int:
+    """Pedestrian slots for a chunk: n_active rounded up to a multiple of SLOT_QUANTUM.
+
+    Few distinct sizes keep the number of compilations small; whole multiples of the SIMD width
+    keep every slot on the same vectorised code path, so results do not depend on the bucket.
+    """
+    return SLOT_QUANTUM * max(1, -(-int(n_active) // SLOT_QUANTUM))
+
+
+def run_keys(key, traversal: np.ndarray, run: np.ndarray):
+    """Per-run keys: fold_in(fold_in(key, traversal), run), independent of chunking. key[N]."""
+    return jax.vmap(lambda t, r: jax.random.fold_in(jax.random.fold_in(key, t), r))(
+        jnp.asarray(traversal, jnp.uint32), jnp.asarray(run, jnp.uint32)
+    )
+
+
+def _padded(idx: np.ndarray, size: int) -> np.ndarray:
+    """`idx` padded to `size` entries by repeating its first one (results are sliced off)."""
+    return np.concatenate([idx, np.full(size - len(idx), idx[0])]) if len(idx) < size else idx
+
+
+def simulate_traversals(
+    key,
+    town: Town,
+    grid: TraversalGrid,
+    n_runs: int = 100,
+    *,
+    demand: Demand | None = None,
+    config: SimConfig | None = None,
+    driver: Driver | None = None,
+    chunk_size: int = 1024,
+    progress: Callable[[int, int], None] | None = None,
+) -> TraversalResult:
+    """Simulate `n_runs` Monte Carlo runs of every traversal of `grid`.
+
+    Runs are processed in chunks of `chunk_size` (bounded memory); each run's randomness comes
+    from its (traversal, run) indices only, so results do not depend on the chunk size.
+    `progress(done_runs, total_runs)` is called after each chunk.
+    """
+    if not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
+        raise ValueError(f"n_runs: must be a positive integer (got {n_runs!r})")
+    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"chunk_size: must be a positive integer (got {chunk_size!r})")
+    if len(grid) == 0:
+        raise ValueError("grid: holds no traversal")
+    if grid.path_names != town.path_names:
+        raise ValueError(f"grid: built for paths {grid.path_names}, town has {town.path_names}")
+    config = config or SimConfig()
+    demand = demand or load_demand()
+    driver = driver or make_rule_based_driver(config.rule_driver, config.vehicle)
+    world = build_world(town, demand, config)
+    n_seconds = horizon_seconds(town, config)
+
+    t_of = np.repeat(np.arange(len(grid)), n_runs)
+    r_of = np.tile(np.arange(n_runs), len(grid))
+    total = len(t_of)
+    # Whole multiples of the SIMD width keep per-run results independent of the chunk size.
+    size = SLOT_QUANTUM * -(-min(chunk_size, total) // SLOT_QUANTUM)
+
+    def args(idx):
+        t, r = t_of[idx], r_of[idx]
+        return (
+            run_keys(key, t, r),
+            jnp.asarray(grid.path_idx[t]),
+            jnp.asarray(grid.day_idx[t]),
+            jnp.asarray(grid.time_idx[t]),
+            world,
+        )
+
+    # Pass 1 (cheap): how many pedestrians each run draws. Runs are then grouped by path and
+    # crowd size so each chunk simulates few empty slots and its runs end at similar times.
+    n_active = np.zeros(total, np.int64)
+    for lo in range(0, total, size):
+        idx = np.arange(lo, min(lo + size, total))
+        n_active[idx] = np.asarray(_count_active(*args(_padded(idx, size))))[: len(idx)]
+    order = np.lexsort((n_active, grid.path_idx[t_of]))
+
+    parts: dict[str, np.ndarray] = {}
+    done = 0
+    for lo in range(0, total, size):
+        idx = order[lo : lo + size]
+        fn = _compiled_chunk(driver, config, n_seconds, slot_bucket(n_active[idx].max()))
+        out = fn(*args(_padded(idx, size)))
+        for name, value in out.items():
+            value = np.asarray(value)[: len(idx)]
+            if name not in parts:
+                parts[name] = np.zeros((total,) + value.shape[1:], value.dtype)
+            parts[name][idx] = value
+        done += len(idx)
+        if progress is not None:
+            progress(done, total)
+    shape = (len(grid), n_runs)
+    res = {k: v.reshape(shape + v.shape[1:]) for k, v in parts.items()}
+    return TraversalResult(**res, grid=grid, fps=config.fps)
