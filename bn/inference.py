@@ -248,7 +248,8 @@ def _device_cpts(net: Network, factors: tuple[str, ...], dtype) -> tuple:
     out = []
     for v in factors:
         if v not in store:
-            store[v] = jnp.asarray(net.cpts[v], dtype=dtype)
+            with jax.ensure_compile_time_eval():  # concrete even when called under jit
+                store[v] = jax.device_put(np.asarray(net.cpts[v], dtype=dtype))
         out.append(store[v])
     return tuple(out)
 
@@ -262,7 +263,10 @@ def _hard_array(net: Network, var: str, value):
     """Validate hard evidence for ``var``: state name(s) or integer index array of ndim <= 1."""
     card = net.cardinality(var)
     if isinstance(value, str):
-        return np.asarray(net.state_index(var, value), dtype=np.int32)
+        try:
+            return np.asarray(net.state_index(var, value), dtype=np.int32)
+        except NetworkError as e:
+            raise EvidenceError(f"evidence for {var!r}: {e}") from None
     if isinstance(value, jax.Array):
         arr = value
     else:
@@ -358,8 +362,10 @@ def _known(net: Network, var, role: str) -> str:
 
 
 def _run(net: Network, outputs: tuple[str, ...], evidence, soft_evidence):
-    plan, hard, soft, b = _prepare(net, outputs, evidence, soft_evidence)
     dtype = _float_dtype()
+    if not outputs and not evidence and not soft_evidence:
+        return jnp.ones((1,), dtype)  # P(no evidence) = 1
+    plan, hard, soft, b = _prepare(net, outputs, evidence, soft_evidence)
     cpts = _device_cpts(net, plan.variables, dtype)
     joint = plan.jitted(cpts, hard, soft)
     if not (plan.hard or plan.soft):

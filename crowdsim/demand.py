@@ -83,7 +83,9 @@ def count_pmf(max_pedestrians: int, presence: float) -> np.ndarray:
     """f64[max+1]: the probability of each pedestrian count 0..max (a binomial PMF)."""
     n = int(max_pedestrians)
     k = np.arange(n + 1)
-    log_choose = np.array([math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) for i in k])
+    log_choose = np.array(
+        [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) for i in k]
+    )
     p = float(presence)
     if p <= 0.0:
         return (k == 0).astype(np.float64)

@@ -79,10 +79,10 @@ def rule_based_action(
 
 
 def make_rule_based_driver(
-    params: RuleDriverParams = RuleDriverParams(), vehicle: VehicleParams = VehicleParams()
+    params: RuleDriverParams | None = None, vehicle: VehicleParams | None = None
 ) -> Driver:
     """The default driver as a plain ``DriverInput -> action`` function (hashable, jit-stable)."""
-    return _RuleDriver(params, vehicle)
+    return _RuleDriver(params or RuleDriverParams(), vehicle or VehicleParams())
 
 
 @dataclass(frozen=True)
