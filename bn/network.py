@@ -32,7 +32,7 @@ def _check_name(kind: str, name: object) -> str:
     if not isinstance(name, str) or not name or name != name.strip():
         raise NetworkError(f"{kind} name must be a non-empty string without surrounding "
                            f"whitespace, got {name!r}")
-    return name
+    return str(name)  # plain str, also for str subclasses such as numpy.str_
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -62,11 +62,11 @@ class Network:
             raise NetworkError(f"states must be a non-empty mapping, got {self.states!r}")
         states: dict[str, tuple[str, ...]] = {}
         for var, sts in self.states.items():
-            _check_name("variable", var)
+            var = _check_name("variable", var)
             if isinstance(sts, str) or not isinstance(sts, Iterable):
                 raise NetworkError(f"variable {var!r}: states must be a sequence of names, "
                                    f"got {sts!r}", var)
-            sts = tuple(sts)
+            sts = tuple(str(s) if isinstance(s, str) else s for s in sts)
             if len(sts) < 1:
                 raise NetworkError(f"variable {var!r} has no states", var)
             for s in sts:

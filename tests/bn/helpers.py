@@ -87,7 +87,8 @@ def brute_force_posterior(net, query, hard=None, soft=None) -> tuple[np.ndarray,
     qa = names.index(query)
     marg = weighted.sum(axis=tuple(i for i in range(len(names)) if i != qa))
     pe = marg.sum()
-    return marg / pe, pe
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return marg / pe, pe
 
 
 def random_network(seed: int, n_vars: int, max_card: int = 3, max_parents: int = 3,
@@ -117,6 +118,6 @@ def random_network(seed: int, n_vars: int, max_card: int = 3, max_parents: int =
             table = np.where(zero, 0.0, table)
             table = table / table.sum(axis=-1, keepdims=True)
         cpts[v] = table
-    order = list(rng.permutation(names))
+    order = [str(v) for v in rng.permutation(names)]
     states = {v: tuple(f"s{j}" for j in range(cards[v])) for v in order}
     return bn.Network(states, parents, cpts, name=f"random{seed}")
