@@ -88,8 +88,8 @@ class _Parser:
     def error(self, msg: str, index: int | None = None, show: bool = True) -> BIFError:
         index = self.i if index is None else index
         if index >= len(self.toks):
-            return BIFError(f"{self.source}:{self.text.count(chr(10)) + 1}: {msg}, "
-                            "got end of file")
+            last = self.line(len(self.toks) - 1) if self.toks else 1
+            return BIFError(f"{self.source}:{last}: {msg}, got end of file")
         got = f", got {self.toks[index]!r}" if show else ""
         return BIFError(f"{self.source}:{self.line(index)}: {msg}{got}")
 
