@@ -1,0 +1,134 @@
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import crowdsim
+from crowdsim import numpy_baseline, rollout
+
+FIELDS = ("near_counts", "valid", "collisions", "duration_s", "stalled", "min_gap_m",
+          "max_speed", "n_pedestrians")
+
+
+@pytest.fixture(scope="module")
+def town():
+    return crowdsim.load_town()
+
+
+@pytest.fixture(scope="module")
+def small(town):
+    grid = crowdsim.traversal_grid(town, days=["Mon", "Sat"], times=["09:00", "19:00"])
+    res = crowdsim.simulate_traversals(jax.random.key(0), town, grid, n_runs=6, chunk_size=64)
+    return grid, res
+
+
+def test_grid_is_the_papers_147_traversals(town):
+    grid = crowdsim.traversal_grid(town)
+    assert len(grid) == 147
+    assert grid.label(0) == "A Mon 07:00" and grid.label(146) == "C Sun 19:00"
+    combos = set(zip(grid.path_idx, grid.day_idx, grid.time_idx))
+    assert len(combos) == 147
+
+
+def test_result_shapes_and_invariants(small):
+    grid, res = small
+    T, R = len(grid), 6
+    S = res.near_counts.shape[2]
+    assert res.near_counts.shape == res.valid.shape == (T, R, S)
+    assert res.collisions.shape == res.duration_s.shape == (T, R)
+    # valid seconds are a prefix whose length is the duration rounded up.
+    n_valid = res.valid.sum(-1)
+    assert np.array_equal(n_valid, np.ceil(res.duration_s - 1e-4).astype(int))
+    for t in range(T):
+        for r in range(R):
+            v = res.valid[t, r]
+            assert v[: n_valid[t, r]].all() and not v[n_valid[t, r]:].any()
+    assert np.all(res.near_counts[~res.valid] == 0)
+    assert np.all(res.near_counts.max(-1) <= res.n_pedestrians)
+    assert not res.stalled.all()
+    assert np.all(res.duration_s[~res.stalled] > 40.0)  # > free-flow time of any path / 15 m/s
+
+
+def test_crowds_follow_the_day_and_time(small):
+    grid, res = small
+    near = (res.near_counts * res.valid).sum(-1).mean(-1)
+    label = {grid.label(t): near[t] for t in range(len(grid))}
+    # Saturday 19:00 (mall surge) exceeds Saturday 09:00 on the mall paths.
+    assert label["A Sat 19:00"] > 2 * label["A Sat 09:00"]
+    assert label["C Sat 19:00"] > 2 * label["C Sat 09:00"]
+
+
+def test_same_key_same_result_and_other_key_differs(town, small):
+    grid, res = small
+    again = crowdsim.simulate_traversals(jax.random.key(0), town, grid, n_runs=6, chunk_size=64)
+    for f in FIELDS:
+        assert np.array_equal(getattr(res, f), getattr(again, f)), f
+    other = crowdsim.simulate_traversals(jax.random.key(1), town, grid, n_runs=6, chunk_size=64)
+    assert not np.array_equal(res.near_counts, other.near_counts)
+
+
+def test_result_does_not_depend_on_chunk_size(town, small):
+    grid, res = small
+    for size in (32, 500):
+        other = crowdsim.simulate_traversals(
+            jax.random.key(0), town, grid, n_runs=6, chunk_size=size
+        )
+        for f in FIELDS:
+            assert np.array_equal(getattr(res, f), getattr(other, f)), (size, f)
+
+
+def test_fewer_runs_are_a_prefix_of_more_runs(town, small):
+    grid, res = small
+    few = crowdsim.simulate_traversals(jax.random.key(0), town, grid, n_runs=3, chunk_size=64)
+    assert np.array_equal(few.near_counts, res.near_counts[:, :3])
+
+
+def test_bad_arguments_fail_before_any_work(town):
+    grid = crowdsim.traversal_grid(town, days=["Mon"], times=["07:00"])
+    with pytest.raises(ValueError, match="n_runs"):
+        crowdsim.simulate_traversals(jax.random.key(0), town, grid, n_runs=0)
+    with pytest.raises(ValueError, match="chunk_size"):
+        crowdsim.simulate_traversals(jax.random.key(0), town, grid, chunk_size=-3)
+    with pytest.raises(crowdsim.TownError, match="'D'"):
+        crowdsim.traversal_grid(town, paths=["D"])
+    with pytest.raises(crowdsim.DemandError, match="Caturday"):
+        crowdsim.traversal_grid(town, days=["Caturday"])
+    with pytest.raises(ValueError, match="SimConfig.fps"):
+        rollout.SimConfig(fps=0)
+
+
+def test_numpy_baseline_agrees_with_the_jax_engine(town):
+    """Same initial state, same model: the plain NumPy loop and JAX give the same run."""
+    config = rollout.SimConfig()
+    demand = crowdsim.load_demand()
+    world = rollout.build_world(town, demand, config)
+    n_seconds = 40
+    grid = crowdsim.traversal_grid(town, paths=["A"], days=["Mon"], times=["17:00"])
+    key = rollout.run_keys(jax.random.key(3), np.array([0]), np.array([0]))[0]
+    car, peds, route = rollout.init_run(key, 0, 0, 5, world)
+    n_slots = rollout.slot_bucket(int(peds.active.sum()))
+    jax_out = jax.jit(
+        lambda k: rollout._run_one(
+            k, 0, 0, 5, world, driver=crowdsim.make_rule_based_driver(), config=config,
+            n_seconds=n_seconds, n_slots=n_slots,
+        )
+    )(key)
+    np_route = {k: np.asarray(v) for k, v in dataclasses.asdict(route).items()}
+    run = numpy_baseline.NumpyRun(
+        car_pos=np.asarray(car.pos), car_yaw=np.float32(car.yaw),
+        car_speed=np.float32(car.speed), car_seg=0, car_progress=np.float32(0.0),
+        arrived=False, ped_pos=np.asarray(peds.pos), ped_dest=np.asarray(peds.dest),
+        ped_speed=np.asarray(peds.speed), ped_active=np.asarray(peds.active),
+        ped_group=np.asarray(peds.group).astype(np.int64), ped_leg=np.asarray(peds.leg),
+        ped_seed=np.asarray(peds.seed), ped_waiting=np.asarray(peds.waiting),
+    )
+    np_out = numpy_baseline.run_traversal(
+        run, np_route, np.asarray(world.points), np.asarray(world.n_points), config, n_seconds
+    )
+    assert grid.label(0) == "A Mon 17:00"
+    assert np.array_equal(np_out["near_counts"], np.asarray(jax_out["near_counts"]))
+    assert np.array_equal(np_out["valid"], np.asarray(jax_out["valid"]))
+    assert np_out["collisions"] == int(jax_out["collisions"])
+    assert np.isclose(np_out["min_gap_m"], float(jax_out["min_gap_m"]), atol=1e-3)
+    assert np.isclose(np_out["max_speed"], float(jax_out["max_speed"]), atol=1e-3)
