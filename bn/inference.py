@@ -2,13 +2,16 @@
 
 For a query signature (output variables, hard-evidence variables, soft-evidence variables) the
 network is pruned to the ancestors of those variables (barren nodes sum to one and drop out),
-every CPT becomes an einsum operand labelled by its variables, every evidence variable adds a
-``[B, states]`` operand (one-hot for hard evidence, a likelihood vector for soft evidence) that
-shares the batch label ``B``, and ``opt_einsum`` picks a contraction order once. The plan and its
-jitted executor are cached on the network, so later calls with the same signature only run the
-compiled contraction (one retrace per new batch size or dtype).
+every CPT becomes an einsum operand labelled by its variables, and the evidence rows enter with
+a shared batch label ``B``: soft evidence as ``[B, states]`` likelihood operands, hard evidence
+either as ``[B, states]`` one-hot operands or by gathering the CPT slices of each row's states
+(whichever gives the cheaper contraction). ``opt_einsum`` picks the contraction order once per
+signature; the plan and its jitted executor are cached on the network, so later calls with the
+same signature only run the compiled contraction (one retrace per new batch size or dtype).
 
-Floats are float32 unless ``jax_enable_x64`` is on, then float64.
+Floats are float32 unless ``jax_enable_x64`` is on, then float64. Products are not rescaled: in
+float32 an evidence row of probability below ~1e-38 underflows to 0 (NaN posterior); use
+float64 for very unlikely evidence.
 """
 
 from __future__ import annotations
@@ -177,9 +180,6 @@ class _Info:
     largest_intermediate: float
 
 
-_LETTERS = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ"
-
-
 def _contract(operands, labels, out_labels, path, einsum):
     """Run a pairwise contraction path; ``einsum`` is np.einsum or jnp.einsum."""
     ops = list(operands)
@@ -198,15 +198,19 @@ def _contract(operands, labels, out_labels, path, einsum):
 
 
 def _pair(ops, labs, out, einsum):
+    """One contraction step (one or two operands) with locally renamed labels."""
+    if len(ops) == 1 and labs[0] == out:
+        return ops[0]
     letters: dict[int, str] = {}
     for lab in labs:
         for i in lab:
-            letters.setdefault(i, _LETTERS[len(letters)])
-    if len(ops) == 1 and labs[0] == out:
-        return ops[0]
+            letters.setdefault(i, oe.get_symbol(len(letters)))  # a-z, A-Z, then unicode
     eq = ",".join("".join(letters[i] for i in lab) for lab in labs)
     eq += "->" + "".join(letters[i] for i in out)
     if einsum is np.einsum:
+        if len(letters) > 52:  # np.einsum only takes ASCII letters
+            raise EvidenceError(f"a contraction step over {len(letters)} variables is too "
+                                "large for the NumPy table path (at most 52)")
         return np.einsum(eq, *ops, optimize=len(ops) > 1)
     return einsum(eq, *ops, precision=jax.lax.Precision.HIGHEST)
 

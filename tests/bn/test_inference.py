@@ -224,3 +224,19 @@ def test_random_networks_match_brute_force(x64, seed, n, zeros, data):
             np.testing.assert_allclose(post[b].sum(), 1.0, atol=1e-12)
         else:
             assert np.isnan(post[b]).all()
+
+
+def test_long_chain_many_labels_matches_matrix_power(x64):
+    # 80 variables: more than the 52 einsum letters, so labels are renamed per step
+    n = 80
+    t = np.array([[0.9, 0.1], [0.3, 0.7]])
+    names = [f"X{i}" for i in range(n)]
+    net = bn.Network({v: ("a", "b") for v in names},
+                     {names[i]: (names[i - 1],) for i in range(1, n)},
+                     {names[0]: [0.5, 0.5], **{v: t for v in names[1:]}})
+    post = bn.posterior(net, names[-1], {names[0]: np.array([0, 1])})
+    np.testing.assert_allclose(post, np.linalg.matrix_power(t, n - 1), atol=1e-12)
+    # evidence at both ends: P(X40 | X0 = a, X79 = b) ∝ T^40[a, :] * T^39[:, b]
+    post = np.asarray(bn.posterior(net, names[40], {names[0]: 0, names[-1]: 1}))[0]
+    ref = np.linalg.matrix_power(t, 40)[0] * np.linalg.matrix_power(t, 39)[:, 1]
+    np.testing.assert_allclose(post, ref / ref.sum(), atol=1e-12)
