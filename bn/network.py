@@ -180,6 +180,19 @@ class Network:
         cpts[var] = cpt
         return Network(dict(self.states), dict(self.parents), cpts, self.name)
 
+    def __getstate__(self) -> dict:
+        # the cache holds compiled functions and device arrays: not pickled, rebuilt on demand
+        state = dict(self.__dict__)
+        state["_cache"] = {}
+        for k in ("states", "parents", "cpts"):
+            state[k] = dict(state[k])
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        for k in ("states", "parents", "cpts"):
+            state[k] = MappingProxyType(state[k])
+        self.__dict__.update(state)
+
     # ------------------------------------------------------------------------ comparisons
     def equals(self, other: object, atol: float = 0.0) -> bool:
         """Same variables, states, parents and CPTs (within ``atol``); name and order ignored.

@@ -50,6 +50,7 @@ def from_pgmpy(model: Any, name: str | None = None) -> Network:
     states: dict[str, tuple[str, ...]] = {}
     parents: dict[str, tuple[str, ...]] = {}
     cpts: dict[str, np.ndarray] = {}
+    pending: dict[str, dict[str, tuple[str, ...]]] = {}
     for v in nodes:
         cpd = model.get_cpds(v)
         if cpd is None:
@@ -65,10 +66,11 @@ def from_pgmpy(model: Any, name: str | None = None) -> Network:
         card = len(sn[v])
         shape = (card, *(len(sn[p]) for p in pas))
         cpts[str(v)] = np.moveaxis(values.reshape(shape), 0, -1)
-        for p in pas:
-            if p not in sn or [str(s) for s in sn[p]] != [str(s) for s in
-                                                         model.get_cpds(p).state_names[p]]:
-                raise NetworkError(f"pgmpy CPD for {v!r} orders the states of parent {p!r} "
-                                   "differently from the parent's own CPD", str(v))
+        pending[str(v)] = {str(p): tuple(str(s) for s in sn[p]) for p in pas}
+    for v, given in pending.items():  # each CPD must agree with its parents' own CPDs
+        for p, sts in given.items():
+            if p in states and states[p] != sts:
+                raise NetworkError(f"pgmpy CPD for {v!r} lists the states of parent {p!r} as "
+                                   f"{sts}, the parent's own CPD as {states[p]}", v)
     model_name = name if name is not None else (getattr(model, "name", None) or "unknown")
     return Network(states, parents, cpts, str(model_name))

@@ -200,3 +200,14 @@ def test_random_networks_are_valid_and_topologically_ordered(seed, n):
         for p in net.parents[v]:
             assert order.index(p) < order.index(v)
         np.testing.assert_allclose(net.cpts[v].sum(axis=-1), 1.0, atol=1e-12)
+
+
+def test_pickle_round_trip_drops_compiled_cache():
+    import pickle
+
+    net = bn.Network(*sprinkler_parts(), name="sprinkler")
+    before = np.asarray(bn.posterior(net, "Rain", {"Grass": 1}))
+    assert net._cache  # holds a compiled plan now
+    back = pickle.loads(pickle.dumps(net))
+    assert back == net and back._cache == {}
+    np.testing.assert_array_equal(bn.posterior(back, "Rain", {"Grass": 1}), before)

@@ -103,3 +103,12 @@ def test_accident_table_matches_pgmpy(x64):
         ev = {v: net.states[v][i] for v, i in zip(inputs, idx, strict=True)}
         res = ve.query(["Accident"], evidence=ev, show_progress=False)
         assert abs(res.get_value(Accident="yes") - table[idx]) < TOL
+
+
+def test_from_pgmpy_rejects_inconsistent_parent_states():
+    model = bn.to_pgmpy(bn.accident.load_accident_network())
+    cpd = model.get_cpds("RoadSurface")
+    cpd.state_names["Weather"] = ["fog", "rain", "cloudy", "clear"]  # reversed in one CPD only
+    with pytest.raises(bn.NetworkError, match=r"'RoadSurface' lists the states of parent "
+                                              r"'Weather'"):
+        bn.from_pgmpy(model)
