@@ -246,13 +246,18 @@ def compact(peds: ped_lib.Pedestrians, n_slots: int) -> ped_lib.Pedestrians:
     return kept.replace(active=kept.active & (jnp.arange(n_slots) < jnp.sum(peds.active)))
 
 
-def _active_count(key, path_i, day_i, time_i, world: World):
-    _, peds, _ = init_run(key, path_i, day_i, time_i, world)
-    return jnp.sum(peds.active, dtype=jnp.int32)
+@struct.dataclass
+class _Lane:
+    """One run in flight: its state plus the per-second samples written so far."""
+
+    carry: _Carry
+    path_i: jax.Array  # i32[]
+    near: jax.Array  # i32[S]
+    valid: jax.Array  # bool[S]
 
 
-def _run_one(key, path_i, day_i, time_i, world: World, *, driver, config, n_seconds, n_slots):
-    car, peds, route = init_run(key, path_i, day_i, time_i, world)
+def _init_lane(key, path_i, day_i, time_i, world: World, *, n_slots, n_seconds) -> _Lane:
+    car, peds, _ = init_run(key, path_i, day_i, time_i, world)
     peds = compact(peds, n_slots)
     carry = _Carry(
         car=car,
@@ -263,34 +268,41 @@ def _run_one(key, path_i, day_i, time_i, world: World, *, driver, config, n_seco
         min_gap=jnp.float32(jnp.inf),
         max_speed=jnp.float32(0.0),
     )
-    near_r2 = config.near_radius_m**2
+    return _Lane(
+        carry=carry,
+        path_i=jnp.asarray(path_i, jnp.int32),
+        near=jnp.zeros(n_seconds, jnp.int32),
+        valid=jnp.zeros(n_seconds, bool),
+    )
 
-    def one_second(state):
-        sec, carry, near, valid = state
-        d = carry.peds.pos - carry.car.pos
-        inside = carry.peds.active & (jnp.sum(d * d, axis=-1) <= near_r2)
-        running = ~carry.car.arrived
-        near = near.at[sec].set(jnp.where(running, jnp.sum(inside, dtype=jnp.int32), 0))
-        valid = valid.at[sec].set(running)
 
-        def frame(c, _):
-            return frame_step(c, route, world, driver, config), None
+def _lane_second(lane: _Lane, sec, world: World, *, driver, config) -> _Lane:
+    """Sample the pedestrians near the car at second `sec`, then simulate `fps` frames.
 
-        carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
-        return sec + 1, carry, near, valid
+    A lane whose car has arrived changes nothing it reports.
+    """
+    carry = lane.carry
+    route = jax.tree.map(lambda x: x[lane.path_i], world.routes)
+    d = carry.peds.pos - carry.car.pos
+    inside = carry.peds.active & (jnp.sum(d * d, axis=-1) <= config.near_radius_m**2)
+    running = ~carry.car.arrived
+    near = lane.near.at[sec].set(jnp.where(running, jnp.sum(inside, dtype=jnp.int32), 0))
+    valid = lane.valid.at[sec].set(running)
 
-    def not_done(state):
-        sec, carry, _, _ = state
-        return (sec < n_seconds) & ~carry.car.arrived
+    def frame(c, _):
+        return frame_step(c, route, world, driver, config), None
 
-    init = (jnp.int32(0), carry, jnp.zeros(n_seconds, jnp.int32), jnp.zeros(n_seconds, bool))
-    _, carry, near, valid = jax.lax.while_loop(not_done, one_second, init)
-    frames = carry.frames
+    carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
+    return lane.replace(carry=carry, near=near, valid=valid)
+
+
+def _lane_outputs(lane: _Lane, config: SimConfig) -> dict:
+    carry = lane.carry
     return {
-        "near_counts": near,
-        "valid": valid,
+        "near_counts": lane.near,
+        "valid": lane.valid,
         "collisions": carry.collisions,
-        "duration_s": frames.astype(jnp.float32) / config.fps,
+        "duration_s": carry.frames.astype(jnp.float32) / config.fps,
         "stalled": ~carry.car.arrived,
         "min_gap_m": carry.min_gap,
         "max_speed": carry.max_speed,
@@ -298,16 +310,87 @@ def _run_one(key, path_i, day_i, time_i, world: World, *, driver, config, n_seco
     }
 
 
+def simulate_one(key, path_i, day_i, time_i, world: World, *, driver, config, n_seconds, n_slots):
+    """One Monte Carlo run on its own (a per-run while loop): the reference for the engine.
+
+    Returns the per-run fields of :class:`TraversalResult` as a dict of arrays.
+    """
+    lane = _init_lane(key, path_i, day_i, time_i, world, n_slots=n_slots, n_seconds=n_seconds)
+
+    def not_done(state):
+        sec, lane = state
+        return (sec < n_seconds) & ~lane.carry.car.arrived
+
+    def body(state):
+        sec, lane = state
+        return sec + 1, _lane_second(lane, sec, world, driver=driver, config=config)
+
+    _, lane = jax.lax.while_loop(not_done, body, (jnp.int32(0), lane))
+    return _lane_outputs(lane, config)
+
+
+def _advance(sec, lanes: _Lane, world: World, *, driver, config, n_seconds, keep_running):
+    """Step a batch of lanes second by second, all in lockstep, until at most `keep_running`
+    of them are still driving (or the horizon is reached). Returns (sec, lanes)."""
+    step = jax.vmap(
+        functools.partial(_lane_second, driver=driver, config=config), in_axes=(0, None, None)
+    )
+
+    def cond(state):
+        sec, lanes = state
+        running = jnp.sum(~lanes.carry.car.arrived)
+        return (sec < n_seconds) & (running > keep_running)
+
+    def body(state):
+        sec, lanes = state
+        return sec + 1, step(lanes, sec, world)
+
+    return jax.lax.while_loop(cond, body, (sec, lanes))
+
+
+def _active_count(key, path_i, day_i, time_i, world: World):
+    _, peds, _ = init_run(key, path_i, day_i, time_i, world)
+    return jnp.sum(peds.active, dtype=jnp.int32)
+
+
 _RUN_AXES = (0, 0, 0, 0, None)
 _count_active = jax.jit(jax.vmap(_active_count, in_axes=_RUN_AXES))
 
 
 @functools.lru_cache(maxsize=32)
-def _compiled_chunk(driver: Driver, config: SimConfig, n_seconds: int, n_slots: int) -> Callable:
-    fn = functools.partial(
-        _run_one, driver=driver, config=config, n_seconds=n_seconds, n_slots=n_slots
+def _compiled_start(driver, config, n_seconds: int, n_slots: int, keep_running: int):
+    """jit: initialise a chunk of lanes and advance until few are still driving."""
+    init = jax.vmap(
+        functools.partial(_init_lane, n_slots=n_slots, n_seconds=n_seconds), in_axes=_RUN_AXES
     )
-    return jax.jit(jax.vmap(fn, in_axes=_RUN_AXES))
+
+    def start(keys, path_i, day_i, time_i, world):
+        lanes = init(keys, path_i, day_i, time_i, world)
+        return _advance(
+            jnp.int32(0), lanes, world, driver=driver, config=config, n_seconds=n_seconds,
+            keep_running=keep_running,
+        )
+
+    return jax.jit(start)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _outputs(lanes: _Lane, config: SimConfig) -> dict:
+    return jax.vmap(lambda lane: _lane_outputs(lane, config))(lanes)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_finish(driver, config, n_seconds: int):
+    """jit: advance lanes until all have arrived or the horizon passes; outputs per lane."""
+
+    def finish(sec, lanes, world):
+        _, lanes = _advance(
+            sec, lanes, world, driver=driver, config=config, n_seconds=n_seconds,
+            keep_running=0,
+        )
+        return jax.vmap(lambda lane: _lane_outputs(lane, config))(lanes)
+
+    return jax.jit(finish)
 
 
 SLOT_QUANTUM = 32
@@ -390,14 +473,26 @@ def simulate_traversals(
         n_active[idx] = np.asarray(_count_active(*args(_padded(idx, size))))[: len(idx)]
     order = np.lexsort((n_active, grid.path_idx[t_of]))
 
+    # Lanes run in lockstep; once only a few are still driving (a crowd holds them up), those
+    # few are moved to a small batch so the rest of the chunk stops costing anything.
+    n_straggle = max(SLOT_QUANTUM, size // 16)
     parts: dict[str, np.ndarray] = {}
     done = 0
     for lo in range(0, total, size):
         idx = order[lo : lo + size]
-        fn = _compiled_chunk(driver, config, n_seconds, slot_bucket(n_active[idx].max()))
-        out = fn(*args(_padded(idx, size)))
+        n_slots = slot_bucket(n_active[idx].max())
+        start = _compiled_start(driver, config, n_seconds, n_slots, n_straggle)
+        finish = _compiled_finish(driver, config, n_seconds)
+        sec, lanes = start(*args(_padded(idx, size)))
+        out = {k: np.array(v) for k, v in _outputs(lanes, config).items()}
+        running = np.flatnonzero(~np.asarray(lanes.carry.car.arrived)[: len(idx)])
+        if len(running) and int(sec) < n_seconds:  # else the horizon has passed
+            pick = jnp.asarray(_padded(running, n_straggle))
+            tail = finish(sec, jax.tree.map(lambda x, pick=pick: x[pick], lanes), world)
+            for k, v in tail.items():
+                out[k][running] = np.asarray(v)[: len(running)]
         for name, value in out.items():
-            value = np.asarray(value)[: len(idx)]
+            value = value[: len(idx)]
             if name not in parts:
                 parts[name] = np.zeros((total,) + value.shape[1:], value.dtype)
             parts[name][idx] = value

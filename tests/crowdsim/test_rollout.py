@@ -109,7 +109,7 @@ def test_numpy_baseline_agrees_with_the_jax_engine(town):
     car, peds, route = rollout.init_run(key, 0, 0, 5, world)
     n_slots = rollout.slot_bucket(int(peds.active.sum()))
     jax_out = jax.jit(
-        lambda k: rollout._run_one(
+        lambda k: rollout.simulate_one(
             k, 0, 0, 5, world, driver=crowdsim.make_rule_based_driver(), config=config,
             n_seconds=n_seconds, n_slots=n_slots,
         )
@@ -132,3 +132,22 @@ def test_numpy_baseline_agrees_with_the_jax_engine(town):
     assert np_out["collisions"] == int(jax_out["collisions"])
     assert np.isclose(np_out["min_gap_m"], float(jax_out["min_gap_m"]), atol=1e-3)
     assert np.isclose(np_out["max_speed"], float(jax_out["max_speed"]), atol=1e-3)
+
+
+def test_batched_engine_equals_one_run_at_a_time(town, small):
+    """Lockstep lanes, straggler hand-off and slot compaction change no result."""
+    grid, res = small
+    config = rollout.SimConfig()
+    world = rollout.build_world(town, crowdsim.load_demand(), config)
+    n_seconds = rollout.horizon_seconds(town, config)
+    driver = crowdsim.make_rule_based_driver()
+    one = jax.jit(
+        lambda k, p, d, t: rollout.simulate_one(
+            k, p, d, t, world, driver=driver, config=config, n_seconds=n_seconds, n_slots=288
+        )
+    )
+    for t, r in [(0, 0), (5, 3), (11, 5)]:
+        key = rollout.run_keys(jax.random.key(0), np.array([t]), np.array([r]))[0]
+        out = one(key, grid.path_idx[t], grid.day_idx[t], grid.time_idx[t])
+        for f in FIELDS:
+            assert np.array_equal(np.asarray(out[f]), getattr(res, f)[t, r]), (t, r, f)
