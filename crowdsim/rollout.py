@@ -252,8 +252,14 @@ class _Lane:
 
     carry: _Carry
     path_i: jax.Array  # i32[]
+    sec: jax.Array  # i32[], whole seconds simulated so far
     near: jax.Array  # i32[S]
     valid: jax.Array  # bool[S]
+
+    @property
+    def live(self):
+        """bool[]: still driving and within the horizon."""
+        return ~self.carry.car.arrived & (self.sec < self.near.shape[-1])
 
 
 def _init_lane(key, path_i, day_i, time_i, world: World, *, n_slots, n_seconds) -> _Lane:
@@ -271,29 +277,31 @@ def _init_lane(key, path_i, day_i, time_i, world: World, *, n_slots, n_seconds) 
     return _Lane(
         carry=carry,
         path_i=jnp.asarray(path_i, jnp.int32),
+        sec=jnp.int32(0),
         near=jnp.zeros(n_seconds, jnp.int32),
         valid=jnp.zeros(n_seconds, bool),
     )
 
 
-def _lane_second(lane: _Lane, sec, world: World, *, driver, config) -> _Lane:
-    """Sample the pedestrians near the car at second `sec`, then simulate `fps` frames.
+def _lane_second(lane: _Lane, world: World, *, driver, config) -> _Lane:
+    """Sample the pedestrians near the car at second `lane.sec`, then simulate `fps` frames.
 
-    A lane whose car has arrived changes nothing it reports.
+    A lane that has arrived, or reached the horizon, is left exactly as it is.
     """
     carry = lane.carry
     route = jax.tree.map(lambda x: x[lane.path_i], world.routes)
     d = carry.peds.pos - carry.car.pos
     inside = carry.peds.active & (jnp.sum(d * d, axis=-1) <= config.near_radius_m**2)
-    running = ~carry.car.arrived
-    near = lane.near.at[sec].set(jnp.where(running, jnp.sum(inside, dtype=jnp.int32), 0))
-    valid = lane.valid.at[sec].set(running)
+    near = lane.near.at[lane.sec].set(jnp.sum(inside, dtype=jnp.int32), mode="drop")
+    valid = lane.valid.at[lane.sec].set(True, mode="drop")
 
     def frame(c, _):
         return frame_step(c, route, world, driver, config), None
 
     carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
-    return lane.replace(carry=carry, near=near, valid=valid)
+    new = lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
+    live = lane.live
+    return jax.tree.map(lambda old, nw: jnp.where(live, nw, old), lane, new)
 
 
 def _lane_outputs(lane: _Lane, config: SimConfig) -> dict:
@@ -316,36 +324,22 @@ def simulate_one(key, path_i, day_i, time_i, world: World, *, driver, config, n_
     Returns the per-run fields of :class:`TraversalResult` as a dict of arrays.
     """
     lane = _init_lane(key, path_i, day_i, time_i, world, n_slots=n_slots, n_seconds=n_seconds)
-
-    def not_done(state):
-        sec, lane = state
-        return (sec < n_seconds) & ~lane.carry.car.arrived
-
-    def body(state):
-        sec, lane = state
-        return sec + 1, _lane_second(lane, sec, world, driver=driver, config=config)
-
-    _, lane = jax.lax.while_loop(not_done, body, (jnp.int32(0), lane))
+    lane = jax.lax.while_loop(
+        lambda lane: lane.live,
+        lambda lane: _lane_second(lane, world, driver=driver, config=config),
+        lane,
+    )
     return _lane_outputs(lane, config)
 
 
-def _advance(sec, lanes: _Lane, world: World, *, driver, config, n_seconds, keep_running):
-    """Step a batch of lanes second by second, all in lockstep, until at most `keep_running`
-    of them are still driving (or the horizon is reached). Returns (sec, lanes)."""
+def _advance(lanes: _Lane, world: World, *, driver, config, keep_running):
+    """Step a batch of lanes second by second until at most `keep_running` are still live."""
     step = jax.vmap(
-        functools.partial(_lane_second, driver=driver, config=config), in_axes=(0, None, None)
+        functools.partial(_lane_second, driver=driver, config=config), in_axes=(0, None)
     )
-
-    def cond(state):
-        sec, lanes = state
-        running = jnp.sum(~lanes.carry.car.arrived)
-        return (sec < n_seconds) & (running > keep_running)
-
-    def body(state):
-        sec, lanes = state
-        return sec + 1, step(lanes, sec, world)
-
-    return jax.lax.while_loop(cond, body, (sec, lanes))
+    return jax.lax.while_loop(
+        lambda lanes: jnp.sum(lanes.live) > keep_running, lambda lanes: step(lanes, world), lanes
+    )
 
 
 def _active_count(key, path_i, day_i, time_i, world: World):
@@ -359,19 +353,24 @@ _count_active = jax.jit(jax.vmap(_active_count, in_axes=_RUN_AXES))
 
 @functools.lru_cache(maxsize=32)
 def _compiled_start(driver, config, n_seconds: int, n_slots: int, keep_running: int):
-    """jit: initialise a chunk of lanes and advance until few are still driving."""
+    """jit: initialise a chunk of lanes and advance until few are still live."""
     init = jax.vmap(
         functools.partial(_init_lane, n_slots=n_slots, n_seconds=n_seconds), in_axes=_RUN_AXES
     )
 
     def start(keys, path_i, day_i, time_i, world):
         lanes = init(keys, path_i, day_i, time_i, world)
-        return _advance(
-            jnp.int32(0), lanes, world, driver=driver, config=config, n_seconds=n_seconds,
-            keep_running=keep_running,
-        )
+        return _advance(lanes, world, driver=driver, config=config, keep_running=keep_running)
 
     return jax.jit(start)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_finish(driver, config):
+    """jit: advance lanes until none is live."""
+    return jax.jit(
+        lambda lanes, world: _advance(lanes, world, driver=driver, config=config, keep_running=0)
+    )
 
 
 @functools.partial(jax.jit, static_argnames="config")
@@ -379,18 +378,17 @@ def _outputs(lanes: _Lane, config: SimConfig) -> dict:
     return jax.vmap(lambda lane: _lane_outputs(lane, config))(lanes)
 
 
-@functools.lru_cache(maxsize=32)
-def _compiled_finish(driver, config, n_seconds: int):
-    """jit: advance lanes until all have arrived or the horizon passes; outputs per lane."""
+def _pad_slots(lanes: _Lane, n_slots: int) -> _Lane:
+    """Pad the pedestrian axis of a batch of lanes to `n_slots` with inactive slots."""
+    extra = n_slots - lanes.carry.touching.shape[1]
 
-    def finish(sec, lanes, world):
-        _, lanes = _advance(
-            sec, lanes, world, driver=driver, config=config, n_seconds=n_seconds,
-            keep_running=0,
-        )
-        return jax.vmap(lambda lane: _lane_outputs(lane, config))(lanes)
+    def pad(x):
+        return jnp.pad(x, [(0, 0), (0, extra)] + [(0, 0)] * (x.ndim - 2))
 
-    return jax.jit(finish)
+    carry = lanes.carry.replace(
+        peds=jax.tree.map(pad, lanes.carry.peds), touching=pad(lanes.carry.touching)
+    )
+    return lanes.replace(carry=carry)
 
 
 SLOT_QUANTUM = 32
@@ -473,32 +471,44 @@ def simulate_traversals(
         n_active[idx] = np.asarray(_count_active(*args(_padded(idx, size))))[: len(idx)]
     order = np.lexsort((n_active, grid.path_idx[t_of]))
 
-    # Lanes run in lockstep; once only a few are still driving (a crowd holds them up), those
-    # few are moved to a small batch so the rest of the chunk stops costing anything.
-    n_straggle = max(SLOT_QUANTUM, size // 16)
+    # Lanes run in lockstep; once only a few of a chunk are still driving (a crowd holds them
+    # up) they are set aside, and all set-aside lanes finish together in one batch at the end.
+    keep_running = max(SLOT_QUANTUM, size // 16)
     parts: dict[str, np.ndarray] = {}
+    stragglers = []  # (run indices, lanes)
+
+    def store(idx, out):
+        for name, value in out.items():
+            value = np.asarray(value)[: len(idx)]
+            if name not in parts:
+                parts[name] = np.zeros((total,) + value.shape[1:], value.dtype)
+            parts[name][idx] = value
+
     done = 0
     for lo in range(0, total, size):
         idx = order[lo : lo + size]
         n_slots = slot_bucket(n_active[idx].max())
-        start = _compiled_start(driver, config, n_seconds, n_slots, n_straggle)
-        finish = _compiled_finish(driver, config, n_seconds)
-        sec, lanes = start(*args(_padded(idx, size)))
-        out = {k: np.array(v) for k, v in _outputs(lanes, config).items()}
-        running = np.flatnonzero(~np.asarray(lanes.carry.car.arrived)[: len(idx)])
-        if len(running) and int(sec) < n_seconds:  # else the horizon has passed
-            pick = jnp.asarray(_padded(running, n_straggle))
-            tail = finish(sec, jax.tree.map(lambda x, pick=pick: x[pick], lanes), world)
-            for k, v in tail.items():
-                out[k][running] = np.asarray(v)[: len(running)]
-        for name, value in out.items():
-            value = value[: len(idx)]
-            if name not in parts:
-                parts[name] = np.zeros((total,) + value.shape[1:], value.dtype)
-            parts[name][idx] = value
-        done += len(idx)
+        start = _compiled_start(driver, config, n_seconds, n_slots, keep_running)
+        lanes = start(*args(_padded(idx, size)))
+        store(idx, _outputs(lanes, config))
+        live = np.flatnonzero(np.asarray(lanes.live)[: len(idx)])
+        if len(live):
+            stragglers.append((idx[live], jax.tree.map(lambda x, k=live: x[k], lanes)))
+        done += len(idx) - len(live)
         if progress is not None:
             progress(done, total)
+    if stragglers:
+        n_slots = max(s.carry.touching.shape[1] for _, s in stragglers)
+        idx = np.concatenate([i for i, _ in stragglers])
+        lanes = jax.tree.map(
+            lambda *xs: jnp.concatenate(xs), *[_pad_slots(s, n_slots) for _, s in stragglers]
+        )
+        width = SLOT_QUANTUM * -(-len(idx) // SLOT_QUANTUM)
+        pick = jnp.asarray(_padded(np.arange(len(idx)), width))
+        lanes = _compiled_finish(driver, config)(jax.tree.map(lambda x: x[pick], lanes), world)
+        store(idx, _outputs(lanes, config))
+        if progress is not None:
+            progress(total, total)
     shape = (len(grid), n_runs)
     res = {k: v.reshape(shape + v.shape[1:]) for k, v in parts.items()}
     return TraversalResult(**res, grid=grid, fps=config.fps)
