@@ -1,0 +1,160 @@
+"""The controller's observation: an ego-centric 3-layer occupancy grid plus the ego speed.
+
+The region of interest (ROI) is a rectangle aligned with the ego heading, ``length_m`` = 20 m
+along the heading and ``width_m`` = 15 m across it, cut into cells of ``cell_m`` = 0.5 m: a grid
+of 40 rows x 30 columns. Axis order of :attr:`Observation.grid` is ``[layer, row, column]``:
+
+- rows run along the heading, row 0 the farthest ahead: row ``r`` covers the ego-frame band
+  ``ahead_m - (r + 1) * cell_m < x <= ahead_m - r * cell_m``; with ``ahead_m`` = 16 m the ROI
+  reaches 16 m ahead of the ego's centre and 4 m behind it;
+- columns run across it, column 0 the leftmost: column ``c`` covers
+  ``width_m / 2 - (c + 1) * cell_m < y <= width_m / 2 - c * cell_m`` (y to the left).
+
+So the ego's centre (x = y = 0) lies in cell (32, 15), the paper's (4L/5l, W/2w), on that cell's
+front-left corner. Layers:
+
+0. occupancy: 1 where the ego's 4.5 m x 2.0 m footprint overlaps the cell (a positive area;
+   rows 27-36, columns 13-16) or a pedestrian's centre lies in it, else 0;
+1. the pedestrian's speed relative to the ego, |v_ped - v_ego| (m/s), in its cell, else 0;
+2. the pedestrian's heading relative to the ego heading (degrees, in [-180, 180)), else 0.
+
+A pedestrian is marked in the one cell holding its centre (a pedestrian is about one cell wide).
+When several pedestrians share a cell the one in the lowest slot gives layers 1 and 2, so the
+grid is a deterministic function of the state. Everything is vectorised over pedestrians: two
+scatters of P entries and a gather of P entries per grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from crowdsim import pedestrians as ped_lib
+from crowdsim.geometry import to_local, wrap_angle
+
+N_LAYERS = 3
+OCCUPANCY, REL_SPEED, REL_HEADING = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class ObsConfig:
+    """Geometry of the ego-centric grid (metres). Defaults are the paper's 40 x 30 grid."""
+
+    length_m: float = 20.0  # ROI extent along the ego heading
+    width_m: float = 15.0  # ROI extent across it
+    cell_m: float = 0.5
+    ahead_m: float = 16.0  # of the ROI length, how much lies ahead of the ego's centre
+
+    def __post_init__(self):
+        checks = {
+            "cell_m": self.cell_m > 0,
+            "length_m": self.length_m > 0 and _whole(self.length_m / self.cell_m),
+            "width_m": self.width_m > 0 and _whole(self.width_m / self.cell_m),
+            "ahead_m": 0 < self.ahead_m < self.length_m and _whole(self.ahead_m / self.cell_m),
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(
+                    f"ObsConfig.{name}: invalid value {getattr(self, name)!r} (extents must be "
+                    f"positive whole multiples of cell_m={self.cell_m!r}, ahead_m < length_m)"
+                )
+
+    @property
+    def n_rows(self) -> int:
+        return round(self.length_m / self.cell_m)
+
+    @property
+    def n_cols(self) -> int:
+        return round(self.width_m / self.cell_m)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(3, rows, columns) of the grid."""
+        return (N_LAYERS, self.n_rows, self.n_cols)
+
+    @property
+    def ego_cell(self) -> tuple[int, int]:
+        """(row, column) of the cell holding the ego's centre: (32, 15) by default."""
+        return round(self.ahead_m / self.cell_m), round(0.5 * self.width_m / self.cell_m)
+
+
+def _whole(x: float) -> bool:
+    return abs(x - round(x)) < 1e-9
+
+
+@struct.dataclass
+class Observation:
+    """What the controller sees each step (vmapped: a leading batch axis on both fields)."""
+
+    grid: jax.Array  # f32[3, 40, 30]: [layer, row, column], see the module docstring
+    speed: jax.Array  # f32[], m/s: the ego speed, the network's second input
+
+
+def footprint_mask(config: ObsConfig, length_m: float, width_m: float) -> np.ndarray:
+    """bool[rows, cols]: cells whose area overlaps the ego footprint (centred on the ego)."""
+    c, hl, hw = config.cell_m, 0.5 * length_m, 0.5 * width_m
+    r = np.arange(config.n_rows)
+    k = np.arange(config.n_cols)
+    x_hi, x_lo = config.ahead_m - r * c, config.ahead_m - (r + 1) * c
+    y_hi, y_lo = 0.5 * config.width_m - k * c, 0.5 * config.width_m - (k + 1) * c
+    rows = (x_lo < hl) & (x_hi > -hl)
+    cols = (y_lo < hw) & (y_hi > -hw)
+    return rows[:, None] & cols[None, :]
+
+
+def cell_index(local_xy, config: ObsConfig):
+    """(row i32[...], col i32[...], inside bool[...]) of ego-frame points f32[..., 2] (metres)."""
+    row = jnp.floor((config.ahead_m - local_xy[..., 0]) / config.cell_m).astype(jnp.int32)
+    col = jnp.floor((0.5 * config.width_m - local_xy[..., 1]) / config.cell_m).astype(jnp.int32)
+    inside = (row >= 0) & (row < config.n_rows) & (col >= 0) & (col < config.n_cols)
+    return row, col, inside
+
+
+def ego_grid(
+    car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_heading, ped_active,
+    config: ObsConfig, footprint: np.ndarray,
+) -> Observation:
+    """The grid observation of one ego among P pedestrians.
+
+    car_pos f32[2] m, car_yaw f32[] rad, car_speed f32[] m/s; ped_pos f32[P, 2] m, ped_vel
+    f32[P, 2] m/s (world frame), ped_heading f32[P] rad (walking direction), ped_active bool[P];
+    footprint bool[rows, cols] from :func:`footprint_mask`. Returns an :class:`Observation`.
+    """
+    n_rows, n_cols = config.n_rows, config.n_cols
+    n_cells = n_rows * n_cols
+    n_peds = ped_pos.shape[0]
+    local = to_local(ped_pos, car_pos, car_yaw)
+    row, col, inside = cell_index(local, config)
+    ok = inside & ped_active
+    # Out-of-ROI and inactive pedestrians all go to one extra dump cell, dropped at the end.
+    flat = jnp.where(ok, row * n_cols + col, n_cells)
+    slot = jnp.arange(n_peds, dtype=jnp.int32)
+    winner = jnp.full(n_cells + 1, n_peds, jnp.int32).at[flat].min(slot)
+    wins = ok & (winner[flat] == slot)
+    ego_vel = car_speed * jnp.stack([jnp.cos(car_yaw), jnp.sin(car_yaw)])
+    rel = ped_vel - ego_vel
+    rel_speed = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
+    rel_heading = jnp.rad2deg(wrap_angle(ped_heading - car_yaw))
+    values = jnp.stack([jnp.ones_like(rel_speed), rel_speed, rel_heading], axis=-1)
+    # At most one winner per cell, so adding into zeros is an exact "set".
+    target = jnp.where(wins, flat, n_cells)
+    cells = jnp.zeros((N_LAYERS, n_cells + 1), jnp.float32)
+    cells = cells.at[:, target].add(jnp.where(wins[None, :], values.T, 0.0))
+    grid = cells[:, :n_cells].reshape(N_LAYERS, n_rows, n_cols)
+    occupancy = jnp.maximum(grid[OCCUPANCY], jnp.asarray(footprint, jnp.float32))
+    grid = jnp.concatenate([occupancy[None], grid[1:]], axis=0)
+    return Observation(grid=grid, speed=jnp.asarray(car_speed, jnp.float32))
+
+
+def observe(car, peds, config: ObsConfig, footprint: np.ndarray) -> Observation:
+    """:func:`ego_grid` of a :class:`~crowdsim.vehicle.Vehicle` among :class:`Pedestrians`."""
+    delta = peds.dest - peds.pos
+    heading = jnp.arctan2(delta[:, 1], delta[:, 0])
+    return ego_grid(
+        car.pos, car.yaw, car.speed, peds.pos, ped_lib.velocity(peds), heading, peds.active,
+        config, footprint,
+    )

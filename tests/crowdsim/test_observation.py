@@ -1,0 +1,169 @@
+"""The ego-centric grid: cells, relative speed and heading, footprint, ROI edges, duplicates."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from crowdsim import pedestrians as P
+from crowdsim.observation import ObsConfig, ego_grid, footprint_mask, observe
+from crowdsim.vehicle import Vehicle
+
+CFG = ObsConfig()
+FOOT = footprint_mask(CFG, 4.5, 2.0)
+HEADINGS = (0.0, 0.7, np.pi / 2, -2.5, np.pi)
+
+
+def _world(local, yaw, origin):
+    """Ego-frame points f[N, 2] to the world frame of an ego at `origin` with heading `yaw`."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.asarray(local, np.float64)
+    return np.asarray(origin) + np.stack(
+        [c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1]], axis=1
+    )
+
+
+def _grid(local, yaw, speed=0.0, ped_vel_local=None, active=None, origin=(3.0, -7.0)):
+    """Grid with pedestrians at ego-frame points, walking with ego-frame velocities."""
+    n = len(local)
+    vel_local = np.zeros((n, 2)) if ped_vel_local is None else np.asarray(ped_vel_local, float)
+    vel = _world(vel_local, yaw, (0.0, 0.0))
+    heading = np.arctan2(vel[:, 1], vel[:, 0])
+    obs = ego_grid(
+        jnp.asarray(origin, jnp.float32), jnp.float32(yaw), jnp.float32(speed),
+        jnp.asarray(_world(local, yaw, origin), jnp.float32), jnp.asarray(vel, jnp.float32),
+        jnp.asarray(heading, jnp.float32),
+        jnp.ones(n, bool) if active is None else jnp.asarray(active), CFG, FOOT,
+    )
+    return np.asarray(obs.grid), float(obs.speed)
+
+
+def test_shape_and_the_paper_ego_cell():
+    assert CFG.shape == (3, 40, 30)
+    assert CFG.ego_cell == (32, 15)
+    g, _ = _grid(np.zeros((0, 2)), 0.0)
+    assert g.shape == (3, 40, 30) and g.dtype == np.float32
+
+
+def test_ego_footprint_cells():
+    # 4.5 m x 2.0 m centred on the ego, 2.25 m ahead and behind: rows 27-36 (x from +2.5 down
+    # to -2.5 m, the end rows overlap by 0.25 m) and columns 13-16 (y from +1 to -1 m).
+    expected = np.zeros((40, 30), bool)
+    expected[27:37, 13:17] = True
+    np.testing.assert_array_equal(FOOT, expected)
+    for yaw in HEADINGS:
+        g, _ = _grid(np.zeros((0, 2)), yaw, speed=4.0)
+        np.testing.assert_array_equal(g[0], expected.astype(np.float32))
+        assert not g[1].any() and not g[2].any()  # the ego itself has no relative speed/heading
+
+
+@pytest.mark.parametrize("yaw", HEADINGS)
+def test_pedestrian_lands_in_its_cell_with_relative_speed_and_heading(yaw):
+    # 5.2 m ahead and 2.3 m to the right: row floor((16 - 5.2)/0.5) = 21,
+    # column floor((7.5 + 2.3)/0.5) = 19. It walks to the ego's left at 1.2 m/s while the ego
+    # drives at 3 m/s: relative velocity (-3, 1.2) in the ego frame, |.| = sqrt(10.44) = 3.2311 m/s,
+    # relative heading +90 degrees.
+    g, speed = _grid([[5.2, -2.3]], yaw, speed=3.0, ped_vel_local=[[0.0, 1.2]])
+    assert speed == 3.0
+    occupied = np.argwhere(g[0] * ~FOOT)
+    np.testing.assert_array_equal(occupied, [[21, 19]])
+    assert g[1, 21, 19] == pytest.approx(np.sqrt(3.0**2 + 1.2**2), abs=1e-4)
+    assert g[2, 21, 19] == pytest.approx(90.0, abs=1e-3)
+    assert np.count_nonzero(g[1]) == 1 and np.count_nonzero(g[2]) == 1
+
+
+@pytest.mark.parametrize("yaw", HEADINGS)
+def test_oncoming_pedestrian_behind_and_left(yaw):
+    # 3.1 m behind, 6.9 m left: row floor(19.1/0.5) = 38, column floor(0.6/0.5) = 1. Walking
+    # towards the ego's rear (ego-frame heading 180 deg, wrapped to -180) at 1.0 m/s, ego at
+    # 2 m/s: relative velocity (-3, 0), 3 m/s.
+    g, _ = _grid([[-3.1, 6.9]], yaw, speed=2.0, ped_vel_local=[[-1.0, 0.0]])
+    assert g[0, 38, 1] == 1.0
+    assert g[1, 38, 1] == pytest.approx(3.0, abs=1e-4)
+    assert abs(g[2, 38, 1]) == pytest.approx(180.0, abs=1e-3)
+
+
+def test_roi_edges_and_absent_pedestrians():
+    # Row 0 holds 15.5 < x <= 16 and row 39 holds -4 < x <= -3.5; column 0 holds 7 < y <= 7.5.
+    inside = [[15.9, 0.1], [-3.9, 0.1], [8.1, 7.4], [8.0, -7.4]]
+    outside = [[16.1, 0.0], [-4.1, 0.0], [8.0, 7.6], [8.0, -7.6], [30.0, 30.0]]
+    g, _ = _grid(inside + outside, 0.3)
+    peds = g[0] * ~FOOT
+    assert peds.sum() == 4
+    assert peds[0, 14] == peds[39, 14] == peds[0 + 15, 0] == peds[16, 29] == 1.0
+    # An inactive pedestrian in plain view is absent too.
+    g, _ = _grid([[5.0, 0.1]], 0.3, active=[False])
+    np.testing.assert_array_equal(g[0], FOOT.astype(np.float32))
+    assert not g[1].any()
+
+
+def test_shared_cell_takes_the_lowest_slot():
+    # Two pedestrians in cell (20, 15) (x in (5.5, 6], y in (-0.5, 0]); slot 0 stands, slot 1
+    # walks. Slot 0 gives layers 1 and 2 whatever the order of work inside the scatter.
+    local = [[5.8, -0.2], [5.6, -0.4]]
+    g, _ = _grid(local, 1.1, speed=2.0, ped_vel_local=[[0.0, 0.0], [1.5, 0.0]])
+    assert g[0, 20, 15] == 1.0
+    assert g[1, 20, 15] == pytest.approx(2.0, abs=1e-5)  # standing: relative speed = ego's
+    g2, _ = _grid(local[::-1], 1.1, speed=2.0, ped_vel_local=[[1.5, 0.0], [0.0, 0.0]])
+    assert g2[1, 20, 15] == pytest.approx(0.5, abs=1e-5)  # now the walker is in slot 0
+
+
+def _reference(car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_heading, active):
+    """A plain per-pedestrian loop over the same definition, in float64."""
+    g = np.zeros((3, 40, 30))
+    g[0] = FOOT
+    taken = np.zeros((40, 30), bool)
+    c, s = np.cos(car_yaw), np.sin(car_yaw)
+    ego_v = car_speed * np.array([c, s])
+    for i in range(len(ped_pos)):
+        if not active[i]:
+            continue
+        d = ped_pos[i] - car_pos
+        x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+        r, k = int(np.floor((16.0 - x) / 0.5)), int(np.floor((7.5 - y) / 0.5))
+        if not (0 <= r < 40 and 0 <= k < 30) or taken[r, k]:
+            continue
+        taken[r, k] = True
+        g[0, r, k] = 1.0
+        g[1, r, k] = np.linalg.norm(ped_vel[i] - ego_v)
+        g[2, r, k] = np.rad2deg((ped_heading[i] - car_yaw + np.pi) % (2 * np.pi) - np.pi)
+    return g
+
+
+def test_matches_a_per_pedestrian_loop_on_random_crowds():
+    rng = np.random.default_rng(5)
+    fn = jax.jit(lambda *a: ego_grid(*a, CFG, FOOT).grid)
+    for _ in range(20):
+        n = 60
+        car = rng.uniform(-20, 20, 2)
+        yaw = rng.uniform(-np.pi, np.pi)
+        v = rng.uniform(0, 10)
+        pos = car + rng.uniform(-18, 18, (n, 2))
+        vel = rng.uniform(-1.8, 1.8, (n, 2))
+        head = np.arctan2(vel[:, 1], vel[:, 0])
+        act = rng.uniform(size=n) < 0.8
+        f32 = [np.float32(x) for x in (yaw, v)]
+        got = np.asarray(fn(car.astype(np.float32), f32[0], f32[1], pos.astype(np.float32),
+                            vel.astype(np.float32), head.astype(np.float32), act))
+        # Compare on float32 inputs so both sides bin the same points.
+        want = _reference(car.astype(np.float32).astype(float), float(f32[0]), float(f32[1]),
+                          pos.astype(np.float32).astype(float), vel.astype(np.float32),
+                          head.astype(np.float32), act)
+        mismatch = np.abs(got - want) > 1e-3
+        # A centre within float32 rounding of a cell edge may bin differently: allow none here
+        # but report where, should one ever show up.
+        assert not mismatch.any(), np.argwhere(mismatch)[:5]
+
+
+def test_observe_reads_walking_direction_from_the_state():
+    car = Vehicle(pos=jnp.zeros(2), yaw=jnp.float32(0.0), speed=jnp.float32(0.0),
+                  seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
+    peds = P.Pedestrians(
+        pos=jnp.array([[4.2, 0.2]]), dest=jnp.array([[4.2, -9.8]]), speed=jnp.array([1.0]),
+        active=jnp.array([True]), group=jnp.zeros(1, jnp.int32), leg=jnp.zeros(1, jnp.uint32),
+        seed=jnp.zeros(1, jnp.uint32), waiting=jnp.array([True]),
+    )
+    g = np.asarray(observe(car, peds, CFG, FOOT).grid)
+    # Waiting: no velocity, but it faces its destination (-90 degrees). Cell (23, 14).
+    assert g[0, 23, 14] == 1.0 and g[1, 23, 14] == 0.0
+    assert g[2, 23, 14] == pytest.approx(-90.0, abs=1e-4)
