@@ -36,3 +36,9 @@ __all__ = [
     "simulate_traversals",
     "traversal_grid",
 ]
+
+from crowdsim.env import EnvState, IntersectionEnv, make  # noqa: E402
+from crowdsim.observation import Observation  # noqa: E402
+from crowdsim.scenarios import SCENARIOS, EnvParams  # noqa: E402
+
+__all__ += ["EnvParams", "EnvState", "IntersectionEnv", "Observation", "SCENARIOS", "make"]

@@ -20,7 +20,7 @@ Chart
     3. ``d > d1`` (7 m, both bumpers clear) -> r1 * progress_m + r2 * v / v2
                                                free driving: r1 = 0.005 per metre advanced
                                                towards the target, r2 = 0.005 at the limit
-    4. ``d <= d3`` (1 m)                    -> r6 = -1.5   dangerously close, at any speed
+    4. ``d <= d3`` (1 m) and ``v > 0``      -> r6 = -1.5   dangerously close while moving
     5. ``v < v_prev`` and ``v_prev > v1``   -> r4 = +0.25  slowing down near a pedestrian from
                                                more than walking pace (v1 = 1.5 m/s)
     6. ``v > v1`` and ``d <= d4`` (2 m)     -> r7 = -0.25  closing in: within 2 m, not slowing,
@@ -31,8 +31,9 @@ Why this reading: far from everyone the reward "depends only on the distance to 
 the velocity" (the published text); paying for the metres gained rather than for the remaining
 distance makes the sum over an episode bounded by r1 x path length, so hovering short of the goal
 earns nothing and the return is highest when the task is completed (no goal bonus is needed, as
-published). Near pedestrians there is no progress reward; a stopped car earns 0 (not r4), so
-waiting is neutral rather than a reward to be farmed until the time limit.
+published). Near pedestrians there is no progress reward; a stopped car earns 0 (neither r4
+nor r6: a pedestrian walking past a car that waits is not the car's doing), so waiting is
+neutral rather than a reward to be farmed until the time limit.
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ def conditional_reward(
     d = jnp.minimum(d_left, d_right)
     free = p.r1 * progress_m + p.r2 * speed / p.v2
     near = jnp.where(
-        d <= p.d3,
+        (d <= p.d3) & (speed > 0.0),
         p.r6,
         jnp.where(
             (speed < prev_speed) & (prev_speed > p.v1),

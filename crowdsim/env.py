@@ -1,0 +1,376 @@
+"""The controller's environment with the gymnax 1.0 interface (no gymnax dependency).
+
+Usage, as with gymnax::
+
+    env, params = crowdsim.make("intersection-3way")    # or IntersectionEnv(), .default_params
+    obs, state = env.reset(key, params)
+    obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
+
+Observation
+    :class:`~crowdsim.observation.Observation`, a pytree ``(grid f32[3, 40, 30], speed f32[])``:
+    the ego-centric grid of :mod:`crowdsim.observation` and the ego speed (m/s). Batched envs
+    give ``grid f32[B, 3, 40, 30]`` and ``speed f32[B]``. :meth:`IntersectionEnv.observation_space`
+    describes both (``.spaces["grid"]``, ``.spaces["speed"]``; its ``.shape`` is the grid's).
+Action
+    i32[] in {0, 1, 2, 3}: throttle -1.0, -0.4, +0.2, +1.0 (:data:`crowdsim.ACTION_THROTTLE`);
+    steering follows the scenario's waypoints (pure pursuit in :mod:`crowdsim.vehicle`).
+Reward
+    f32[], the conditional reward of :mod:`crowdsim.reward`.
+Termination and truncation (bool[] each, never both)
+    terminated: a pedestrian touches the car (collision) or the car reached the end of its path
+    (goal: the left turn is completed); truncated: ``max_steps_in_episode`` steps (45 s at
+    15 FPS for the intersections) passed without either. A Double DQN bootstraps on truncation.
+Auto-reset
+    :meth:`Environment.step` resets an env whose episode ended, with a key split from the step
+    key; ``info["final_observation"]`` is the observation of the terminal state. The other
+    ``info`` fields (f32[]/bool[]/i32[]) describe the episode that ended at this step (when
+    ``info["done"]``; otherwise the episode so far): ``collision``, ``goal``, ``success`` (goal,
+    no collision, speed limit never exceeded), ``timeout``, ``speeding`` (the limit was exceeded
+    at some step), ``crossing_time_s`` (episode duration), ``mean_speed`` (m/s, over its steps),
+    ``min_distance_m`` (closest approach of a pedestrian to the car body, inf if none),
+    ``mean_closest_distance_m`` (per-step distance to the closest pedestrian, averaged over the
+    steps that had one; nan if none), ``episode_return``, ``episode_length`` (steps).
+
+Every method is a pure function of its arguments; jit it, vmap it over keys/states (and over
+params of one scenario kind), scan it over steps.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from crowdsim import pedestrians as ped_lib
+from crowdsim import vehicle as veh_lib
+from crowdsim.geometry import box_disc_distance, to_local
+from crowdsim.observation import Observation, footprint_mask, observe
+from crowdsim.reward import bumper_distances, conditional_reward
+from crowdsim.scenarios import SCENARIOS, EnvParams, make_params
+
+MAX_PED_SPEED = ped_lib.SPEED_RANGE_MPS[1]  # m/s; bounds the relative speed with the car's
+
+
+class Discrete:
+    """Integers 0..n-1 (gymnax's ``spaces.Discrete``)."""
+
+    def __init__(self, num_categories: int):
+        if not (isinstance(num_categories, int) and num_categories > 0):
+            raise ValueError(f"num_categories: must be a positive integer (got {num_categories!r})")
+        self.n = num_categories
+        self.shape: tuple[int, ...] = ()
+        self.dtype = jnp.int32
+
+    def sample(self, key) -> jax.Array:
+        """A uniformly random i32[] action."""
+        return jax.random.randint(key, self.shape, 0, self.n, dtype=self.dtype)
+
+    def contains(self, x) -> jax.Array:
+        """bool[]: x is an integer in range."""
+        x = jnp.asarray(x)
+        if not jnp.issubdtype(x.dtype, jnp.integer) or x.shape != self.shape:
+            return jnp.asarray(False)
+        return (x >= 0) & (x < self.n)
+
+
+class Box:
+    """Arrays of one shape with elementwise bounds (gymnax's ``spaces.Box``)."""
+
+    def __init__(self, low, high, shape: tuple[int, ...], dtype=jnp.float32):
+        self.shape = tuple(shape)
+        self.dtype = dtype
+        self.low = jnp.broadcast_to(jnp.asarray(low, dtype), self.shape)
+        self.high = jnp.broadcast_to(jnp.asarray(high, dtype), self.shape)
+
+    def sample(self, key) -> jax.Array:
+        """Uniform within the bounds."""
+        return jax.random.uniform(key, self.shape, self.dtype, self.low, self.high)
+
+    def contains(self, x) -> jax.Array:
+        """bool[]: x has the shape and lies within the bounds."""
+        x = jnp.asarray(x)
+        if x.shape != self.shape:
+            return jnp.asarray(False)
+        return jnp.all(x >= self.low) & jnp.all(x <= self.high)
+
+
+class ObservationSpace:
+    """The :class:`Observation` pytree: ``spaces = {"grid": Box, "speed": Box}`` (gymnax Dict).
+
+    ``shape`` is the grid's (3, 40, 30); the ego speed is the second, scalar, input.
+    """
+
+    def __init__(self, grid: Box, speed: Box):
+        self.spaces = {"grid": grid, "speed": speed}
+        self.shape = grid.shape
+        self.dtype = grid.dtype
+
+    def sample(self, key) -> Observation:
+        k_grid, k_speed = jax.random.split(key)
+        return Observation(
+            grid=self.spaces["grid"].sample(k_grid), speed=self.spaces["speed"].sample(k_speed)
+        )
+
+    def contains(self, obs: Observation) -> jax.Array:
+        return self.spaces["grid"].contains(obs.grid) & self.spaces["speed"].contains(obs.speed)
+
+
+@struct.dataclass
+class EnvState:
+    """One env's state; episode statistics are reduced in place (no history is kept)."""
+
+    car: veh_lib.Vehicle
+    peds: ped_lib.Pedestrians  # P slots; ``active`` = present and already arrived
+    present: jax.Array  # bool[P]: the slot takes part in this episode
+    time: jax.Array  # i32[]: steps taken in this episode
+    speeding: jax.Array  # bool[]: the speed limit was exceeded at some step
+    min_gap_m: jax.Array  # f32[]: closest pedestrian-to-car-body distance so far (inf: none)
+    gap_sum_m: jax.Array  # f32[]: sum over steps of the closest distance (steps that had one)
+    gap_steps: jax.Array  # i32[]: steps that had an active pedestrian
+    speed_sum: jax.Array  # f32[]: sum of the ego speed over steps, m/s
+    episode_return: jax.Array  # f32[]: undiscounted sum of rewards
+
+
+class Environment:
+    """gymnax-style base: ``step``/``reset`` wrap ``step_env``/``reset_env`` with auto-reset."""
+
+    @property
+    def default_params(self) -> EnvParams:
+        raise NotImplementedError
+
+    def step(self, key, state, action, params=None):
+        """One step with auto-reset: (obs, state, reward, terminated, truncated, info)."""
+        if params is None:
+            params = self.default_params
+        key_step, key_reset = jax.random.split(key)
+        obs_st, state_st, reward, terminated, truncated, info = self._transition(
+            key_step, state, action, params
+        )
+        done = terminated | truncated
+        state_re = self._initial_state(key_reset, params)
+        state = jax.tree.map(lambda r, s: jnp.where(done, r, s), state_re, state_st)
+        info["final_observation"] = obs_st
+        # Observing the selected state (not selecting between two observations) saves a pass
+        # over the grids; the result is the same.
+        return self.get_obs(state, params), state, reward, terminated, truncated, info
+
+    def reset(self, key, params=None):
+        """(obs, state) of a fresh episode."""
+        if params is None:
+            params = self.default_params
+        return self.reset_env(key, params)
+
+    def step_env(self, key, state, action, params):
+        """One step without auto-reset: (obs, state, reward, terminated, truncated, info)."""
+        obs, state, reward, terminated, truncated, info = self._transition(
+            key, state, action, params
+        )
+        info["final_observation"] = obs
+        return obs, state, reward, terminated, truncated, info
+
+    def reset_env(self, key, params):
+        state = self._initial_state(key, params)
+        return self.get_obs(state, params), state
+
+    def _transition(self, key, state, action, params):
+        raise NotImplementedError
+
+    def _initial_state(self, key, params):
+        raise NotImplementedError
+
+    def get_obs(self, state, params):
+        raise NotImplementedError
+
+
+class IntersectionEnv(Environment):
+    """The controller's env on a scenario of :mod:`crowdsim.scenarios` (intersections or town).
+
+    scenario: one of :data:`crowdsim.scenarios.SCENARIOS`; scenario_kwargs go to its builder
+    (e.g. ``path``, ``day``, ``time`` for "town"; ``episode_s``, ``initial_range`` for an
+    intersection). See the module docstring for observation, action, reward, termination.
+    """
+
+    def __init__(self, scenario: str = "intersection-3way", **scenario_kwargs: Any):
+        if scenario not in SCENARIOS:
+            raise ValueError(
+                f"scenario: unknown scenario {scenario!r}; expected one of {list(SCENARIOS)}"
+            )
+        self.scenario = scenario
+        self._scenario_kwargs = scenario_kwargs
+
+    @functools.cached_property
+    def _default_params(self) -> EnvParams:
+        return make_params(self.scenario, **self._scenario_kwargs)
+
+    @property
+    def default_params(self) -> EnvParams:
+        return self._default_params
+
+    @property
+    def name(self) -> str:
+        return f"crowdsim-{self.scenario}"
+
+    @property
+    def num_actions(self) -> int:
+        return len(veh_lib.ACTION_THROTTLE)
+
+    def action_space(self, params: EnvParams | None = None) -> Discrete:
+        return Discrete(self.num_actions)
+
+    def observation_space(self, params: EnvParams | None = None) -> ObservationSpace:
+        params = self.default_params if params is None else params
+        vp = params.sim.vehicle
+        shape = params.obs.shape
+        rel = MAX_PED_SPEED + vp.max_speed
+        low = np.zeros(shape, np.float32)
+        high = np.ones(shape, np.float32)
+        high[1], low[2], high[2] = rel, -180.0, 180.0
+        return ObservationSpace(
+            grid=Box(low, high, shape, jnp.float32), speed=Box(0.0, vp.max_speed, (), jnp.float32)
+        )
+
+    def get_obs(self, state: EnvState, params: EnvParams) -> Observation:
+        vp = params.sim.vehicle
+        footprint = footprint_mask(params.obs, vp.length_m, vp.width_m)
+        return observe(state.car, state.peds, params.obs, footprint)
+
+    def _initial_state(self, key, params: EnvParams) -> EnvState:
+        k_count, k_group, k_present, k_spawn = jax.random.split(key, 4)
+        n_slots = params.slot_arrival_step.shape[0]
+        initial = params.slot_arrival_step == 0
+        if params.spawn_mode == "uniform":
+            n0 = jax.random.randint(
+                k_count, (), params.n_initial_min, params.n_initial_max + 1, jnp.int32
+            )
+            rank = jnp.cumsum(initial.astype(jnp.int32)) - 1  # among the initial slots
+            present = ~initial | (rank < n0)
+            n_groups = params.points.shape[0]
+            group = jax.random.choice(k_group, n_groups, (n_slots,), p=params.group_weight)
+            group = group.astype(jnp.int32)
+        elif params.spawn_mode == "demand":
+            group = jnp.maximum(params.slot_group, 0)
+            u = jax.random.uniform(k_present, (n_slots,))
+            present = (params.slot_group >= 0) & (u < params.slot_presence)
+        else:
+            raise ValueError(f"spawn_mode: unknown mode {params.spawn_mode!r}")
+        k_spawn, k_start = jax.random.split(k_spawn)
+        peds = ped_lib.spawn(k_spawn, group, present & initial, params.points, params.n_points)
+        # They appear at one of their group's spawn points (the first n_spawn_points of it).
+        start = jax.random.randint(k_start, (n_slots,), 0, params.n_spawn_points[group])
+        peds = peds.replace(pos=params.points[group, start])
+        f32 = jnp.float32
+        return EnvState(
+            car=veh_lib.start_on(params.route),
+            peds=peds,
+            present=present,
+            time=jnp.asarray(0, jnp.int32),
+            speeding=jnp.asarray(False),
+            min_gap_m=jnp.asarray(jnp.inf, f32),
+            gap_sum_m=jnp.asarray(0.0, f32),
+            gap_steps=jnp.asarray(0, jnp.int32),
+            speed_sum=jnp.asarray(0.0, f32),
+            episode_return=jnp.asarray(0.0, f32),
+        )
+
+    def _transition(self, key, state: EnvState, action, params: EnvParams):
+        del key  # given the state, a step is deterministic (destinations come from a hash)
+        sim = params.sim
+        vp = sim.vehicle
+        dt = 1.0 / sim.fps
+        car = veh_lib.step(state.car, veh_lib.throttle_of(action), params.route, vp, dt)
+        peds = ped_lib.step(state.peds, params.points, params.n_points, dt)
+        if sim.pedestrians_yield:
+            half_w = 0.5 * vp.width_m + sim.rule_driver.corridor_margin_m + sim.yield_margin_m
+            zone = (
+                0.5 * vp.length_m + sim.yield_margin_m,
+                0.5 * vp.length_m + sim.yield_gap_m + car.speed * sim.yield_time_s,
+                half_w,
+                0.5 * vp.length_m,
+            )
+            peds = ped_lib.yield_to_car(state.peds, peds, car.pos, car.yaw, zone, dt)
+        if params.avoid_car:
+            peds = _keep_off_the_car(state.peds, peds, car, params)
+        time = state.time + 1
+        peds = peds.replace(active=state.present & (params.slot_arrival_step <= time))
+
+        local = to_local(peds.pos, car.pos, car.yaw)
+        gap = box_disc_distance(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - ped_lib.RADIUS_M
+        closest = jnp.min(jnp.where(peds.active, gap, jnp.inf), initial=jnp.inf)
+        collision = closest <= 0.0
+        goal = car.arrived
+        speeding = state.speeding | (car.speed > vp.speed_limit)
+        d_left, d_right = bumper_distances(
+            car.pos, car.yaw, peds.pos, peds.active, vp.length_m, vp.width_m, params.reward.d2
+        )
+        reward = conditional_reward(
+            collision, car.speed, state.car.speed, d_left, d_right,
+            car.progress_m - state.car.progress_m, params.reward,
+        )
+        terminated = collision | goal
+        truncated = (time >= params.max_steps_in_episode) & ~terminated
+
+        seen = jnp.isfinite(closest)
+        new = EnvState(
+            car=car,
+            peds=peds,
+            present=state.present,
+            time=time,
+            speeding=speeding,
+            min_gap_m=jnp.minimum(state.min_gap_m, jnp.maximum(closest, 0.0)),
+            gap_sum_m=state.gap_sum_m + jnp.where(seen, jnp.maximum(closest, 0.0), 0.0),
+            gap_steps=state.gap_steps + seen.astype(jnp.int32),
+            speed_sum=state.speed_sum + car.speed,
+            episode_return=state.episode_return + reward,
+        )
+        steps = time.astype(jnp.float32)
+        info = {
+            "done": terminated | truncated,
+            "collision": collision,
+            "goal": goal,
+            "success": goal & ~collision & ~speeding,
+            "timeout": truncated,
+            "speeding": speeding,
+            "crossing_time_s": steps * jnp.float32(dt),
+            "mean_speed": new.speed_sum / steps,
+            "min_distance_m": new.min_gap_m,
+            "mean_closest_distance_m": jnp.where(
+                new.gap_steps > 0, new.gap_sum_m / jnp.maximum(new.gap_steps, 1), jnp.nan
+            ).astype(jnp.float32),
+            "episode_return": new.episode_return,
+            "episode_length": time,
+        }
+        return self.get_obs(new, params), new, reward, terminated, truncated, info
+
+
+def _keep_off_the_car(old, moved, car, params: EnvParams):
+    """Pedestrians whose move would take them next to the car body stay and turn away."""
+    vp = params.sim.vehicle
+    reach = ped_lib.RADIUS_M + params.avoid_margin_m
+    half_l, half_w = 0.5 * vp.length_m + reach, 0.5 * vp.width_m + reach
+
+    def near(pos):
+        local = to_local(pos, car.pos, car.yaw)
+        return (jnp.abs(local[:, 0]) <= half_l) & (jnp.abs(local[:, 1]) <= half_w)
+
+    # Already that close (the car came to them): they walk on, and the car must not go on.
+    blocked = near(moved.pos) & ~near(old.pos) & old.active
+    leg = moved.leg + blocked.astype(jnp.uint32)
+    turn = params.points[
+        moved.group, ped_lib.destination_index(moved.seed, leg, params.n_points[moved.group])
+    ]
+    return moved.replace(
+        pos=jnp.where(blocked[:, None], old.pos, moved.pos),
+        dest=jnp.where(blocked[:, None], turn, moved.dest),
+        leg=leg,
+        waiting=moved.waiting | blocked,
+    )
+
+
+def make(scenario: str = "intersection-3way", **scenario_kwargs: Any):
+    """(env, default params) of a named scenario, as ``gymnax.make`` returns them."""
+    env = IntersectionEnv(scenario, **scenario_kwargs)
+    return env, env.default_params

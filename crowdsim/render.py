@@ -1,0 +1,137 @@
+"""Pictures: the town map with its paths and landmarks, and an animated traversal."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+
+from crowdsim import rollout  # noqa: E402
+from crowdsim.atomic import atomic_path, save_figure  # noqa: E402
+from crowdsim.demand import Demand, day_index, load_demand, time_index  # noqa: E402
+from crowdsim.driver import make_rule_based_driver  # noqa: E402
+from crowdsim.town import Town  # noqa: E402
+
+PATH_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange")
+KIND_COLOURS = {
+    "commercial": "#1f77b4",
+    "mall": "#d62728",
+    "residential": "#2ca02c",
+    "bazaar": "#ff7f0e",
+    "parking": "#7f7f7f",
+}
+
+
+def draw_town(town: Town, ax=None, paths=True, spawn_points=True):
+    """Draw roads, paths, landmarks (numbered, coloured by kind), start and end on `ax`."""
+    ax = ax or plt.gca()
+    for a, b in town.roads:
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="#d9d9d9", lw=6, solid_capstyle="butt",
+                zorder=0)
+    if paths:
+        for i, p in enumerate(town.paths):
+            wp = p.waypoints
+            ax.plot(wp[:, 0], wp[:, 1], color=PATH_COLOURS[i % 5], lw=2, zorder=2,
+                    label=f"path {p.name} ({p.length_m:.0f} m)")
+    for lm in town.landmarks:
+        c = KIND_COLOURS[lm.kind]
+        if spawn_points:
+            ax.scatter(lm.spawn_points[:, 0], lm.spawn_points[:, 1], s=4, color=c, zorder=3)
+        ax.scatter(*lm.position, s=160, color=c, edgecolor="k", zorder=4)
+        ax.annotate(str(lm.id), lm.position, ha="center", va="center", fontsize=7,
+                    color="w", weight="bold", zorder=5)
+    ax.scatter(*town.start, marker="*", s=220, color="gold", edgecolor="k", zorder=6,
+               label="start")
+    ax.scatter(*town.end, marker="X", s=160, color="k", zorder=6, label="end")
+    for kind, c in KIND_COLOURS.items():
+        ax.scatter([], [], s=60, color=c, edgecolor="k", label=kind)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    return ax
+
+
+def save_town_png(town: Town, path: str | Path) -> Path:
+    """Write the town map as a PNG (atomically)."""
+    fig, ax = plt.subplots(figsize=(9, 7))
+    draw_town(town, ax)
+    ax.set_title(f"{town.name}: paths and landmarks")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def record_run(key, town: Town, path: str, day, time, *, seconds: float, every: int = 3,
+               demand: Demand | None = None, config: rollout.SimConfig | None = None):
+    """Simulate one run and keep every `every`-th frame for drawing.
+
+    Returns NumPy arrays: car xy f32[F, 2], car yaw f32[F], pedestrian xy f32[F, P, 2],
+    active bool[P], car speed f32[F].
+    """
+    config = config or rollout.SimConfig()
+    world = rollout.build_world(town, demand or load_demand(), config)
+    p_i = town.path_names.index(path)
+    car, peds, route = rollout.init_run(key, p_i, day_index(day), time_index(time), world)
+    carry = rollout._Carry(
+        car=car, peds=peds, touching=jnp.zeros(peds.active.shape, bool),
+        collisions=jnp.int32(0), frames=jnp.int32(0), min_gap=jnp.float32(jnp.inf),
+        max_speed=jnp.float32(0.0),
+    )
+    driver = make_rule_based_driver(config.rule_driver, config.vehicle)
+
+    def chunk(c, _):
+        def frame(c, _):
+            return rollout.frame_step(c, route, world, driver, config), None
+
+        c, _ = jax.lax.scan(frame, c, None, length=every)
+        return c, (c.car.pos, c.car.yaw, c.car.speed, c.peds.pos)
+
+    n = int(seconds * config.fps / every)
+    _, (xy, yaw, speed, ped_xy) = jax.jit(lambda c: jax.lax.scan(chunk, c, None, length=n))(carry)
+    return {
+        "car_xy": np.asarray(xy), "car_yaw": np.asarray(yaw), "car_speed": np.asarray(speed),
+        "ped_xy": np.asarray(ped_xy), "active": np.asarray(peds.active),
+        "fps": config.fps / every, "near_radius_m": config.near_radius_m,
+    }
+
+
+def save_traversal_gif(town: Town, rec: dict, path: str | Path, title: str = "") -> Path:
+    """Animate a recorded run (car, its near radius, pedestrians) into a GIF, atomically."""
+    fig, ax = plt.subplots(figsize=(7, 6))
+    draw_town(town, ax, spawn_points=False)
+    act = rec["active"]
+    peds = ax.scatter([], [], s=6, color="k", zorder=7)
+    (car_line,) = ax.plot([], [], color="m", lw=3, zorder=8)
+    ring = plt.Circle((0, 0), rec["near_radius_m"], fill=False, color="m", ls="--", zorder=8)
+    ax.add_patch(ring)
+    label = ax.text(0.02, 0.98, "", transform=ax.transAxes, va="top", fontsize=9)
+
+    def update(f):
+        x, y = rec["car_xy"][f]
+        yaw = rec["car_yaw"][f]
+        d = 2.25 * np.array([np.cos(yaw), np.sin(yaw)])
+        car_line.set_data([x - d[0], x + d[0]], [y - d[1], y + d[1]])
+        ring.center = (x, y)
+        peds.set_offsets(rec["ped_xy"][f][act])
+        near = np.sum(np.linalg.norm(rec["ped_xy"][f][act] - [x, y], axis=1) <= 20.0)
+        label.set_text(f"t = {f / rec['fps']:5.1f} s   speed {rec['car_speed'][f]:4.1f} m/s   "
+                       f"within 20 m: {near}")
+        ax.set_xlim(x - 60, x + 60)
+        ax.set_ylim(y - 45, y + 45)
+        return peds, car_line, ring, label
+
+    ax.set_title(title)
+    anim = FuncAnimation(fig, update, frames=len(rec["car_xy"]), blit=False)
+    with atomic_path(path) as tmp:
+        anim.save(tmp, writer=PillowWriter(fps=int(round(rec["fps"]))))
+    plt.close(fig)
+    return Path(path)
