@@ -80,6 +80,8 @@ def main(argv=None) -> int:
     def progress(stage, done, total):
         bar = bars.get(stage)
         if bar is None:
+            for other in bars.values():
+                other.close()
             unit = "run" if stage == "simulate" else "resample"
             bar = bars[stage] = tqdm(total=total, desc=stage, unit=unit, leave=False)
         bar.update(done - bar.n)

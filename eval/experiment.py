@@ -113,7 +113,8 @@ def run_experiment(
             accuracy[e] = {"accuracy": f.accuracy, "ci_low": lo, "ci_high": hi,
                            "folds": int(len(f.truth))}
         curve = {}
-        for n in [n for n in config.runs_curve if n <= config.runs]:
+        # The curve's points up to the runs simulated, and the runs simulated themselves.
+        for n in sorted({n for n in config.runs_curve if n < config.runs} | {config.runs}):
             sub = run_risk[:, :n]
             b = loo.bootstrap_accuracy(sub, shape, max(200, config.bootstrap // 5), config.seed + n)
             m = sub.mean(axis=1).reshape(shape)

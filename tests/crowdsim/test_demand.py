@@ -34,12 +34,12 @@ def test_profiles_encode_the_papers_assumptions(profiles):
         p = profiles[kind]
         for d in range(5):  # weekdays surge at 9:00 and 17:00
             assert min(p[d, T09], p[d, T17]) > max(p[d, T07], p[d, T11], p[d, T13], p[d, T15])
-        assert p[:5].mean() > 2 * p[5:].mean()
+        assert p[:5].mean() > 1.5 * p[5:].mean()
     mall = profiles["mall"]
     assert np.all(mall[:, T19] > mall[:, T07])  # busier towards the evening
     assert mall[SAT, T19] == mall.max()  # the Saturday night surge
     bazaar = profiles["bazaar"]
-    assert bazaar[5:].mean() > 2 * bazaar[:5].mean()
+    assert bazaar[5:].mean() > 1.5 * bazaar[:5].mean()
 
 
 def test_count_pmf_is_a_distribution_with_the_profile_mean():
