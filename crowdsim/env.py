@@ -49,6 +49,7 @@ from crowdsim import pedestrians as ped_lib
 from crowdsim import vehicle as veh_lib
 from crowdsim.geometry import box_disc_distance, to_local
 from crowdsim.observation import Observation, footprint_mask, observe
+from crowdsim.pedestrians import destination_index
 from crowdsim.reward import bumper_distances, conditional_reward
 from crowdsim.scenarios import SCENARIOS, EnvParams, make_params
 
@@ -125,7 +126,7 @@ class EnvState:
 
     car: veh_lib.Vehicle
     peds: ped_lib.Pedestrians  # P slots; ``active`` = present and already arrived
-    present: jax.Array  # bool[P]: the slot takes part in this episode
+    present: jax.Array  # bool[P]: the slot takes part in this episode (and has not left)
     time: jax.Array  # i32[]: steps taken in this episode
     speeding: jax.Array  # bool[]: the speed limit was exceeded at some step
     min_gap_m: jax.Array  # f32[]: closest pedestrian-to-car-body distance so far (inf: none)
@@ -239,29 +240,54 @@ class IntersectionEnv(Environment):
         return observe(state.car, state.peds, params.obs, footprint)
 
     def _initial_state(self, key, params: EnvParams) -> EnvState:
-        k_count, k_group, k_present, k_spawn = jax.random.split(key, 4)
+        # One threefry draw per reset; the per-slot numbers come from a cheap integer hash of
+        # it (the same mixer as the pedestrians' destinations). A reset runs at every step of
+        # every env under auto-reset, and P threefry draws per field would cost more than the
+        # step itself.
+        seed = jax.random.bits(key, (2,), jnp.uint32)
         n_slots = params.slot_arrival_step.shape[0]
+        slot = jnp.arange(n_slots, dtype=jnp.uint32)
+
+        def bits(stream: int):
+            x = ped_lib.hash_u32(seed[0] ^ (slot * jnp.uint32(0x9E3779B9) + jnp.uint32(stream)))
+            return ped_lib.hash_u32(x ^ seed[1])
+
+        def unit(b):  # u32 -> f32 uniform in [0, 1)
+            return (b >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
+
         initial = params.slot_arrival_step == 0
         if params.spawn_mode == "uniform":
-            n0 = jax.random.randint(
-                k_count, (), params.n_initial_min, params.n_initial_max + 1, jnp.int32
-            )
+            span = (params.n_initial_max - params.n_initial_min + 1).astype(jnp.uint32)
+            n0 = params.n_initial_min + (ped_lib.hash_u32(seed[1]) % span).astype(jnp.int32)
             rank = jnp.cumsum(initial.astype(jnp.int32)) - 1  # among the initial slots
             present = ~initial | (rank < n0)
-            n_groups = params.points.shape[0]
-            group = jax.random.choice(k_group, n_groups, (n_slots,), p=params.group_weight)
-            group = group.astype(jnp.int32)
+            cdf = jnp.cumsum(params.group_weight)
+            group = jnp.searchsorted(cdf, unit(bits(1)) * cdf[-1], side="right")
+            group = jnp.minimum(group, params.points.shape[0] - 1).astype(jnp.int32)
         elif params.spawn_mode == "demand":
             group = jnp.maximum(params.slot_group, 0)
-            u = jax.random.uniform(k_present, (n_slots,))
-            present = (params.slot_group >= 0) & (u < params.slot_presence)
+            present = (params.slot_group >= 0) & (unit(bits(2)) < params.slot_presence)
         else:
             raise ValueError(f"spawn_mode: unknown mode {params.spawn_mode!r}")
-        k_spawn, k_start = jax.random.split(k_spawn)
-        peds = ped_lib.spawn(k_spawn, group, present & initial, params.points, params.n_points)
-        # They appear at one of their group's spawn points (the first n_spawn_points of it).
-        start = jax.random.randint(k_start, (n_slots,), 0, params.n_spawn_points[group])
-        peds = peds.replace(pos=params.points[group, start])
+        # They appear at one of their group's spawn points (the first n_spawn_points of it) and
+        # walk to its points in the order of ped_lib's destination hash of their seed.
+        start = (bits(3) % params.n_spawn_points[group].astype(jnp.uint32)).astype(jnp.int32)
+        lo, hi = ped_lib.SPEED_RANGE_MPS
+        ped_seed = bits(5)
+        leg = jnp.zeros(n_slots, jnp.uint32)
+        dest = params.points[
+            group, ped_lib.destination_index(ped_seed, leg, params.n_points[group])
+        ]
+        peds = ped_lib.Pedestrians(
+            pos=params.points[group, start],
+            dest=dest,
+            speed=jnp.float32(lo) + jnp.float32(hi - lo) * unit(bits(4)),
+            active=present & initial,
+            group=group,
+            leg=leg,
+            seed=ped_seed,
+            waiting=jnp.zeros(n_slots, bool),
+        )
         f32 = jnp.float32
         return EnvState(
             car=veh_lib.start_on(params.route),
@@ -294,8 +320,13 @@ class IntersectionEnv(Environment):
             peds = ped_lib.yield_to_car(state.peds, peds, car.pos, car.yaw, zone, dt)
         if params.avoid_car:
             peds = _keep_off_the_car(state.peds, peds, car, params)
+        # Those that reached an exit point of their group leave the scene.
+        old = state.peds
+        reached = destination_index(old.seed, old.leg, params.n_points[old.group])
+        left = old.active & (peds.leg != old.leg) & (reached >= params.n_spawn_points[old.group])
+        present = state.present & ~left
         time = state.time + 1
-        peds = peds.replace(active=state.present & (params.slot_arrival_step <= time))
+        peds = peds.replace(active=present & (params.slot_arrival_step <= time))
 
         local = to_local(peds.pos, car.pos, car.yaw)
         gap = box_disc_distance(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - ped_lib.RADIUS_M
@@ -317,7 +348,7 @@ class IntersectionEnv(Environment):
         new = EnvState(
             car=car,
             peds=peds,
-            present=state.present,
+            present=present,
             time=time,
             speeding=speeding,
             min_gap_m=jnp.minimum(state.min_gap_m, jnp.maximum(closest, 0.0)),

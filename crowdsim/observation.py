@@ -21,7 +21,7 @@ front-left corner. Layers:
 A pedestrian is marked in the one cell holding its centre (a pedestrian is about one cell wide).
 When several pedestrians share a cell the one in the lowest slot gives layers 1 and 2, so the
 grid is a deterministic function of the state. Everything is vectorised over pedestrians: two
-scatters of P entries and a gather of P entries per grid.
+scatters of P entries and a gather of P entries per grid, into one freshly written grid.
 """
 
 from __future__ import annotations
@@ -130,24 +130,25 @@ def ego_grid(
     local = to_local(ped_pos, car_pos, car_yaw)
     row, col, inside = cell_index(local, config)
     ok = inside & ped_active
-    # Out-of-ROI and inactive pedestrians all go to one extra dump cell, dropped at the end.
+    # Out-of-ROI and inactive pedestrians get an out-of-bounds cell: their updates are dropped.
     flat = jnp.where(ok, row * n_cols + col, n_cells)
     slot = jnp.arange(n_peds, dtype=jnp.int32)
-    winner = jnp.full(n_cells + 1, n_peds, jnp.int32).at[flat].min(slot)
-    wins = ok & (winner[flat] == slot)
+    winner = jnp.full(n_cells, n_peds, jnp.int32).at[flat].min(slot, mode="drop")
+    wins = ok & (jnp.take(winner, flat, mode="fill", fill_value=-1) == slot)
     ego_vel = car_speed * jnp.stack([jnp.cos(car_yaw), jnp.sin(car_yaw)])
     rel = ped_vel - ego_vel
     rel_speed = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
     rel_heading = jnp.rad2deg(wrap_angle(ped_heading - car_yaw))
-    values = jnp.stack([jnp.ones_like(rel_speed), rel_speed, rel_heading], axis=-1)
-    # At most one winner per cell, so adding into zeros is an exact "set".
+    values = jnp.stack([jnp.ones_like(rel_speed), rel_speed, rel_heading])  # [3, P]
+    # The ego footprint is the background of layer 0; a pedestrian's cell is overwritten with
+    # its values. Only winners write, at most one per cell, so the "set" is deterministic.
+    base = np.zeros((N_LAYERS, n_cells), np.float32)
+    base[OCCUPANCY] = footprint.reshape(-1)
     target = jnp.where(wins, flat, n_cells)
-    cells = jnp.zeros((N_LAYERS, n_cells + 1), jnp.float32)
-    cells = cells.at[:, target].add(jnp.where(wins[None, :], values.T, 0.0))
-    grid = cells[:, :n_cells].reshape(N_LAYERS, n_rows, n_cols)
-    occupancy = jnp.maximum(grid[OCCUPANCY], jnp.asarray(footprint, jnp.float32))
-    grid = jnp.concatenate([occupancy[None], grid[1:]], axis=0)
-    return Observation(grid=grid, speed=jnp.asarray(car_speed, jnp.float32))
+    grid = jnp.asarray(base).at[:, target].set(values, mode="drop")
+    return Observation(
+        grid=grid.reshape(N_LAYERS, n_rows, n_cols), speed=jnp.asarray(car_speed, jnp.float32)
+    )
 
 
 def observe(car, peds, config: ObsConfig, footprint: np.ndarray) -> Observation:

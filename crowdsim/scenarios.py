@@ -63,8 +63,9 @@ class Layout:
     roads: tuple[tuple[float, float, float, float], ...]  # carriageways
     sidewalks: tuple[tuple[float, float, float, float], ...]
     crosswalks: tuple[tuple[float, float, float, float], ...]
-    # (name, spawn points f64[Ks, 2], destination-only points f64[Kd, 2]): a pedestrian of an
-    # area appears at one of its spawn points and walks to any of its Ks + Kd points.
+    # (name, spawn points f64[Ks, 2], exit points f64[Ke, 2]): a pedestrian of an area appears
+    # at one of its spawn points and walks to any of its Ks + Ke points; reaching an exit (on
+    # the edge of the area) it leaves the scene.
     spawn_areas: tuple[tuple[str, np.ndarray, np.ndarray], ...]
     waypoints: np.ndarray  # f64[100, 2], the ego path from start to goal
 
@@ -85,7 +86,9 @@ class EnvParams:
     waypoints: jax.Array  # f32[100, 2] m: the 100 waypoints placed along the ego path
     points: jax.Array  # f32[G, K, 2] m: candidate spawn/destination points per group, padded
     n_points: jax.Array  # i32[G]: valid points of each group (destinations)
-    n_spawn_points: jax.Array  # i32[G]: pedestrians appear at one of the first this many
+    # i32[G]: pedestrians appear at one of the first n_spawn_points points of their group; the
+    # others are exits: a pedestrian that reaches one leaves the scene (town: no exits)
+    n_spawn_points: jax.Array
     group_weight: jax.Array  # f32[G]: P(a slot joins group g) ("uniform" mode)
     slot_group: jax.Array  # i32[P]: group of each slot, -1 for padding ("demand" mode)
     slot_presence: jax.Array  # f32[P]: P(slot present in an episode) ("demand" mode)
@@ -152,8 +155,9 @@ def left_turn_path(approach_m: float = APPROACH_M, n: int = N_WAYPOINTS) -> np.n
     return resample_n(dense, n)
 
 
-def _both_sides(axis: str, offset: float, a: float, b: float, n: int) -> np.ndarray:
-    """n points from a to b along each of the two sidewalks at +-offset of a road. f64[2n, 2]."""
+def _ends(axis: str, a: float, b: float, n: int, offset: float) -> np.ndarray:
+    """n points from a to b on each of the two sidewalks (at +-offset) of a road along `axis`,
+    i.e. both ends of the crosswalks of that stretch. f64[2n, 2]."""
     t = np.linspace(a, b, n)
     sides = []
     for sign in (1.0, -1.0):
@@ -162,27 +166,24 @@ def _both_sides(axis: str, offset: float, a: float, b: float, n: int) -> np.ndar
     return np.concatenate(sides)
 
 
-def _crossing(name, axis, sign, near, far, n_near, n_far, offset=LANE_M + 0.5 * SIDEWALK_M):
-    """A crossing group: spawn points on both sidewalks of an arm near the junction (both ends
-    of its crosswalk), destination-only points farther out along the same sidewalks."""
-    spawn = _both_sides(axis, offset, sign * near[0], sign * near[1], n_near)
-    dest = _both_sides(axis, offset, sign * far[0], sign * far[1], n_far)
-    return (name, spawn, dest)
-
-
 def layout_3way() -> Layout:
     """The T junction of the training scenario (25 m x 25 m)."""
     e, s, h = LANE_M, SIDEWALK_M, 12.5
     m = e + 0.5 * s  # sidewalk centre line, 4.75 m from the road centre
-    near, far = (12.0, 5.5), (42.0, 16.0)  # metres from the centre along an arm
     areas = (
-        _crossing("south crossing", "y", -1.0, near, far, 4, 4),  # the ego's approach lane
-        _crossing("west crossing", "x", -1.0, near, far, 4, 4),  # the ego's exit lane
-        _crossing("east crossing", "x", 1.0, near, far, 4, 4),
-        # every corner, and far out on every arm: legs through the middle of the turn
+        # both ends of the south crosswalk band (the ego's approach lane); they leave south,
+        # or west and east along the through road
+        ("south crossing", _ends("y", -10.5, -4.5, 4, m),
+         np.array([[m, -h], [-m, -h], [-h, -m], [h, -m]])),
+        # both ends of the west crosswalk band (the ego's exit lane)
+        ("west crossing", _ends("x", -10.5, -4.5, 4, m),
+         np.array([[-h, m], [-h, -m], [-m, -h], [h, m]])),
+        ("east crossing", _ends("x", 4.5, 10.5, 4, m),
+         np.array([[h, m], [h, -m], [m, -h], [-h, m]])),
+        # from every corner through the middle of the junction, across the ego's turn
         ("diagonal",
          np.array([[-5.5, -m], [-m, -5.5], [5.5, -m], [m, -5.5], [-3.0, m], [0.0, m], [3.0, m]]),
-         np.array([[m, -30.0], [-m, -30.0], [-30.0, m], [-30.0, -m], [30.0, m], [30.0, -m]])),
+         np.array([[-h, m], [h, m], [-m, -h], [m, -h]])),
     )
     return Layout(
         name="intersection-3way",
@@ -200,17 +201,19 @@ def layout_4way() -> Layout:
     """The cross junction of the unseen test scenario (26 m x 17 m)."""
     e, s, hx, hy = LANE_M, SIDEWALK_M, 13.0, 8.5
     m = e + 0.5 * s
-    far = (42.0, 16.0)
     areas = (
-        _crossing("south crossing", "y", -1.0, (8.0, 5.5), far, 3, 4),  # the approach lane
-        _crossing("north crossing", "y", 1.0, (8.0, 5.5), far, 3, 4),
-        _crossing("west crossing", "x", -1.0, (12.5, 5.5), far, 4, 4),  # the exit lane
-        _crossing("east crossing", "x", 1.0, (12.5, 5.5), far, 4, 4),
+        ("south crossing", _ends("y", -7.5, -4.5, 3, m),  # the ego's approach lane
+         np.array([[m, -hy], [-m, -hy], [-hx, -m], [hx, -m]])),
+        ("north crossing", _ends("y", 4.5, 7.5, 3, m),
+         np.array([[m, hy], [-m, hy], [-hx, m], [hx, m]])),
+        ("west crossing", _ends("x", -11.0, -5.0, 4, m),  # the ego's exit lane
+         np.array([[-hx, m], [-hx, -m], [-m, hy], [-m, -hy]])),
+        ("east crossing", _ends("x", 5.0, 11.0, 4, m),
+         np.array([[hx, m], [hx, -m], [m, hy], [m, -hy]])),
         ("diagonal",
          np.array([[sx * a, sy * b] for sx in (-1, 1) for sy in (-1, 1)
                    for a, b in ((5.5, m), (m, 5.5))]),
-         np.array([[sx * a, sy * b] for sx in (-1, 1) for sy in (-1, 1)
-                   for a, b in ((m, 30.0), (30.0, m))])),
+         np.array([[-m, hy], [m, -hy], [-hx, -m], [hx, m]])),
     )
     corners = tuple(
         r

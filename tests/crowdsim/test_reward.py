@@ -52,9 +52,13 @@ def test_branch_switches_at_d1_on_the_nearer_bumper():
         0.005 * 0.1 + 0.005 * 0.1, abs=1e-8)
 
 
-def test_branch_4_dangerously_close():
-    assert _r(v=0.0, v_prev=0.0, d_left=0.9, d_right=3.0) == -1.5
+def test_branch_4_dangerously_close_while_moving():
+    assert _r(v=0.1, v_prev=0.0, d_left=0.9, d_right=3.0) == -1.5
     assert _r(v=5.0, v_prev=6.0, d_left=3.0, d_right=1.0) == -1.5  # even while braking
+    # standing still while somebody walks past within 1 m: branch 7, nothing
+    assert _r(v=0.0, v_prev=0.0, d_left=0.9, d_right=3.0) == 0.0
+    # stopping within 1 m: branch 5, the braking is rewarded
+    assert _r(v=0.0, v_prev=1.6, d_left=0.9, d_right=3.0) == 0.25
 
 
 def test_branch_5_slowing_down_near_a_pedestrian():
