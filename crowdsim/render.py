@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
@@ -81,11 +80,7 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float, every: 
     world = rollout.build_world(town, demand or load_demand(), config)
     p_i = town.path_names.index(path)
     car, peds, route = rollout.init_run(key, p_i, day_index(day), time_index(time), world)
-    carry = rollout._Carry(
-        car=car, peds=peds, touching=jnp.zeros(peds.active.shape, bool),
-        collisions=jnp.int32(0), frames=jnp.int32(0), min_gap=jnp.float32(jnp.inf),
-        max_speed=jnp.float32(0.0),
-    )
+    carry = rollout.start_carry(car, peds)
     driver = make_rule_based_driver(config.rule_driver, config.vehicle)
 
     def chunk(c, _):

@@ -200,6 +200,19 @@ def init_run(key, path_i, day_i, time_i, world: World):
     return veh_lib.start_on(route), peds, route
 
 
+def start_carry(car: veh_lib.Vehicle, peds: ped_lib.Pedestrians) -> _Carry:
+    """The per-frame state of a run that has not started: nothing touched, nothing driven."""
+    return _Carry(
+        car=car,
+        peds=peds,
+        touching=jnp.zeros(peds.active.shape, bool),
+        collisions=jnp.int32(0),
+        frames=jnp.int32(0),
+        min_gap=jnp.float32(jnp.inf),
+        max_speed=jnp.float32(0.0),
+    )
+
+
 def frame_step(carry: _Carry, route, world: World, driver: Driver, config: SimConfig) -> _Carry:
     """One frame: the driver acts, car and pedestrians move, contacts are counted."""
     vp = config.vehicle
@@ -264,16 +277,7 @@ class _Lane:
 
 def _init_lane(key, path_i, day_i, time_i, world: World, *, n_slots, n_seconds) -> _Lane:
     car, peds, _ = init_run(key, path_i, day_i, time_i, world)
-    peds = compact(peds, n_slots)
-    carry = _Carry(
-        car=car,
-        peds=peds,
-        touching=jnp.zeros(peds.active.shape, bool),
-        collisions=jnp.int32(0),
-        frames=jnp.int32(0),
-        min_gap=jnp.float32(jnp.inf),
-        max_speed=jnp.float32(0.0),
-    )
+    carry = start_carry(car, compact(peds, n_slots))
     return _Lane(
         carry=carry,
         path_i=jnp.asarray(path_i, jnp.int32),

@@ -51,15 +51,7 @@ def _standing(xy):
 
 def _drive(world, path_i, peds, driver, config, n_frames):
     car, _, route = rollout.init_run(jax.random.key(0), path_i, 0, 0, world)
-    carry = rollout._Carry(
-        car=car,
-        peds=peds,
-        touching=jnp.zeros(peds.active.shape, bool),
-        collisions=jnp.int32(0),
-        frames=jnp.int32(0),
-        min_gap=jnp.float32(jnp.inf),
-        max_speed=jnp.float32(0.0),
-    )
+    carry = rollout.start_carry(car, peds)
 
     def frame(c, _):
         c = rollout.frame_step(c, route, world, driver, config)

@@ -1,0 +1,43 @@
+import jax
+import numpy as np
+import pytest
+from PIL import Image
+
+import crowdsim
+from crowdsim.__main__ import main
+from crowdsim.render import record_run, save_town_png, save_traversal_gif
+
+
+def test_render_town_and_traversal(tmp_path):
+    town = crowdsim.load_town()
+    png = save_town_png(town, tmp_path / "town.png")
+    with Image.open(png) as im:
+        assert im.size[0] > 500
+    rec = record_run(jax.random.key(0), town, "B", "Sat", "11:00", seconds=4.0, every=5)
+    assert rec["car_xy"].shape == (12, 2) and rec["ped_xy"].shape[0] == 12
+    assert np.all(np.diff(rec["car_xy"][:, 1]) < 0.0)  # path B starts southwards
+    gif = save_traversal_gif(town, rec, tmp_path / "t.gif", title="test")
+    with Image.open(gif) as im:
+        assert im.n_frames == 12
+
+
+def test_simulate_command_prints_a_summary(capsys):
+    main(["simulate", "--path", "C", "--day", "Sun", "--time", "07:00", "--runs", "2"])
+    out = capsys.readouterr().out
+    assert "C Sun 07:00" in out and "collisions" in out
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["simulate", "--day", "Funday"], "Funday"),
+        (["simulate", "--path", "Z"], "'Z'"),
+        (["simulate", "--runs", "0"], "--runs"),
+        (["render", "--time", "08:00"], "--time"),
+    ],
+)
+def test_bad_options_fail_with_one_message(argv, fragment, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    assert fragment in capsys.readouterr().err
