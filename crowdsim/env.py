@@ -318,12 +318,14 @@ class IntersectionEnv(Environment):
                 0.5 * vp.length_m,
             )
             peds = ped_lib.yield_to_car(state.peds, peds, car.pos, car.yaw, zone, dt)
-        if params.avoid_car:
-            peds = _keep_off_the_car(state.peds, peds, car, params)
-        # Those that reached an exit point of their group leave the scene.
         old = state.peds
+        arrived = peds.leg != old.leg  # reached the destination it walked to
+        if params.avoid_car:
+            peds, blocked = _keep_off_the_car(old, peds, car, params)
+            arrived &= ~blocked
+        # Those that reached an exit point of their group leave the scene.
         reached = destination_index(old.seed, old.leg, params.n_points[old.group])
-        left = old.active & (peds.leg != old.leg) & (reached >= params.n_spawn_points[old.group])
+        left = old.active & arrived & (reached >= params.n_spawn_points[old.group])
         present = state.present & ~left
         time = state.time + 1
         peds = peds.replace(active=present & (params.slot_arrival_step <= time))
@@ -378,7 +380,10 @@ class IntersectionEnv(Environment):
 
 
 def _keep_off_the_car(old, moved, car, params: EnvParams):
-    """Pedestrians whose move would take them next to the car body stay and turn away."""
+    """Pedestrians whose move would take them next to the car body stay and turn away.
+
+    Returns (pedestrians, blocked bool[P]).
+    """
     vp = params.sim.vehicle
     reach = ped_lib.RADIUS_M + params.avoid_margin_m
     half_l, half_w = 0.5 * vp.length_m + reach, 0.5 * vp.width_m + reach
@@ -393,12 +398,13 @@ def _keep_off_the_car(old, moved, car, params: EnvParams):
     turn = params.points[
         moved.group, ped_lib.destination_index(moved.seed, leg, params.n_points[moved.group])
     ]
-    return moved.replace(
+    peds = moved.replace(
         pos=jnp.where(blocked[:, None], old.pos, moved.pos),
         dest=jnp.where(blocked[:, None], turn, moved.dest),
         leg=leg,
         waiting=moved.waiting | blocked,
     )
+    return peds, blocked
 
 
 def make(scenario: str = "intersection-3way", **scenario_kwargs: Any):

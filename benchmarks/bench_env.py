@@ -1,0 +1,355 @@
+"""Env steps per second, with observations, against one NumPy env in a Python loop. Not a test.
+
+(a) crowdsim.IntersectionEnv ("intersection-3way"): ``env.step`` (auto-reset, grid observation
+    and final observation) vmapped over B envs and scanned over T steps inside one jit, random
+    actions, B = 1, 64, 1024, 4096. Best of 3 timed calls after a warm-up call.
+(b) The same env written plainly in NumPy below (vectorised over pedestrians, one env, stepped
+    in a Python loop and reset on done: the usual gym way). Before timing, it is stepped from
+    the JAX env's initial state alongside the JAX env to show it is the same model.
+
+Run: .venv/bin/python benchmarks/bench_env.py [--work 50000] [--numpy-steps 3000] [--out FILE]
+Target (2-core CPU): >= 1e5 env steps/s with observations at the best batch size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import crowdsim  # noqa: E402
+from crowdsim.atomic import write_text  # noqa: E402
+
+F32 = np.float32
+GOLDEN = np.uint32(0x9E3779B9)
+THROTTLE = np.array(crowdsim.ACTION_THROTTLE, F32)
+
+
+# --------------------------------------------------------------------------------------------
+# (b) The env in plain NumPy.
+# --------------------------------------------------------------------------------------------
+def _hash(x):
+    x = np.asarray(x).astype(np.uint32)
+    with np.errstate(over="ignore"):
+        x = x ^ (x >> np.uint32(16))
+        x = x * np.uint32(0x7FEB352D)
+        x = x ^ (x >> np.uint32(15))
+        x = x * np.uint32(0x846CA68B)
+        return x ^ (x >> np.uint32(16))
+
+
+def _dest_index(seed, leg, n):
+    with np.errstate(over="ignore"):
+        h = _hash(seed ^ (leg.astype(np.uint32) * GOLDEN))
+    return (h % np.maximum(n, 1).astype(np.uint32)).astype(np.int64)
+
+
+def _local(points, origin, yaw):
+    d = points - origin
+    c, s = np.cos(yaw, dtype=F32), np.sin(yaw, dtype=F32)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+class NumpyEnv:
+    """One intersection env, float32 NumPy, same model as crowdsim.env (no auto-reset)."""
+
+    def __init__(self, params, seed: int = 0):
+        self.p = {k: np.asarray(v) for k, v in {
+            "route_xy": params.route.xy, "route_n": params.route.n,
+            "spacing": params.route.spacing_m, "length": params.route.length_m,
+            "points": params.points, "n_points": params.n_points,
+            "n_spawn": params.n_spawn_points, "arrival": params.slot_arrival_step,
+            "max_steps": params.max_steps_in_episode,
+        }.items()}
+        self.vp, self.rp, self.cfg = params.sim.vehicle, params.reward, params.obs
+        self.dt = F32(1.0 / params.sim.fps)
+        self.margin = F32(params.avoid_margin_m)
+        self.lo_hi = (int(params.n_initial_min), int(params.n_initial_max))
+        self.footprint = crowdsim.observation.footprint_mask(
+            self.cfg, self.vp.length_m, self.vp.width_m)
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self):
+        """A fresh episode drawn with NumPy's generator; returns (grid, speed)."""
+        p, rng = self.p, self.rng
+        n = len(p["arrival"])
+        initial = p["arrival"] == 0
+        n0 = rng.integers(self.lo_hi[0], self.lo_hi[1] + 1)
+        present = ~initial | (np.cumsum(initial) - 1 < n0)
+        group = rng.integers(0, len(p["n_points"]), n)
+        start = rng.integers(0, p["n_spawn"][group])
+        seed = rng.integers(0, 2**32, n, dtype=np.uint32)
+        leg = np.zeros(n, np.uint32)
+        xy = p["route_xy"]
+        d = xy[1] - xy[0]
+        self.set_state(dict(
+            car_pos=xy[0].astype(F32), car_yaw=F32(np.arctan2(d[1], d[0])), car_speed=F32(0),
+            car_seg=0, car_progress=F32(0), arrived=False,
+            pos=p["points"][group, start].astype(F32),
+            dest=p["points"][group, _dest_index(seed, leg, p["n_points"][group])].astype(F32),
+            speed=rng.uniform(0.2, 1.8, n).astype(F32), group=group, leg=leg, seed=seed,
+            present=present, active=present & initial, waiting=np.zeros(n, bool), time=0,
+        ))
+        return self.observe()
+
+    def set_state(self, s: dict):
+        self.s = dict(s)
+
+    def _car_step(self, throttle):
+        s, vp, xy, dt = self.s, self.vp, self.p["route_xy"], self.dt
+        if s["arrived"]:
+            s["car_speed"] = F32(0)
+            return
+        accel = throttle * F32(vp.accel_max) if throttle >= 0 else throttle * F32(vp.brake_max)
+        v = F32(np.clip(s["car_speed"] + accel * dt, 0.0, vp.max_speed))
+        look = F32(np.clip(2.0 + 0.6 * v, 3.0, 12.0))
+        n = int(self.p["route_n"])
+        ti = min(s["car_seg"] + 1 + int(np.ceil(look)), n - 1)
+        tgt = _local(xy[ti], s["car_pos"], s["car_yaw"])
+        dist = max(F32(np.sqrt(np.sum(tgt * tgt))), F32(1e-3))
+        alpha = np.arctan2(tgt[1], tgt[0])
+        steer = np.clip(np.arctan2(F32(2.0 * vp.wheelbase_m) * np.sin(alpha), dist),
+                        -vp.max_steer_rad, vp.max_steer_rad)
+        yaw = F32(s["car_yaw"] + v / F32(vp.wheelbase_m) * np.tan(steer) * dt)
+        pos = (s["car_pos"] + v * dt * np.array([np.cos(yaw), np.sin(yaw)], F32)).astype(F32)
+        idx = np.minimum(s["car_seg"] + np.arange(6), n - 2)
+        a = xy[idx]
+        ab = xy[idx + 1] - a
+        t = np.clip(np.sum((pos - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), F32(1e-9)), 0, 1)
+        gap = pos - (a + t[:, None] * ab)
+        best = int(np.argmin(np.sum(gap * gap, -1)))
+        seg = max(int(idx[best]), s["car_seg"])
+        prog = max(s["car_progress"], F32((F32(seg) + F32(t[best])) * self.p["spacing"]))
+        s.update(car_pos=pos, car_yaw=yaw, car_speed=v, car_seg=seg, car_progress=prog,
+                 arrived=bool(prog >= self.p["length"] - F32(0.5)))
+
+    def step(self, action: int):
+        """(grid, speed), reward, terminated, truncated, info (outcome of the episode)."""
+        s, p, vp, rp, dt = self.s, self.p, self.vp, self.rp, self.dt
+        prev_speed, prev_progress = s["car_speed"], s["car_progress"]
+        self._car_step(THROTTLE[action])
+        old_pos, old_leg, act = s["pos"], s["leg"], s["active"]
+        n_grp = p["n_points"][s["group"]]
+        delta = s["dest"] - old_pos
+        dist = np.sqrt(np.sum(delta * delta, -1))
+        reach = s["speed"] * dt
+        arrived = dist <= reach
+        frac = np.where(arrived, F32(1), reach / np.maximum(dist, F32(1e-6)))
+        moved = np.where(act[:, None], old_pos + delta * frac[:, None], old_pos)
+        leg = np.where(act, old_leg + arrived.astype(np.uint32), old_leg)
+        dest = np.where((arrived & act)[:, None],
+                        p["points"][s["group"], _dest_index(s["seed"], leg, n_grp)], s["dest"])
+        # keep off the car
+        reach_m = F32(0.3) + self.margin
+        hl, hw = F32(0.5 * vp.length_m) + reach_m, F32(0.5 * vp.width_m) + reach_m
+
+        def near(q):
+            lo = _local(q, s["car_pos"], s["car_yaw"])
+            return (np.abs(lo[:, 0]) <= hl) & (np.abs(lo[:, 1]) <= hw)
+
+        blocked = near(moved) & ~near(old_pos) & act
+        leg = leg + blocked.astype(np.uint32)
+        turn = p["points"][s["group"], _dest_index(s["seed"], leg, n_grp)]
+        moved = np.where(blocked[:, None], old_pos, moved)
+        dest = np.where(blocked[:, None], turn, dest)
+        # exits, arrivals
+        left = act & arrived & ~blocked & (_dest_index(s["seed"], old_leg, n_grp)
+                                           >= p["n_spawn"][s["group"]])
+        s["present"] = s["present"] & ~left
+        s["time"] += 1
+        s.update(pos=moved.astype(F32), dest=dest.astype(F32), leg=leg, waiting=blocked,
+                 active=s["present"] & (p["arrival"] <= s["time"]))
+        # contact, reward
+        act = s["active"]
+        lo = _local(s["pos"], s["car_pos"], s["car_yaw"])
+        dx = np.maximum(np.abs(lo[:, 0]) - F32(0.5 * vp.length_m), F32(0))
+        dy = np.maximum(np.abs(lo[:, 1]) - F32(0.5 * vp.width_m), F32(0))
+        gap = np.where(act, np.sqrt(dx * dx + dy * dy) - F32(0.3), np.inf)
+        collision = bool(gap.min(initial=np.inf) <= 0)
+        bx = lo[:, 0] - F32(0.5 * vp.length_m)
+        d_l = min(np.min(np.where(act, np.hypot(bx, lo[:, 1] - F32(0.5 * vp.width_m)), np.inf),
+                         initial=np.inf), rp.d2)
+        d_r = min(np.min(np.where(act, np.hypot(bx, lo[:, 1] + F32(0.5 * vp.width_m)), np.inf),
+                         initial=np.inf), rp.d2)
+        v, d = s["car_speed"], min(d_l, d_r)
+        if collision:
+            r = rp.r5
+        elif v > rp.v2:
+            r = rp.r3
+        elif d > rp.d1:
+            r = rp.r1 * (s["car_progress"] - prev_progress) + rp.r2 * v / rp.v2
+        elif d <= rp.d3 and v > 0:
+            r = rp.r6
+        elif v < prev_speed and prev_speed > rp.v1:
+            r = rp.r4
+        elif v > rp.v1 and d <= rp.d4:
+            r = rp.r7
+        else:
+            r = 0.0
+        terminated = collision or s["arrived"]
+        truncated = (s["time"] >= int(p["max_steps"])) and not terminated
+        info = {"collision": collision, "goal": s["arrived"]}
+        return self.observe(), F32(r), terminated, truncated, info
+
+    def observe(self):
+        """(grid f32[3, 40, 30], speed): the same grid as crowdsim.observation."""
+        s, cfg = self.s, self.cfg
+        grid = np.zeros((3, cfg.n_rows, cfg.n_cols), F32)
+        grid[0] = self.footprint
+        lo = _local(s["pos"], s["car_pos"], s["car_yaw"])
+        row = np.floor((F32(cfg.ahead_m) - lo[:, 0]) / F32(cfg.cell_m)).astype(np.int64)
+        col = np.floor((F32(0.5 * cfg.width_m) - lo[:, 1]) / F32(cfg.cell_m)).astype(np.int64)
+        ok = s["active"] & (row >= 0) & (row < cfg.n_rows) & (col >= 0) & (col < cfg.n_cols)
+        idx = np.flatnonzero(ok)[::-1]  # reversed: the lowest slot is written last, and wins
+        delta = s["dest"] - s["pos"]
+        dist = np.sqrt(np.sum(delta * delta, -1, keepdims=True))
+        moving = (~s["waiting"] & (dist[:, 0] > 1e-6))[:, None]
+        vel = np.where(moving, delta / np.maximum(dist, F32(1e-6)) * s["speed"][:, None], 0)
+        ego = s["car_speed"] * np.array([np.cos(s["car_yaw"]), np.sin(s["car_yaw"])], F32)
+        rel = np.sqrt(np.sum((vel - ego) ** 2, -1))
+        head = np.arctan2(delta[:, 1], delta[:, 0]) - s["car_yaw"]
+        head = np.rad2deg((head + np.pi) % (2 * np.pi) - np.pi)
+        r, c = row[idx], col[idx]
+        grid[0, r, c] = 1.0
+        grid[1, r, c] = rel[idx]
+        grid[2, r, c] = head[idx]
+        return grid, s["car_speed"]
+
+
+def numpy_state_of(state) -> dict:
+    """The NumPy env's state dict of a JAX EnvState (one env)."""
+    car, peds = state.car, state.peds
+    return dict(
+        car_pos=np.asarray(car.pos), car_yaw=F32(car.yaw), car_speed=F32(car.speed),
+        car_seg=int(car.seg), car_progress=F32(car.progress_m), arrived=bool(car.arrived),
+        pos=np.asarray(peds.pos), dest=np.asarray(peds.dest), speed=np.asarray(peds.speed),
+        group=np.asarray(peds.group).astype(np.int64), leg=np.asarray(peds.leg),
+        seed=np.asarray(peds.seed), present=np.asarray(state.present),
+        active=np.asarray(peds.active), waiting=np.asarray(peds.waiting), time=int(state.time),
+    )
+
+
+def check_same_model(env, params, n_steps: int = 300) -> dict:
+    """Step JAX and NumPy from one initial state with the same actions; report the agreement."""
+    _, st = env.reset(jax.random.key(123), params)
+    ref = NumpyEnv(params)
+    ref.set_state(numpy_state_of(st))
+    step = jax.jit(env.step_env)
+    rng = np.random.default_rng(0)
+    worst = {"car_pos_m": 0.0, "ped_pos_m": 0.0, "reward": 0.0, "grid": 0.0}
+    agree_done = True
+    for _ in range(n_steps):
+        a = int(rng.integers(0, 4))
+        obs, st, r, te, tr, _ = step(jax.random.key(0), st, jnp.int32(a), params)
+        (grid, _), r_np, te_np, tr_np, _ = ref.step(a)
+        worst["car_pos_m"] = max(worst["car_pos_m"],
+                                 float(np.abs(np.asarray(st.car.pos) - ref.s["car_pos"]).max()))
+        worst["ped_pos_m"] = max(worst["ped_pos_m"],
+                                 float(np.abs(np.asarray(st.peds.pos) - ref.s["pos"]).max()))
+        worst["reward"] = max(worst["reward"], abs(float(r) - float(r_np)))
+        worst["grid"] = max(worst["grid"], float(np.mean(np.asarray(obs.grid) != grid)))
+        agree_done &= (bool(te), bool(tr)) == (te_np, tr_np)
+        if te_np or tr_np:
+            break
+    worst["done_flags_agree"] = agree_done
+    return worst
+
+
+# --------------------------------------------------------------------------------------------
+# (a) The JAX env.
+# --------------------------------------------------------------------------------------------
+def jax_rate(env, params, batch: int, n_steps: int, repeats: int = 3) -> dict:
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k0, batch), params)
+
+        def body(carry, k):
+            obs, state, total = carry
+            ka, ks = jax.random.split(k)
+            action = jax.random.randint(ka, (batch,), 0, 4)
+            obs, state, reward, _, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(ks, batch), state, action, params)
+            return (obs, state, total + reward.sum()), None
+
+        carry = (obs, state, jnp.float32(0))
+        # The final observations and states are returned, so every step's must be computed.
+        return jax.lax.scan(body, carry, jax.random.split(k1, n_steps))[0]
+
+    fn = jax.jit(run)
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(jax.random.key(0)))
+    first = time.perf_counter() - t0
+    best = np.inf
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(jax.random.key(i + 1)))
+        best = min(best, time.perf_counter() - t0)
+    return {"batch": batch, "steps": n_steps, "seconds": best, "compile_s": first - best,
+            "env_steps_per_s": batch * n_steps / best}
+
+
+def numpy_rate(params, n_steps: int) -> dict:
+    env = NumpyEnv(params, seed=0)
+    rng = np.random.default_rng(1)
+    env.reset()
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        _, _, te, tr, _ = env.step(int(rng.integers(0, 4)))
+        if te or tr:
+            env.reset()
+    dt = time.perf_counter() - t0
+    return {"steps": n_steps, "seconds": dt, "env_steps_per_s": n_steps / dt}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=int, default=50_000, help="env steps per timed JAX call "
+                    "(at least 50 steps of the batch)")
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 4096])
+    ap.add_argument("--numpy-steps", type=int, default=3000)
+    ap.add_argument("--scenario", default="intersection-3way")
+    ap.add_argument("--out", default=None, help="also write the figures as JSON here")
+    args = ap.parse_args(argv)
+    env, params = crowdsim.make(args.scenario)
+
+    print(f"{args.scenario}: {params.n_slots} pedestrian slots, grid {params.obs.shape}, "
+          f"{jax.default_backend()} ({os.cpu_count()} CPUs)")
+    same = check_same_model(env, params)
+    print("NumPy port vs JAX env from one state, 300 random-action steps (worst): "
+          + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                      for k, v in same.items()))
+    rows = []
+    for b in args.batches:
+        r = jax_rate(env, params, b, max(50, args.work // b))
+        rows.append(r)
+        print(f"  JAX   B={b:5d}  {r['env_steps_per_s']:12.4g} env steps/s  "
+              f"({r['steps']} steps in {r['seconds']:.3f} s, compile {r['compile_s']:.1f} s)")
+    npr = numpy_rate(params, args.numpy_steps)
+    print(f"  NumPy 1 env, Python loop  {npr['env_steps_per_s']:10.4g} env steps/s  "
+          f"({npr['steps']} steps in {npr['seconds']:.3f} s)")
+    best = max(rows, key=lambda r: r["env_steps_per_s"])
+    ratio = best["env_steps_per_s"] / npr["env_steps_per_s"]
+    print(f"best JAX (B={best['batch']}) / NumPy = {ratio:.1f}x; target >= 1e5 env steps/s: "
+          f"{'met' if best['env_steps_per_s'] >= 1e5 else 'NOT met'} "
+          f"({best['env_steps_per_s']:.3g})")
+    if args.out:
+        doc = {"scenario": args.scenario, "jax": rows, "numpy": npr, "ratio": ratio,
+               "same_model": same, "machine": {"python": platform.python_version(),
+                                               "jax": jax.__version__,
+                                               "backend": jax.default_backend(),
+                                               "cpus": os.cpu_count()}}
+        write_text(args.out, json.dumps(doc, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
