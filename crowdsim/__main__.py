@@ -99,6 +99,9 @@ def _render(args) -> None:
 
 def main(argv=None) -> None:
     args = _parser().parse_args(argv)
+    from crowdsim.atomic import enable_compilation_cache
+
+    enable_compilation_cache()
     try:
         {"simulate": _simulate, "render": _render}[args.command](args)
     except (TownError, DemandError) as e:

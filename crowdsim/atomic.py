@@ -43,3 +43,15 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def enable_compilation_cache() -> None:
+    """Keep compiled XLA programs on disk between command-line runs (set RISKAWARE_JAX_CACHE=0
+    to switch off, or to a folder to move it; default ~/.cache/riskaware-jax)."""
+    import jax
+
+    where = os.environ.get("RISKAWARE_JAX_CACHE", str(Path.home() / ".cache" / "riskaware-jax"))
+    if where in ("", "0"):
+        return
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

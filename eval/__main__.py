@@ -70,11 +70,13 @@ def main(argv=None) -> int:
 
     from tqdm import tqdm
 
+    from crowdsim.atomic import enable_compilation_cache
     from crowdsim.render import save_town_png
     from eval.experiment import run_experiment
     from eval.figures import accuracy_vs_runs_figure, normalized_risk_figure
     from eval.report import write_outputs, write_report
 
+    enable_compilation_cache()
     bars: dict = {}
 
     def progress(stage, done, total):
