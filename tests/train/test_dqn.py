@@ -1,0 +1,161 @@
+"""Double DQN: hand-computed targets, loss weights, single trace, and end-to-end learning."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tests.train.toy_env import MatchEnv
+from train.config import TrainConfig
+from train.dqn import double_dqn_targets, linear_schedule, make_train, td_loss
+
+TINY = dict(num_envs=4, total_steps=400, chunk_steps=200, network="light", buffer_size=256,
+            learning_starts=64, batch_size=16, target_update_every=20, eps_decay_steps=200,
+            optimizer="adam", learning_rate=1e-3, gamma=0.9)
+
+
+def test_double_dqn_target_hand_computed():
+    q_online = jnp.array([[1.0, 5.0, 2.0], [0.0, 0.0, 3.0], [4.0, 1.0, 0.0]])
+    q_target = jnp.array([[10.0, 7.0, 20.0], [1.0, 2.0, 6.0], [8.0, 9.0, 30.0]])
+    reward = jnp.array([1.0, -1.0, 0.5])
+    terminated = jnp.array([False, True, False])
+    gamma = 0.5
+    got = np.asarray(double_dqn_targets(q_online, q_target, reward, terminated, gamma))
+    # Row 0: online picks a=1, target says 7 -> 1 + 0.5 * 7 (not the target's max 20).
+    # Row 1: terminated -> reward only. Row 2: online picks a=0, target 8 -> 0.5 + 4.
+    np.testing.assert_allclose(got, [4.5, -1.0, 4.5])
+    dqn = np.asarray(double_dqn_targets(q_online, q_target, reward, terminated, gamma, False))
+    np.testing.assert_allclose(dqn, [11.0, -1.0, 15.5])
+
+
+def test_truncation_bootstraps_termination_does_not():
+    q = jnp.array([[2.0, 3.0]] * 2)
+    # The same transition, once terminated and once only truncated (terminated False).
+    got = np.asarray(double_dqn_targets(q, q, jnp.array([1.0, 1.0]), jnp.array([True, False]),
+                                        0.9))
+    np.testing.assert_allclose(got, [1.0, 1.0 + 0.9 * 3.0])
+
+
+def test_td_loss_weights_and_huber():
+    q = jnp.array([0.0, 0.0, 0.0])
+    targets = jnp.array([0.5, 3.0, -2.0])
+    w = jnp.array([1.0, 0.5, 0.25])
+    loss, td = td_loss(q, targets, w, "huber")
+    # Huber(delta=1): 0.5 d^2 for |d| <= 1 else |d| - 0.5.
+    expect = (1.0 * 0.125 + 0.5 * 2.5 + 0.25 * 1.5) / 3
+    np.testing.assert_allclose(float(loss), expect, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(td), [-0.5, -3.0, 2.0])
+    loss_mse, _ = td_loss(q, targets, w, "mse")
+    np.testing.assert_allclose(float(loss_mse), (0.125 + 0.5 * 4.5 + 0.25 * 2.0) / 3, rtol=1e-6)
+    # The target is a constant: no gradient flows into it.
+    g = jax.grad(lambda t: td_loss(q, t, w)[0])(targets)
+    np.testing.assert_array_equal(np.asarray(g), 0.0)
+
+
+def test_linear_schedule():
+    vals = [float(linear_schedule(1.0, 0.05, 100, t)) for t in (0, 50, 100, 1000)]
+    np.testing.assert_allclose(vals, [1.0, 0.525, 0.05, 0.05], rtol=1e-6)
+
+
+def test_update_is_traced_once():
+    cfg = TrainConfig(**TINY)
+    tr = make_train(cfg, MatchEnv())
+    state = tr.init(jax.random.key(0))
+    # Fill the buffer with one chunk of acting (no update yet needs 64 items: 200 are added).
+    state, _ = jax.jit(tr.run_chunk)(state)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def upd(learner, replay, key, beta):
+        return tr.update(learner, replay, key, beta)
+
+    learner, replay = state.learner, state.replay
+    before = jax.tree.map(np.asarray, learner.params)
+    for i in range(3):
+        learner, replay, (loss, _) = upd(learner, replay, jax.random.key(i), jnp.float32(0.5))
+    assert int(learner.updates) == int(state.learner.updates) + 3
+    assert np.isfinite(float(loss))
+    changed = jax.tree.map(lambda a, b: not np.array_equal(a, np.asarray(b)), before,
+                           learner.params)
+    assert any(jax.tree.leaves(changed))
+
+
+def test_hard_target_sync_every_n_updates():
+    cfg = TrainConfig(**{**TINY, "target_update_every": 3})
+    tr = make_train(cfg, MatchEnv())
+    state, _ = jax.jit(tr.run_chunk)(tr.init(jax.random.key(1)))
+    upd = jax.jit(tr.update)
+    learner, replay = state.learner, state.replay
+    # Advance to just after a sync, then check the target is frozen for 2 updates and synced on
+    # the 3rd.
+    while int(learner.updates) % 3 != 0:
+        learner, replay, _ = upd(learner, replay, jax.random.key(9), 0.5)
+    frozen = learner.target_params
+    for i in range(3):
+        learner, replay, _ = upd(learner, replay, jax.random.key(10 + i), 0.5)
+        same_as_frozen = jax.tree.all(
+            jax.tree.map(lambda a, b: np.array_equal(a, b), frozen, learner.target_params)
+        )
+        same_as_online = jax.tree.all(
+            jax.tree.map(lambda a, b: np.array_equal(a, b), learner.params, learner.target_params)
+        )
+        if i < 2:
+            assert same_as_frozen and not same_as_online
+        else:
+            assert same_as_online
+
+
+def test_stored_transitions_keep_termination_and_final_observation():
+    cfg = TrainConfig(**TINY)
+    tr = make_train(cfg, MatchEnv())
+    state, _ = jax.jit(tr.run_chunk)(tr.init(jax.random.key(2)))
+    s = state.replay.storage
+    n = int(state.replay.size)
+    reward, term = np.asarray(s.reward[:n]), np.asarray(s.terminated[:n])
+    action = np.asarray(s.action[:n])
+    target = np.argmax(np.asarray(s.obs.grid[:n, 0, 0, :], np.float32), axis=-1)
+    # In the toy env a wrong action is exactly a termination, and it earns 0.
+    np.testing.assert_array_equal(term, action != target)
+    np.testing.assert_array_equal(reward, (action == target).astype(np.float32))
+    # Every stored next observation shows one lit cell (the final observation, never garbage).
+    np.testing.assert_array_equal(np.asarray(s.next_obs.grid[:n, 0]).sum(axis=(1, 2)), 1.0)
+
+
+def test_same_key_same_result_and_seeds_differ():
+    cfg = TrainConfig(**TINY)
+    tr = make_train(cfg, MatchEnv())
+    train = jax.jit(tr.train)
+    a, _ = train(jax.random.key(3))
+    b, _ = train(jax.random.key(3))
+    chex.assert_trees_all_equal(a.learner.params, b.learner.params)
+    both, metrics = jax.jit(jax.vmap(tr.train))(jax.random.split(jax.random.key(4), 2))
+    p0 = jax.tree.map(lambda x: x[0], both.learner.params)
+    p1 = jax.tree.map(lambda x: x[1], both.learner.params)
+    assert not jax.tree.all(jax.tree.map(lambda x, y: np.array_equal(x, y), p0, p1))
+    assert metrics.env_steps.shape == (2, cfg.num_chunks)
+    np.testing.assert_array_equal(np.asarray(metrics.env_steps[:, -1]), cfg.total_steps)
+
+
+def test_tiny_config_learns_the_toy_task():
+    cfg = TrainConfig(**{**TINY, "total_steps": 4000, "chunk_steps": 1000, "buffer_size": 1000,
+                         "learning_starts": 100, "target_update_every": 100,
+                         "eps_decay_steps": 2000, "batch_size": 32})
+    tr = make_train(cfg, MatchEnv())
+    state, m = jax.jit(tr.train)(jax.random.key(0))
+    mean_return = np.asarray(m.return_sum) / np.maximum(np.asarray(m.episodes), 1)
+    # Random play returns about 1/3 per episode; the optimum is 8 (epsilon 0.05: about 5.6).
+    assert mean_return[0] < 1.0
+    assert mean_return[-1] > 3.0, mean_return
+    env = MatchEnv()
+    obs, _ = jax.vmap(env.reset)(jax.random.split(jax.random.key(5), 64))
+    greedy = tr.act(state.learner.params, obs, jax.random.key(0), 0.0)
+    target = np.argmax(np.asarray(obs.grid[:, 0, 0, :]), axis=-1)
+    assert np.mean(np.asarray(greedy) == target) > 0.95
+
+
+@pytest.mark.parametrize("field, value", [("num_envs", 0), ("gamma", 1.5), ("network", "big"),
+                                          ("chunk_steps", 201), ("tau", 0.0)])
+def test_bad_config_names_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrainConfig(**{**TINY, field: value})

@@ -1,0 +1,179 @@
+"""Training configuration: one frozen dataclass whose defaults follow the published controller.
+
+Units: "steps" are env transitions summed over the vectorized envs unless a name says
+"iterations" (one step of every env) or "updates" (gradient updates).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from crowdsim.scenarios import SCENARIOS
+
+from train.networks import NETWORKS
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every knob of a training run (defaults: the paper's where it gives one)."""
+
+    # Environment
+    scenario: str = "intersection-3way"
+    num_envs: int = 8  # vectorized envs stepped together
+    # Length of the run and how the host sees it
+    total_steps: int = 300_000  # env transitions (the paper: 450 episodes, about 200k-300k)
+    chunk_steps: int = 10_000  # transitions per jitted chunk (progress, metrics, checkpoints)
+    checkpoint_every_chunks: int = 1  # 0: no checkpoints
+    # Network and optimiser
+    network: str = "paper"  # "paper" or "light" (train.networks)
+    optimizer: str = "rmsprop"  # "rmsprop" or "adam"
+    learning_rate: float = 2.5e-4
+    rmsprop_decay: float = 0.9
+    optimizer_eps: float = 1e-7
+    max_grad_norm: float = 10.0  # global-norm clipping; 0: none
+    loss: str = "huber"  # "huber" or "mse"
+    gamma: float = 0.95
+    double: bool = True  # False: the plain DQN target (max over the target network)
+    # Replay
+    buffer_size: int = 10_000
+    learning_starts: int = 750  # transitions in the buffer before the first update
+    batch_size: int = 32
+    updates_per_iteration: int = 1  # gradient updates per iteration (num_envs transitions)
+    prioritized: bool = True  # False: uniform replay (alpha = 0, weights 1)
+    per_alpha: float = 0.6
+    per_eps: float = 1e-6
+    beta_start: float = 0.4  # annealed linearly to beta_end over the run
+    beta_end: float = 1.0
+    obs_dtype: str = "float16"  # storage dtype of the grids in the buffer
+    # Target network: every `target_update_every` updates, target <- tau online + (1-tau) target
+    target_update_every: int = 5000
+    tau: float = 1.0
+    # Exploration: epsilon decays linearly from eps_start to eps_end over eps_decay_steps
+    # (the paper decays it by 0.99 per episode, reaching 0.05 after ~300 of its 450 episodes,
+    # i.e. about two thirds of the run).
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_decay_steps: int = 200_000
+    # Seeds
+    seed: int = 0
+    num_seeds: int = 1  # agents trained at once (vmap)
+
+    def __post_init__(self):
+        validate(self)
+
+    @property
+    def iterations_per_chunk(self) -> int:
+        return self.chunk_steps // self.num_envs
+
+    @property
+    def num_chunks(self) -> int:
+        return self.total_steps // self.chunk_steps
+
+    @property
+    def total_iterations(self) -> int:
+        return self.num_chunks * self.iterations_per_chunk
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n"
+
+
+def _positive_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+
+
+def validate(c: TrainConfig) -> None:
+    """Raise one ValueError naming the first bad field and its value."""
+    checks: list[tuple[str, bool, str]] = [
+        ("scenario", c.scenario in SCENARIOS, f"one of {list(SCENARIOS)}"),
+        ("network", c.network in NETWORKS, f"one of {list(NETWORKS)}"),
+        ("optimizer", c.optimizer in ("rmsprop", "adam"), "'rmsprop' or 'adam'"),
+        ("loss", c.loss in ("huber", "mse"), "'huber' or 'mse'"),
+        ("obs_dtype", c.obs_dtype in ("float16", "float32"), "'float16' or 'float32'"),
+    ]
+    for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
+                 "updates_per_iteration", "target_update_every", "num_seeds"):
+        checks.append((name, _positive_int(getattr(c, name)), "a positive integer"))
+    for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed"):
+        v = getattr(c, name)
+        checks.append((name, isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+                       "a non-negative integer"))
+
+    def finite(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    checks += [
+        ("learning_rate", finite(c.learning_rate) and c.learning_rate > 0, "> 0"),
+        ("rmsprop_decay", finite(c.rmsprop_decay) and 0 <= c.rmsprop_decay < 1, "in [0, 1)"),
+        ("optimizer_eps", finite(c.optimizer_eps) and c.optimizer_eps > 0, "> 0"),
+        ("max_grad_norm", finite(c.max_grad_norm) and c.max_grad_norm >= 0, ">= 0"),
+        ("gamma", finite(c.gamma) and 0 <= c.gamma <= 1, "in [0, 1]"),
+        ("per_alpha", finite(c.per_alpha) and c.per_alpha >= 0, ">= 0"),
+        ("per_eps", finite(c.per_eps) and c.per_eps > 0, "> 0"),
+        ("beta_start", finite(c.beta_start) and 0 <= c.beta_start <= 1, "in [0, 1]"),
+        ("beta_end", finite(c.beta_end) and 0 <= c.beta_end <= 1, "in [0, 1]"),
+        ("tau", finite(c.tau) and 0 < c.tau <= 1, "in (0, 1]"),
+        ("eps_start", finite(c.eps_start) and 0 <= c.eps_start <= 1, "in [0, 1]"),
+        ("eps_end", finite(c.eps_end) and 0 <= c.eps_end <= 1, "in [0, 1]"),
+    ]
+    for name, ok, what in checks:
+        if not ok:
+            raise ValueError(f"{name}: must be {what} (got {getattr(c, name)!r})")
+    # Relations between fields (only meaningful once each field is valid on its own).
+    relations = [
+        ("chunk_steps", c.chunk_steps % c.num_envs == 0,
+         f"a multiple of num_envs = {c.num_envs}"),
+        ("total_steps", c.total_steps % c.chunk_steps == 0,
+         f"a multiple of chunk_steps = {c.chunk_steps}"),
+        ("buffer_size", c.buffer_size >= c.num_envs, f">= num_envs = {c.num_envs}"),
+        ("learning_starts", c.learning_starts <= c.buffer_size,
+         f"<= buffer_size = {c.buffer_size}"),
+    ]
+    for name, ok, what in relations:
+        if not ok:
+            raise ValueError(f"{name}: must be {what} (got {getattr(c, name)!r})")
+
+
+def parse_value(field: dataclasses.Field, text: str):
+    """A command-line string turned into the field's type (bool: true/false/1/0)."""
+    kind = field.type if isinstance(field.type, str) else field.type.__name__
+    try:
+        if kind == "bool":
+            low = text.lower()
+            if low not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError(text)
+            return low in ("true", "1", "yes")
+        if kind == "int":
+            return int(text.replace("_", ""))
+        if kind == "float":
+            return float(text)
+    except ValueError:
+        raise ValueError(f"{field.name}: cannot read {text!r} as {kind}") from None
+    return text
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, str] | None = None,
+                base: TrainConfig | None = None) -> TrainConfig:
+    """A config from a JSON file (any subset of fields) and string overrides (``name -> text``)."""
+    values: dict[str, Any] = {} if base is None else base.to_dict()
+    known = {f.name: f for f in fields(TrainConfig)}
+    if path is not None:
+        data = json.loads(Path(path).read_text())
+        if not isinstance(data, dict):
+            raise ValueError(f"config: {path} must hold a JSON object (got {type(data).__name__})")
+        for k, v in data.items():
+            if k not in known:
+                raise ValueError(f"{k}: unknown config field (in {path})")
+            values[k] = v
+    for k, text in (overrides or {}).items():
+        if k not in known:
+            raise ValueError(f"{k}: unknown config field")
+        values[k] = parse_value(known[k], text)
+    return TrainConfig(**values)

@@ -1,0 +1,322 @@
+"""Double DQN with proportional prioritized replay, jitted end to end on the vectorized env.
+
+:func:`make_train` builds, from a :class:`~train.config.TrainConfig` and a gymnax-style env,
+
+- ``init(key) -> TrainState``: networks, optimiser, empty replay, ``num_envs`` fresh episodes;
+- ``run_chunk(state) -> (state, ChunkMetrics)``: ``iterations_per_chunk`` iterations as one
+  ``lax.scan``; an iteration steps every env once (epsilon-greedy), adds the ``num_envs``
+  transitions to the replay, then (once it holds ``learning_starts`` of them) does
+  ``updates_per_iteration`` prioritized Double DQN updates and the target syncs they call for;
+- ``train(key) -> (TrainState, ChunkMetrics[num_chunks])``: the whole run, one scan over chunks.
+
+All three are pure and jit/vmap-able: ``jax.vmap(train)(keys)`` trains several agents at once.
+Given the state, a chunk is deterministic, so a run cut into chunks on the host (with
+checkpoints between them) ends where the uninterrupted run ends.
+
+Transitions keep ``info["final_observation"]`` as the next observation (the env auto-resets) and
+``terminated`` apart from ``truncated``: the target bootstraps on truncation, not on termination.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from train.config import TrainConfig
+from train.networks import make_network
+from train.replay import PrioritizedReplay, ReplayState
+
+
+@struct.dataclass
+class Transition:
+    """One env transition as stored (grids possibly float16)."""
+
+    obs: Any  # observation pytree, e.g. Observation(grid f16[3, 40, 30], speed f32[])
+    action: jax.Array  # i32[]
+    reward: jax.Array  # f32[]
+    next_obs: Any  # observation after the step (the terminal one if the episode ended)
+    terminated: jax.Array  # bool[]: no bootstrap (collision / goal); truncation bootstraps
+
+
+@struct.dataclass
+class Learner:
+    """What the gradient updates change."""
+
+    params: Any  # online network parameters (pytree of f32)
+    target_params: Any  # target network parameters (same structure)
+    opt_state: Any  # optax state
+    updates: jax.Array  # i32[]: gradient updates done
+
+
+@struct.dataclass
+class TrainState:
+    """The whole training state: enough to continue a run bit for bit."""
+
+    learner: Learner
+    replay: ReplayState
+    env_state: Any  # env state pytree, leading axis [num_envs]
+    obs: Any  # current observations, leading axis [num_envs]
+    key: jax.Array  # PRNG key
+    iteration: jax.Array  # i32[]: iterations done (each = num_envs env steps)
+    episode_return: jax.Array  # f32[num_envs]: discounted-free return of the running episodes
+
+
+@struct.dataclass
+class ChunkMetrics:
+    """Per-chunk reductions (scalars; a stacked axis per chunk and per seed when batched)."""
+
+    env_steps: jax.Array  # i32[]: transitions collected so far (end of chunk)
+    updates: jax.Array  # i32[]: gradient updates so far
+    episodes: jax.Array  # i32[]: episodes that ended in the chunk
+    return_sum: jax.Array  # f32[]: sum of their returns
+    successes: jax.Array  # i32[]: of them, with info["success"] (where the env reports it)
+    collisions: jax.Array  # i32[]: of them, with info["collision"]
+    loss_sum: jax.Array  # f32[]: sum of the update losses in the chunk
+    q_sum: jax.Array  # f32[]: sum of the batch-mean Q(s, a) of the updates
+    n_updates: jax.Array  # i32[]: updates in the chunk
+    epsilon: jax.Array  # f32[]: at the end of the chunk
+    beta: jax.Array  # f32[]: at the end of the chunk
+
+
+def double_dqn_targets(q_next_online, q_next_target, reward, terminated, gamma, double=True):
+    """f32[B]: ``r + gamma (1 - terminated) Q_target(s', argmax_a Q_online(s', a))``.
+
+    q_next_online, q_next_target f32[B, A]; reward f32[B]; terminated bool[B]. With
+    ``double=False``: the DQN target ``max_a Q_target(s', a)``.
+    """
+    if double:
+        a_star = jnp.argmax(q_next_online, axis=-1)
+        q_next = jnp.take_along_axis(q_next_target, a_star[:, None], axis=-1)[:, 0]
+    else:
+        q_next = jnp.max(q_next_target, axis=-1)
+    return reward + gamma * (1.0 - terminated.astype(jnp.float32)) * q_next
+
+
+def td_loss(q_taken, targets, weights, kind: str = "huber"):
+    """(loss f32[], td f32[B]): importance-weighted mean of Huber(delta = 1) or squared errors."""
+    td = q_taken - jax.lax.stop_gradient(targets)
+    per = optax.huber_loss(td, delta=1.0) if kind == "huber" else 0.5 * td**2
+    return jnp.mean(weights * per), td
+
+
+def linear_schedule(start, end, steps, t):
+    """f32[]: start -> end linearly over `steps` (then end); `t` in the same units."""
+    if steps == 0:
+        return jnp.asarray(end, jnp.float32)
+    frac = jnp.clip(jnp.asarray(t, jnp.float32) / steps, 0.0, 1.0)
+    return jnp.float32(start) + frac * jnp.float32(end - start)
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """The optax optimiser of `config` (RMSprop 2.5e-4 by default), with gradient clipping."""
+    if config.optimizer == "rmsprop":
+        opt = optax.rmsprop(config.learning_rate, decay=config.rmsprop_decay,
+                            eps=config.optimizer_eps)
+    else:
+        opt = optax.adam(config.learning_rate, eps=config.optimizer_eps)
+    if config.max_grad_norm > 0:
+        opt = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), opt)
+    return opt
+
+
+def _store(obs, dtype):
+    """The observation with its float grids cast to the storage dtype."""
+    return jax.tree.map(
+        lambda x: x.astype(dtype) if (x.ndim >= 3 and jnp.issubdtype(x.dtype, jnp.floating))
+        else x,
+        obs,
+    )
+
+
+class Trainer(NamedTuple):
+    """The functions :func:`make_train` returns (all pure; jit/vmap them)."""
+
+    init: Callable  # key -> TrainState
+    run_chunk: Callable  # TrainState -> (TrainState, ChunkMetrics)
+    train: Callable  # key -> (TrainState, ChunkMetrics[num_chunks])
+    update: Callable  # (Learner, ReplayState, key, beta) -> (Learner, ReplayState, metrics)
+    act: Callable  # (params, obs[B], key, epsilon) -> i32[B]
+    network: Any  # the flax module
+    replay: PrioritizedReplay
+
+
+def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedReplay):
+    """One prioritized Double DQN update on a sampled batch, and the target sync it calls for.
+
+    ``update(learner, replay_state, key, beta) -> (learner, replay_state, (loss f32[], q f32[]))``.
+    """
+
+    def loss_fn(params, target_params, batch, weights):
+        q = network.apply(params, batch.obs)
+        q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
+        q_next_online = network.apply(params, batch.next_obs)
+        q_next_target = network.apply(target_params, batch.next_obs)
+        targets = double_dqn_targets(jax.lax.stop_gradient(q_next_online), q_next_target,
+                                     batch.reward, batch.terminated, config.gamma, config.double)
+        loss, td = td_loss(q_taken, targets, weights, config.loss)
+        return loss, (td, jnp.mean(q_taken))
+
+    def update(learner: Learner, rstate: ReplayState, key, beta):
+        sample = replay.sample(rstate, key, config.batch_size, beta)
+        weights = sample.weights if config.prioritized else jnp.ones_like(sample.weights)
+        (loss, (td, q_mean)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            learner.params, learner.target_params, sample.items, weights
+        )
+        upd, opt_state = optimizer.update(grads, learner.opt_state, learner.params)
+        params = optax.apply_updates(learner.params, upd)
+        if config.prioritized:
+            rstate = replay.update(rstate, sample.indices, jnp.abs(td))
+        updates = learner.updates + 1
+        sync = (updates % config.target_update_every) == 0
+        tau = config.tau
+        target = jax.tree.map(
+            lambda t, p: jnp.where(sync, tau * p + (1.0 - tau) * t, t),
+            learner.target_params, params,
+        )
+        learner = Learner(params=params, target_params=target, opt_state=opt_state,
+                          updates=updates)
+        return learner, rstate, (loss, q_mean)
+
+    return update
+
+
+def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
+    """The jitted-able trainer of `config` on `env` (default: ``crowdsim.make(config.scenario)``).
+
+    `env` follows gymnax 1.0 (``reset``, ``step`` with auto-reset and ``final_observation``,
+    ``num_actions``); its observations are pytrees with ``grid`` and ``speed``.
+    """
+    if env is None:
+        import crowdsim
+
+        env, default = crowdsim.make(config.scenario)
+        env_params = default if env_params is None else env_params
+    elif env_params is None:
+        env_params = env.default_params
+    n_envs = config.num_envs
+    network = make_network(config.network, env.num_actions)
+    optimizer = make_optimizer(config)
+    # Uniform replay is the alpha = 0 case of the same buffer (all priorities equal).
+    replay = PrioritizedReplay(capacity=config.buffer_size,
+                               alpha=config.per_alpha if config.prioritized else 0.0,
+                               eps=config.per_eps)
+    store_dtype = jnp.dtype(config.obs_dtype)
+    update = make_update(config, network, optimizer, replay)
+    total_iters = config.total_iterations
+    v_reset = jax.vmap(env.reset, in_axes=(0, None))
+    v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def act(params, obs, key, epsilon):
+        """Epsilon-greedy actions i32[B] for a batch of observations."""
+        q = network.apply(params, obs)
+        greedy = jnp.argmax(q, axis=-1).astype(jnp.int32)
+        k_u, k_a = jax.random.split(key)
+        b = greedy.shape[0]
+        explore = jax.random.uniform(k_u, (b,)) < epsilon
+        rand = jax.random.randint(k_a, (b,), 0, env.num_actions, jnp.int32)
+        return jnp.where(explore, rand, greedy)
+
+    def init(key) -> TrainState:
+        k_net, k_env, k_run = jax.random.split(key, 3)
+        obs, env_state = v_reset(jax.random.split(k_env, n_envs), env_params)
+        one_obs = jax.tree.map(lambda x: x[0], obs)
+        params = network.init(k_net, one_obs)
+        example = Transition(obs=_store(one_obs, store_dtype), action=jnp.zeros((), jnp.int32),
+                             reward=jnp.zeros((), jnp.float32),
+                             next_obs=_store(one_obs, store_dtype),
+                             terminated=jnp.zeros((), bool))
+        learner = Learner(params=params, target_params=params,
+                          opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32))
+        return TrainState(learner=learner, replay=replay.init(example), env_state=env_state,
+                          obs=obs, key=k_run, iteration=jnp.asarray(0, jnp.int32),
+                          episode_return=jnp.zeros(n_envs, jnp.float32))
+
+    def iteration(state: TrainState, _):
+        key, k_act, k_step, k_upd = jax.random.split(state.key, 4)
+        env_steps = state.iteration * n_envs
+        epsilon = linear_schedule(config.eps_start, config.eps_end, config.eps_decay_steps,
+                                  env_steps)
+        beta = linear_schedule(config.beta_start, config.beta_end, total_iters, state.iteration)
+        action = act(state.learner.params, state.obs, k_act, epsilon)
+        obs, env_state, reward, terminated, truncated, info = v_step(
+            jax.random.split(k_step, n_envs), state.env_state, action, env_params
+        )
+        trans = Transition(obs=_store(state.obs, store_dtype), action=action,
+                           reward=reward.astype(jnp.float32),
+                           next_obs=_store(info["final_observation"], store_dtype),
+                           terminated=terminated)
+        rstate = replay.add(state.replay, trans)
+        done = terminated | truncated
+        ep_ret = state.episode_return + reward
+        zero_i = jnp.zeros(n_envs, bool)
+
+        def do_updates(carry):
+            learner, rstate = carry
+
+            def one(c, k):
+                lrn, rs = c
+                lrn, rs, (loss, q) = update(lrn, rs, k, beta)
+                return (lrn, rs), (loss, q)
+
+            (learner, rstate), (loss, q) = jax.lax.scan(
+                one, (learner, rstate), jax.random.split(k_upd, config.updates_per_iteration)
+            )
+            return (learner, rstate), (jnp.sum(loss), jnp.sum(q),
+                                       jnp.asarray(config.updates_per_iteration, jnp.int32))
+
+        def no_updates(carry):
+            return carry, (jnp.float32(0), jnp.float32(0), jnp.asarray(0, jnp.int32))
+
+        ready = rstate.size >= max(config.learning_starts, 1)
+        (learner, rstate), (loss_sum, q_sum, n_upd) = jax.lax.cond(
+            ready, do_updates, no_updates, (state.learner, rstate)
+        )
+        stats = {
+            "episodes": jnp.sum(done.astype(jnp.int32)),
+            "return_sum": jnp.sum(jnp.where(done, ep_ret, 0.0)),
+            "successes": jnp.sum(done & info.get("success", zero_i)),
+            "collisions": jnp.sum(done & info.get("collision", zero_i)),
+            "loss_sum": loss_sum,
+            "q_sum": q_sum,
+            "n_updates": n_upd,
+            "epsilon": epsilon,
+            "beta": beta,
+        }
+        new = TrainState(learner=learner, replay=rstate, env_state=env_state, obs=obs, key=key,
+                         iteration=state.iteration + 1,
+                         episode_return=jnp.where(done, 0.0, ep_ret))
+        return new, stats
+
+    def run_chunk(state: TrainState):
+        state, s = jax.lax.scan(iteration, state, None, length=config.iterations_per_chunk)
+        metrics = ChunkMetrics(
+            env_steps=state.iteration * n_envs,
+            updates=state.learner.updates,
+            episodes=jnp.sum(s["episodes"]),
+            return_sum=jnp.sum(s["return_sum"]),
+            successes=jnp.sum(s["successes"].astype(jnp.int32)),
+            collisions=jnp.sum(s["collisions"].astype(jnp.int32)),
+            loss_sum=jnp.sum(s["loss_sum"]),
+            q_sum=jnp.sum(s["q_sum"]),
+            n_updates=jnp.sum(s["n_updates"]),
+            epsilon=s["epsilon"][-1],
+            beta=s["beta"][-1],
+        )
+        return state, metrics
+
+    def train(key):
+        state = init(key)
+        return jax.lax.scan(lambda st, _: run_chunk(st), state, None, length=config.num_chunks)
+
+    return Trainer(init=init, run_chunk=run_chunk, train=train, update=update, act=act,
+                   network=network, replay=replay)
+
+
+def greedy_actions(network, params, obs) -> jax.Array:
+    """i32[B]: argmax_a Q(obs, a) for a batch of observations."""
+    return jnp.argmax(network.apply(params, obs), axis=-1).astype(jnp.int32)

@@ -1,0 +1,87 @@
+"""Q-networks on the ego-centric grid and the ego speed (Flax linen).
+
+Both take an :class:`crowdsim.Observation`-like pytree ``obs`` with ``obs.grid f32[..., 3, H, W]``
+(layers: occupancy 0/1, relative speed m/s, relative heading degrees) and ``obs.speed f32[...]``
+(m/s), and return Q-values ``f32[..., n_actions]``. Inputs are scaled to about unit range first
+(speeds / 10 m/s, headings / 180 degrees); the grid may be stored as float16.
+
+- :class:`PaperQNetwork` the published controller: 3 x [conv 64 3x3 stride 1, ReLU,
+  average pool 5x5 stride 3], flatten, concat ego speed, FC 512-256-64 (ReLU), 4 outputs. The
+  pools use "SAME" padding so that the 40 x 30 grid (the earlier paper's was 80 x 60) survives
+  three of them: 40 x 30 -> 14 x 10 -> 5 x 4 -> 2 x 2, i.e. 256 features before the speed.
+- :class:`LightQNetwork` a cheaper variant for the 2-core CPU budget: three strided 3x3 convs
+  (16, 32, 32 filters) and FC 256-64.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+SPEED_SCALE_MPS = 10.0  # the speed limit
+HEADING_SCALE_DEG = 180.0
+
+
+def _inputs(obs):
+    """(grid f32[B, H, W, 3] scaled, speed f32[B, 1] scaled) with leading dims flattened."""
+    grid = jnp.asarray(obs.grid).astype(jnp.float32)
+    lead = grid.shape[:-3]
+    grid = grid.reshape((-1,) + grid.shape[-3:])
+    scale = jnp.array([1.0, 1.0 / SPEED_SCALE_MPS, 1.0 / HEADING_SCALE_DEG], jnp.float32)
+    grid = jnp.transpose(grid * scale[:, None, None], (0, 2, 3, 1))
+    speed = jnp.asarray(obs.speed, jnp.float32).reshape(-1, 1) / SPEED_SCALE_MPS
+    return grid, speed, lead
+
+
+class PaperQNetwork(nn.Module):
+    """The published Q-network (see the module docstring); f32[..., n_actions]."""
+
+    n_actions: int = 4
+    filters: int = 64
+    hidden: tuple[int, ...] = (512, 256, 64)
+
+    @nn.compact
+    def __call__(self, obs):
+        x, speed, lead = _inputs(obs)
+        for _ in range(3):
+            x = nn.relu(nn.Conv(self.filters, (3, 3), padding="SAME")(x))
+            x = nn.avg_pool(x, (5, 5), strides=(3, 3), padding="SAME")
+        x = jnp.concatenate([x.reshape(x.shape[0], -1), speed], axis=-1)
+        for h in self.hidden:
+            x = nn.relu(nn.Dense(h)(x))
+        q = nn.Dense(self.n_actions)(x)
+        return q.reshape(lead + (self.n_actions,))
+
+
+class LightQNetwork(nn.Module):
+    """A lighter Q-network for CPU training; f32[..., n_actions].
+
+    3 x [conv 3x3 stride 2 (SAME), ReLU] with 16, 32, 32 filters: 40 x 30 -> 20 x 15 -> 10 x 8
+    -> 5 x 4 (640 features), concat ego speed, FC 256-64 (ReLU), n_actions outputs. The first
+    layer costs 1/30 of the paper's, which works at full resolution.
+    """
+
+    n_actions: int = 4
+    filters: tuple[int, ...] = (16, 32, 32)
+    hidden: tuple[int, ...] = (256, 64)
+
+    @nn.compact
+    def __call__(self, obs):
+        x, speed, lead = _inputs(obs)
+        for f in self.filters:
+            x = nn.relu(nn.Conv(f, (3, 3), strides=(2, 2), padding="SAME")(x))
+        x = jnp.concatenate([x.reshape(x.shape[0], -1), speed], axis=-1)
+        for h in self.hidden:
+            x = nn.relu(nn.Dense(h)(x))
+        q = nn.Dense(self.n_actions)(x)
+        return q.reshape(lead + (self.n_actions,))
+
+
+NETWORKS = {"paper": PaperQNetwork, "light": LightQNetwork}
+
+
+def make_network(name: str, n_actions: int = 4) -> nn.Module:
+    """The Q-network called `name` ("paper" or "light")."""
+    if name not in NETWORKS:
+        raise ValueError(f"network: unknown network {name!r}; expected one of {list(NETWORKS)}")
+    return NETWORKS[name](n_actions=n_actions)
