@@ -182,6 +182,12 @@ def _discussion(result, share, both, missed, extra) -> list[str]:
         f"- Least risky path on average: **{best}** (the paper: B, which avoids the crowds). "
         f"Weekend mean risk is {weekend / weekday:.2f}x the weekday mean "
         f"(the paper: an overall drop at weekends).",
+        "- Weekend / weekday mean risk per path: "
+        + ", ".join(f"{n} {cube[i, 5:].mean() / cube[i, :5].mean():.2f}x" for i, n in
+                    enumerate(names))
+        + " (the paper: B higher at weekends, A and C lower but for Saturday 19:00). Where B "
+        "differs, it is because our B passes an office block and a parking lot whose weekday "
+        "09:00 and 17:00 surges outweigh the weekend bazaar.",
         f"- {share:.0%} of traversals lie below the 0.03 threshold (paper ~92%): the spread of "
         "our normalised risk is set by how strongly the demand profiles peak "
         "(crowdsim/data/demand.json).",
