@@ -185,13 +185,19 @@ def _discussion(result, share, both, missed, extra) -> list[str]:
         "- Weekend / weekday mean risk per path: "
         + ", ".join(f"{n} {cube[i, 5:].mean() / cube[i, :5].mean():.2f}x" for i, n in
                     enumerate(names))
-        + " (the paper: B higher at weekends, A and C lower but for Saturday 19:00). Where B "
-        "differs, it is because our B passes an office block and a parking lot whose weekday "
-        "09:00 and 17:00 surges outweigh the weekend bazaar.",
+        + " (the paper: B higher at weekends, A and C lower but for Saturday 19:00).",
         f"- {share:.0%} of traversals lie below the 0.03 threshold (paper ~92%): the spread of "
         "our normalised risk is set by how strongly the demand profiles peak "
         "(crowdsim/data/demand.json).",
     ]
+    from crowdsim.town import DEFAULT_TOWN
+
+    b = names.index("B") if "B" in names else None
+    if b is not None and result.town.source == str(DEFAULT_TOWN):
+        if cube[b, 5:].mean() < cube[b, :5].mean():
+            out.append("- Our path B is less risky at weekends, unlike the paper's: it passes an "
+                       "office block (8) and a parking lot (12) whose weekday 09:00 and 17:00 "
+                       "surges outweigh the weekend bazaar (11).")
     if both:
         out.append(f"- Spikes we share with the paper: {', '.join(both)}. They come from the "
                    "commercial/parking surge at 17:00 on weekdays and the malls' Friday and "
