@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 from crowdsim.scenarios import SCENARIOS
-
 from train.networks import NETWORKS
 
 

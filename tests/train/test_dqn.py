@@ -10,9 +10,18 @@ from tests.train.toy_env import MatchEnv
 from train.config import TrainConfig
 from train.dqn import double_dqn_targets, linear_schedule, make_train, td_loss
 
-TINY = dict(num_envs=4, total_steps=400, chunk_steps=200, network="light", buffer_size=256,
-            learning_starts=64, batch_size=16, target_update_every=20, eps_decay_steps=200,
+TINY = dict(num_envs=4, total_steps=4000, chunk_steps=200, network="light", buffer_size=1000,
+            learning_starts=100, batch_size=32, target_update_every=100, eps_decay_steps=2000,
             optimizer="adam", learning_rate=1e-3, gamma=0.9)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """(trainer, jitted run_chunk, state after one chunk) shared by the tests (one compile)."""
+    tr = make_train(TrainConfig(**TINY), MatchEnv())
+    run_chunk = jax.jit(tr.run_chunk)
+    state, _ = run_chunk(tr.init(jax.random.key(0)))
+    return tr, run_chunk, state
 
 
 def test_double_dqn_target_hand_computed():
@@ -58,12 +67,8 @@ def test_linear_schedule():
     np.testing.assert_allclose(vals, [1.0, 0.525, 0.05, 0.05], rtol=1e-6)
 
 
-def test_update_is_traced_once():
-    cfg = TrainConfig(**TINY)
-    tr = make_train(cfg, MatchEnv())
-    state = tr.init(jax.random.key(0))
-    # Fill the buffer with one chunk of acting (no update yet needs 64 items: 200 are added).
-    state, _ = jax.jit(tr.run_chunk)(state)
+def test_update_is_traced_once(tiny):
+    tr, _, state = tiny
 
     @jax.jit
     @chex.assert_max_traces(n=1)
@@ -81,10 +86,9 @@ def test_update_is_traced_once():
     assert any(jax.tree.leaves(changed))
 
 
-def test_hard_target_sync_every_n_updates():
-    cfg = TrainConfig(**{**TINY, "target_update_every": 3})
-    tr = make_train(cfg, MatchEnv())
-    state, _ = jax.jit(tr.run_chunk)(tr.init(jax.random.key(1)))
+def test_hard_target_sync_every_n_updates(tiny):
+    _, _, state = tiny
+    tr = make_train(TrainConfig(**{**TINY, "target_update_every": 3}), MatchEnv())
     upd = jax.jit(tr.update)
     learner, replay = state.learner, state.replay
     # Advance to just after a sync, then check the target is frozen for 2 updates and synced on
@@ -106,10 +110,8 @@ def test_hard_target_sync_every_n_updates():
             assert same_as_online
 
 
-def test_stored_transitions_keep_termination_and_final_observation():
-    cfg = TrainConfig(**TINY)
-    tr = make_train(cfg, MatchEnv())
-    state, _ = jax.jit(tr.run_chunk)(tr.init(jax.random.key(2)))
+def test_stored_transitions_keep_termination_and_final_observation(tiny):
+    _, _, state = tiny
     s = state.replay.storage
     n = int(state.replay.size)
     reward, term = np.asarray(s.reward[:n]), np.asarray(s.terminated[:n])
@@ -122,13 +124,15 @@ def test_stored_transitions_keep_termination_and_final_observation():
     np.testing.assert_array_equal(np.asarray(s.next_obs.grid[:n, 0]).sum(axis=(1, 2)), 1.0)
 
 
-def test_same_key_same_result_and_seeds_differ():
-    cfg = TrainConfig(**TINY)
-    tr = make_train(cfg, MatchEnv())
-    train = jax.jit(tr.train)
-    a, _ = train(jax.random.key(3))
-    b, _ = train(jax.random.key(3))
+def test_same_key_same_result_and_seeds_differ(tiny):
+    tr, run_chunk, state = tiny
+    a, _ = run_chunk(state)
+    b, _ = run_chunk(state)
     chex.assert_trees_all_equal(a.learner.params, b.learner.params)
+    assert int(a.learner.updates) > 0
+    # The whole run as one scan, vmapped over two seeds (a short run: 2 chunks).
+    cfg = TrainConfig(**{**TINY, "total_steps": 400})
+    tr = make_train(cfg, MatchEnv())
     both, metrics = jax.jit(jax.vmap(tr.train))(jax.random.split(jax.random.key(4), 2))
     p0 = jax.tree.map(lambda x: x[0], both.learner.params)
     p1 = jax.tree.map(lambda x: x[1], both.learner.params)
@@ -137,13 +141,16 @@ def test_same_key_same_result_and_seeds_differ():
     np.testing.assert_array_equal(np.asarray(metrics.env_steps[:, -1]), cfg.total_steps)
 
 
-def test_tiny_config_learns_the_toy_task():
-    cfg = TrainConfig(**{**TINY, "total_steps": 4000, "chunk_steps": 1000, "buffer_size": 1000,
-                         "learning_starts": 100, "target_update_every": 100,
-                         "eps_decay_steps": 2000, "batch_size": 32})
-    tr = make_train(cfg, MatchEnv())
-    state, m = jax.jit(tr.train)(jax.random.key(0))
-    mean_return = np.asarray(m.return_sum) / np.maximum(np.asarray(m.episodes), 1)
+def test_tiny_config_learns_the_toy_task(tiny):
+    tr, run_chunk, state = tiny
+    cfg = TrainConfig(**TINY)
+    ms = []
+    for _ in range(cfg.num_chunks - 1):  # the fixture ran the first chunk
+        state, m = run_chunk(state)
+        ms.append(m)
+    first = jax.tree.map(lambda *x: np.sum(x), *ms[:4])
+    last = jax.tree.map(lambda *x: np.sum(x), *ms[-4:])
+    mean_return = [float(m.return_sum) / max(int(m.episodes), 1) for m in (first, last)]
     # Random play returns about 1/3 per episode; the optimum is 8 (epsilon 0.05: about 5.6).
     assert mean_return[0] < 1.0
     assert mean_return[-1] > 3.0, mean_return

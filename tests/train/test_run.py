@@ -1,0 +1,60 @@
+"""Host runner: checkpoint resume equality, metrics file, learning curve, exported controller."""
+
+import json
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+from tests.train.toy_env import MatchEnv
+from train.config import TrainConfig, load_config
+from train.controller import load_controller
+from train.run import run
+
+CFG = dict(num_envs=4, total_steps=600, chunk_steps=200, network="light", buffer_size=256,
+           learning_starts=64, batch_size=16, target_update_every=20, eps_decay_steps=300,
+           optimizer="adam", learning_rate=1e-3, gamma=0.9, num_seeds=2)
+ENV = MatchEnv()
+
+
+def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
+    cfg = TrainConfig(**CFG)
+    full, rec_full = run(cfg, tmp_path / "full", env=ENV, make_figure=False)
+    # "Killed" after 2 of 3 chunks (the checkpoint of chunk 2 is on disk), then resumed.
+    cut, _ = run(cfg, tmp_path / "cut", env=ENV, max_chunks=2, make_figure=False)
+    assert int(np.asarray(cut.iteration)[0]) == 2 * cfg.iterations_per_chunk
+    assert not (tmp_path / "cut" / "controller.msgpack").exists()
+    resumed, rec_res = run(cfg, tmp_path / "cut", env=ENV, resume=True)
+    chex.assert_trees_all_equal(full.learner.params, resumed.learner.params)
+    chex.assert_trees_all_equal(full.learner.target_params, resumed.learner.target_params)
+    chex.assert_trees_all_equal(full.replay, resumed.replay)
+    chex.assert_trees_all_equal(jax.random.key_data(full.key), jax.random.key_data(resumed.key))
+    assert rec_res == rec_full
+    lines = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["chunk"] for x in lines] == [0, 0, 1, 1, 2, 2]
+    assert (tmp_path / "cut" / "learning_curve.png").stat().st_size > 1000
+    saved = json.loads((tmp_path / "cut" / "config.json").read_text())
+    assert saved == cfg.to_dict()
+    # The exported controller is seed 0's online network and acts like it.
+    ctrl = load_controller(tmp_path / "cut" / "controller.msgpack")
+    p0 = jax.tree.map(lambda x: x[0], resumed.learner.params)
+    chex.assert_trees_all_equal(ctrl.params, p0)
+    obs, _ = jax.vmap(ENV.reset)(jax.random.split(jax.random.key(0), 8))
+    q = ctrl.network.apply(p0, obs)
+    np.testing.assert_array_equal(np.asarray(ctrl.act(obs)), np.argmax(np.asarray(q), -1))
+    # Resuming with another config is refused, naming the field.
+    with pytest.raises(ValueError, match="gamma"):
+        run(TrainConfig(**{**CFG, "gamma": 0.5}), tmp_path / "cut", env=ENV, resume=True)
+
+
+def test_config_overrides_and_file(tmp_path):
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"num_envs": 4, "chunk_steps": 400, "network": "light"}))
+    cfg = load_config(f, {"gamma": "0.5", "prioritized": "false", "total_steps": "4_000"})
+    assert (cfg.num_envs, cfg.chunk_steps, cfg.network) == (4, 400, "light")
+    assert cfg.gamma == 0.5 and cfg.prioritized is False and cfg.total_steps == 4000
+    with pytest.raises(ValueError, match="bogus"):
+        load_config(None, {"bogus": "1"})
+    with pytest.raises(ValueError, match="double"):
+        load_config(None, {"double": "maybe"})

@@ -1,0 +1,86 @@
+"""Command line: ``python -m train [--config FILE.json] [--out DIR] [--resume] [--FIELD VALUE]...``
+
+Every field of :class:`train.config.TrainConfig` is an option (``--num-envs 16`` or
+``--num_envs 16``); a config file gives defaults that options override. The resolved config is
+written to ``DIR/config.json``; progress is shown per chunk and a summary at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from dataclasses import fields
+
+from train.config import TrainConfig, load_config
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", help="JSON file with any subset of the config fields")
+    ap.add_argument("--out", default="results/train", help="run folder (default results/train)")
+    ap.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    ap.add_argument("--export", help="also copy the final controller to this .msgpack path")
+    group = ap.add_argument_group("config fields (defaults: the paper's)")
+    for f in fields(TrainConfig):
+        group.add_argument(f"--{f.name.replace('_', '-')}", f"--{f.name}", dest=f.name,
+                           default=None, metavar=f.type.upper(),
+                           help=f"default {f.default!r}")
+    return ap
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser().parse_args(argv)
+    overrides = {f.name: getattr(args, f.name) for f in fields(TrainConfig)
+                 if getattr(args, f.name) is not None}
+    try:
+        config = load_config(args.config, overrides)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    from tqdm import tqdm
+
+    from train.run import run
+
+    command = "python -m train " + " ".join(shlex.quote(a) for a in argv)
+    bar = tqdm(total=config.num_chunks, unit="chunk", desc="train")
+    t0 = time.time()
+
+    def progress(r):
+        bar.update(1)
+        bar.set_postfix(steps=r["env_steps"], ret=f"{r['mean_return']:.2f}",
+                        succ=f"{r['success_rate']:.2f}", coll=f"{r['collision_rate']:.2f}",
+                        eps=f"{r['epsilon']:.2f}")
+
+    state, records = run(config, args.out, resume=args.resume, progress=progress,
+                         command=command)
+    bar.close()
+    elapsed = time.time() - t0
+    last = [r for r in records if r["chunk"] == records[-1]["chunk"]] if records else []
+    print(f"trained {config.num_seeds} seed(s), {config.total_steps} env steps each, "
+          f"in {elapsed:.0f} s; run folder {args.out}")
+    for r in last:
+        print(f"  seed {r['seed_index']}: last chunk {r['episodes']} episodes, "
+              f"mean return {r['mean_return']:.3f}, success {r['success_rate']:.3f}, "
+              f"collisions {r['collision_rate']:.3f}, updates {r['updates']}")
+    if args.export:
+        import shutil
+        from pathlib import Path
+
+        from crowdsim.atomic import atomic_path
+
+        src = Path(args.out) / "controller.msgpack"
+        for s, d in ((src, Path(args.export)),
+                     (src.with_suffix(".json"), Path(args.export).with_suffix(".json"))):
+            with atomic_path(d) as tmp:
+                shutil.copyfile(s, tmp)
+        print(f"controller exported to {args.export}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

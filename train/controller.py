@@ -1,0 +1,80 @@
+"""A trained Q-network packaged as a driver: small msgpack weights plus a JSON description.
+
+``controller.msgpack`` holds the online parameters (``flax.serialization``, no orbax needed to
+load); ``controller.json`` names the network and keeps the training config and the command that
+produced it. :func:`load_controller` with no argument loads the one shipped in ``train/data``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import serialization
+
+from crowdsim.atomic import atomic_path, write_text
+from train.networks import make_network
+
+DATA_DIR = Path(__file__).parent / "data"
+DEFAULT_CONTROLLER = DATA_DIR / "controller.msgpack"
+
+
+@dataclass(frozen=True)
+class Controller:
+    """A greedy Q-network driver. ``act(obs)``: i32[B] actions for observations with batch [B]."""
+
+    network_name: str
+    params: Any
+    meta: dict
+
+    @property
+    def network(self):
+        return make_network(self.network_name, int(self.meta.get("n_actions", 4)))
+
+    def q_values(self, obs) -> jax.Array:
+        """f32[..., 4]: Q-values (obs: ``grid f32[..., 3, 40, 30]``, ``speed f32[...]`` m/s)."""
+        return self.network.apply(self.params, obs)
+
+    def act(self, obs) -> jax.Array:
+        """i32[...]: the greedy action (0: full brake ... 3: full throttle). Jittable, vmappable."""
+        return jnp.argmax(self.q_values(obs), axis=-1).astype(jnp.int32)
+
+    def policy(self):
+        """As a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]``."""
+
+        def policy(key, obs, state, env_params):
+            del key, state, env_params
+            return self.act(obs)
+
+        return policy
+
+
+def save_controller(path: str | Path, network_name: str, params, meta: dict) -> None:
+    """Write ``path`` (msgpack weights) and its ``.json`` description, each atomically."""
+    path = Path(path)
+    params = jax.device_get(params)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(serialization.to_bytes(params))
+    write_text(path.with_suffix(".json"),
+               json.dumps({"network": network_name, **meta}, indent=2, sort_keys=True) + "\n")
+
+
+def load_controller(path: str | Path | None = None) -> Controller:
+    """The controller at `path` (default: the shipped ``train/data/controller.msgpack``)."""
+    path = Path(DEFAULT_CONTROLLER if path is None else path)
+    if not path.exists():
+        raise FileNotFoundError(f"controller: no weights at {path}")
+    meta = json.loads(path.with_suffix(".json").read_text())
+    name = meta.pop("network")
+    network = make_network(name, int(meta.get("n_actions", 4)))
+    from crowdsim.observation import Observation
+
+    shape = tuple(meta.get("grid_shape", (3, 40, 30)))
+    dummy = Observation(grid=jnp.zeros(shape, jnp.float32), speed=jnp.zeros((), jnp.float32))
+    template = network.init(jax.random.key(0), dummy)
+    params = serialization.from_bytes(template, path.read_bytes())
+    return Controller(network_name=name, params=params, meta=meta)

@@ -1,0 +1,186 @@
+"""Host side of a training run: chunks of the jitted trainer, metrics, checkpoints, figures.
+
+``run(config, out_dir)`` trains ``config.num_seeds`` agents at once (``vmap`` over seeds) and
+writes into ``out_dir`` (each file atomically):
+
+- ``config.json`` the resolved config;
+- ``metrics.jsonl`` one record per chunk and seed (env steps, episodes, mean return, success
+  and collision fractions of the episodes that ended in the chunk, mean loss, epsilon, ...);
+- ``learning_curve.png`` mean episode return and success fraction against env steps;
+- ``checkpoints/`` orbax checkpoints of the whole state every ``checkpoint_every_chunks``;
+- ``controller.msgpack`` / ``.json`` the final online network of seed 0 (or ``export_seed``).
+
+With ``resume=True`` the run continues from the latest checkpoint (the config must match) and
+ends with the same parameters as a run that was never interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from crowdsim.atomic import save_figure, write_text
+from train.checkpoint import Checkpointer
+from train.config import TrainConfig
+from train.controller import save_controller
+from train.dqn import ChunkMetrics, TrainState, make_train
+
+
+def chunk_records(m: ChunkMetrics, chunk: int) -> list[dict]:
+    """One JSON-ready record per seed of a chunk's metrics (leading axis: seeds)."""
+    m = jax.tree.map(np.asarray, m)
+    out = []
+    for s in range(m.env_steps.shape[0]):
+        eps = int(m.episodes[s])
+        n_upd = int(m.n_updates[s])
+
+        def frac(x, n):
+            return float(x) / n if n else math.nan
+
+        out.append({
+            "chunk": chunk,
+            "seed_index": s,
+            "env_steps": int(m.env_steps[s]),
+            "updates": int(m.updates[s]),
+            "episodes": eps,
+            "mean_return": frac(m.return_sum[s], eps),
+            "success_rate": frac(m.successes[s], eps),
+            "collision_rate": frac(m.collisions[s], eps),
+            "mean_loss": frac(m.loss_sum[s], n_upd),
+            "mean_q": frac(m.q_sum[s], n_upd),
+            "epsilon": float(m.epsilon[s]),
+            "beta": float(m.beta[s]),
+        })
+    return out
+
+
+def _jsonl(records: list[dict]) -> str:
+    # NaN is not JSON: write null.
+    def clean(r):
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()}
+
+    return "".join(json.dumps(clean(r)) + "\n" for r in records)
+
+
+def plot_learning_curve(records: list[dict], path: str | Path, title: str = "") -> None:
+    """Mean episode return and success fraction per chunk against env steps, one line per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    seeds = sorted({r["seed_index"] for r in records})
+    for s in seeds:
+        rs = [r for r in records if r["seed_index"] == s]
+        x = [r["env_steps"] for r in rs]
+        for ax, key in zip(axes, ("mean_return", "success_rate")):
+            y = [np.nan if r[key] is None else r[key] for r in rs]
+            ax.plot(x, y, label=f"seed {s}")
+    axes[0].set_ylabel("mean episode return")
+    axes[1].set_ylabel("success fraction (episodes ending in the chunk)")
+    for ax in axes:
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def run(config: TrainConfig, out_dir: str | Path, resume: bool = False, env=None,
+        env_params=None, progress: Callable[[dict], None] | None = None,
+        max_chunks: int | None = None, command: str = "", export_seed: int = 0,
+        make_figure: bool = True) -> tuple[TrainState, list[dict]]:
+    """Train per `config` into `out_dir`; returns (final state, batched over seeds; records).
+
+    `progress(record)` is called after every chunk with the seed-mean record. `max_chunks`
+    stops after that many chunks of this call (used to test resuming a cut run).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.json"
+    if resume and cfg_path.exists():
+        saved = json.loads(cfg_path.read_text())
+        if saved != json.loads(config.to_json()):
+            diff = sorted(k for k in saved if saved.get(k) != config.to_dict().get(k))
+            raise ValueError(f"resume: config differs from the saved run in {diff}")
+    write_text(cfg_path, config.to_json())
+
+    trainer, init, chunk_fn = _compiled(config, env, env_params)
+    keys = jax.random.split(jax.random.key(config.seed), config.num_seeds)
+    state = init(keys)
+    records: list[dict] = []
+    ckpt = Checkpointer(out / "checkpoints") if config.checkpoint_every_chunks else None
+    start = 0
+    if resume and ckpt is not None and ckpt.latest_step() is not None:
+        state = ckpt.restore(state)
+        start = int(np.asarray(state.iteration)[0]) // config.iterations_per_chunk
+        metrics_path = out / "metrics.jsonl"
+        if metrics_path.exists():
+            records = [json.loads(line) for line in metrics_path.read_text().splitlines()]
+            records = [r for r in records if r["chunk"] < start]
+    done_here = 0
+    try:
+        for chunk in range(start, config.num_chunks):
+            if max_chunks is not None and done_here >= max_chunks:
+                break
+            state, m = chunk_fn(state)
+            new = chunk_records(m, chunk)
+            records += new
+            write_text(out / "metrics.jsonl", _jsonl(records))
+            done_here += 1
+            if ckpt is not None and ((chunk + 1) % config.checkpoint_every_chunks == 0
+                                     or chunk + 1 == config.num_chunks):
+                ckpt.save(int(np.asarray(state.iteration)[0]), state)
+            if progress is not None:
+                progress(_seed_mean(new))
+    finally:
+        if ckpt is not None:
+            ckpt.close()
+    finished = int(np.asarray(state.iteration)[0]) >= config.total_iterations
+    if finished:
+        params = jax.tree.map(lambda x: x[export_seed], state.learner.params)
+        obs0 = jax.tree.map(lambda x: x[export_seed, 0], state.obs)
+        save_controller(out / "controller.msgpack", config.network, params, {
+            "n_actions": int(trainer.network.n_actions),
+            "grid_shape": list(np.shape(obs0.grid)),
+            "config": config.to_dict(),
+            "command": command,
+            "seed_index": export_seed,
+        })
+    if make_figure and records:
+        plot_learning_curve(records, out / "learning_curve.png",
+                            f"Double DQN / PER on {config.scenario} ({config.network} network)")
+    return state, records
+
+
+_CACHE: dict = {}
+
+
+def _compiled(config: TrainConfig, env, env_params):
+    """(trainer, jitted vmapped init, jitted vmapped run_chunk), reused for an equal config and
+    the same env objects (a resumed run in the same process does not compile again)."""
+    key = (config.to_json(), id(env), id(env_params))
+    if key not in _CACHE:
+        trainer = make_train(config, env, env_params)
+        _CACHE.clear()  # keep one: the compiled chunk holds large buffers alive
+        _CACHE[key] = (trainer, jax.jit(jax.vmap(trainer.init)),
+                       jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0))
+    return _CACHE[key]
+
+
+def _seed_mean(records: list[dict]) -> dict:
+    """The mean over seeds of each numeric field (nan-aware)."""
+    out = dict(records[0])
+    for k, v in out.items():
+        if isinstance(v, float):
+            vals = [r[k] for r in records if not math.isnan(r[k])]
+            out[k] = float(np.mean(vals)) if vals else math.nan
+    return out
