@@ -122,13 +122,15 @@ def main() -> None:
           f"({n['runs_identical_to_jax']}/{n['runs']} runs identical to the JAX engine)")
     ratio = j["pedestrian_steps_per_s"] / n["pedestrian_steps_per_s"]
     print(f"    ratio JAX / NumPy: {ratio:.1f}x")
+    full = j["traversals"] == 147 and j["runs"] == 100
     targets = {
         "pedestrian_steps_per_s >= 1e8": j["pedestrian_steps_per_s"] >= 1e8,
-        "full experiment < 60 s": j["run_s"] < 60.0,
+        "full experiment (147 x 100) < 60 s": (j["run_s"] < 60.0) if full else None,
         "ratio >= 100x": ratio >= 100.0,
     }
     for name, ok in targets.items():
-        print(f"    target {name}: {'MET' if ok else 'MISSED'}")
+        verdict = "not measured (needs --runs 100)" if ok is None else ("MET" if ok else "MISSED")
+        print(f"    target {name}: {verdict}")
     write_text(args.out, json.dumps({"machine": info, "jax": j, "numpy": n, "ratio": ratio,
                                      "targets": targets}, indent=2))
     print(f"wrote {args.out}")
