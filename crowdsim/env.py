@@ -31,6 +31,10 @@ Auto-reset
     ``mean_closest_distance_m`` (per-step distance to the closest pedestrian, averaged over the
     steps that had one; nan if none), ``episode_return``, ``episode_length`` (steps).
 
+Dynamics per step: the car follows its path under the chosen throttle; pedestrians walk (they
+never walk into the car's body, and leave at exits: see :mod:`crowdsim.scenarios`); late
+pedestrians appear; contact, goal, speed and the reward are evaluated on the new state.
+
 Every method is a pure function of its arguments; jit it, vmap it over keys/states (and over
 params of one scenario kind), scan it over steps.
 """

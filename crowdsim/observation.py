@@ -16,7 +16,8 @@ front-left corner. Layers:
 0. occupancy: 1 where the ego's 4.5 m x 2.0 m footprint overlaps the cell (a positive area;
    rows 27-36, columns 13-16) or a pedestrian's centre lies in it, else 0;
 1. the pedestrian's speed relative to the ego, |v_ped - v_ego| (m/s), in its cell, else 0;
-2. the pedestrian's heading relative to the ego heading (degrees, in [-180, 180)), else 0.
+2. the pedestrian's heading (its walking direction) relative to the ego heading (degrees, in
+   (-180, 180]), else 0.
 
 A pedestrian is marked in the one cell holding its centre (a pedestrian is about one cell wide).
 When several pedestrians share a cell the one in the lowest slot gives layers 1 and 2, so the
@@ -34,7 +35,7 @@ import numpy as np
 from flax import struct
 
 from crowdsim import pedestrians as ped_lib
-from crowdsim.geometry import to_local, wrap_angle
+from crowdsim.geometry import to_local
 
 N_LAYERS = 3
 OCCUPANCY, REL_SPEED, REL_HEADING = 0, 1, 2
@@ -114,15 +115,38 @@ def cell_index(local_xy, config: ObsConfig):
     return row, col, inside
 
 
+_ATAN = (-0.3333314528, 0.1999355085, -0.1420889944, 0.1065626393, -0.0752896400,
+         0.0429096138, -0.0161657367, 0.0028662257)  # Abramowitz & Stegun 4.4.49
+
+
+def atan2(y, x):
+    """atan2 in (-pi, pi] from a polynomial (error < 3e-7 rad, that of jnp.arctan2 in float32).
+
+    XLA's CPU arctan2 does not vectorise; this one, of multiplies and selects, does, and was the
+    largest single cost of a grid. atan2(0, 0) = 0.
+    """
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    a = jnp.minimum(ax, ay) / jnp.maximum(jnp.maximum(ax, ay), 1e-30)
+    s = a * a
+    poly = jnp.float32(_ATAN[-1])
+    for c in _ATAN[-2::-1]:
+        poly = poly * s + jnp.float32(c)
+    r = a + a * s * poly
+    r = jnp.where(ay > ax, jnp.float32(0.5 * np.pi) - r, r)
+    r = jnp.where(x < 0, jnp.float32(np.pi) - r, r)
+    return jnp.where(y < 0, -r, r)
+
+
 def ego_grid(
-    car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_heading, ped_active,
+    car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_dir, ped_active,
     config: ObsConfig, footprint: np.ndarray,
 ) -> Observation:
     """The grid observation of one ego among P pedestrians.
 
     car_pos f32[2] m, car_yaw f32[] rad, car_speed f32[] m/s; ped_pos f32[P, 2] m, ped_vel
-    f32[P, 2] m/s (world frame), ped_heading f32[P] rad (walking direction), ped_active bool[P];
-    footprint bool[rows, cols] from :func:`footprint_mask`. Returns an :class:`Observation`.
+    f32[P, 2] m/s (world frame), ped_dir f32[P, 2] walking direction (world frame, any length;
+    zero reads as the ego heading), ped_active bool[P]; footprint bool[rows, cols] from
+    :func:`footprint_mask`. Returns an :class:`Observation`.
     """
     n_rows, n_cols = config.n_rows, config.n_cols
     n_cells = n_rows * n_cols
@@ -135,10 +159,13 @@ def ego_grid(
     slot = jnp.arange(n_peds, dtype=jnp.int32)
     winner = jnp.full(n_cells, n_peds, jnp.int32).at[flat].min(slot, mode="drop")
     wins = ok & (jnp.take(winner, flat, mode="fill", fill_value=-1) == slot)
-    ego_vel = car_speed * jnp.stack([jnp.cos(car_yaw), jnp.sin(car_yaw)])
-    rel = ped_vel - ego_vel
+    c, s = jnp.cos(car_yaw), jnp.sin(car_yaw)
+    rel = ped_vel - car_speed * jnp.stack([c, s])
     rel_speed = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
-    rel_heading = jnp.rad2deg(wrap_angle(ped_heading - car_yaw))
+    # the walking direction in the ego frame, whose angle is the relative heading
+    fwd = c * ped_dir[:, 0] + s * ped_dir[:, 1]
+    left = -s * ped_dir[:, 0] + c * ped_dir[:, 1]
+    rel_heading = jnp.float32(180.0 / np.pi) * atan2(left, fwd)
     values = jnp.stack([jnp.ones_like(rel_speed), rel_speed, rel_heading])  # [3, P]
     # The ego footprint is the background of layer 0; a pedestrian's cell is overwritten with
     # its values. Only winners write, at most one per cell, so the "set" is deterministic.
@@ -153,9 +180,7 @@ def ego_grid(
 
 def observe(car, peds, config: ObsConfig, footprint: np.ndarray) -> Observation:
     """:func:`ego_grid` of a :class:`~crowdsim.vehicle.Vehicle` among :class:`Pedestrians`."""
-    delta = peds.dest - peds.pos
-    heading = jnp.arctan2(delta[:, 1], delta[:, 0])
     return ego_grid(
-        car.pos, car.yaw, car.speed, peds.pos, ped_lib.velocity(peds), heading, peds.active,
-        config, footprint,
+        car.pos, car.yaw, car.speed, peds.pos, ped_lib.velocity(peds), peds.dest - peds.pos,
+        peds.active, config, footprint,
     )

@@ -13,16 +13,20 @@ right, lanes are 3.5 m wide, sidewalks 2.5 m.
 - ``town``: one traversal (path, day, time) of the town of :mod:`crowdsim.town`, its
   pedestrians drawn from the demand profile as in :mod:`crowdsim.rollout`.
 
-Pedestrians of an intersection belong to spawn areas: each area is a set of candidate points on
-the sidewalks at both ends of a crosswalk (or, for the "diagonal" area, at every corner); a
-pedestrian starts at a random point of its area and walks straight, at 0.2-1.8 m/s, to random
-points of the same area, so about half its legs cross the road, many of them the ego's lane, and
-the diagonal legs cut through the middle of the turn. They do not yield to the car: they walk
-in front of it whatever its speed, and only never walk into its body (:attr:`EnvParams.avoid_car`;
-without that, a car that stops for them is walked into, and nearly every collision would be one
-no driver can avoid). At reset 5
-to 30 of them (uniform) are present; 5 more appear every 10 s (pre-allocated padded slots that
-are switched on at their arrival step), so 50 slots cover the 45 s episode.
+Pedestrians of an intersection belong to spawn areas (groups): each has spawn points on the
+sidewalks at both ends of a crosswalk band (or, for the "diagonal" area, at every corner) and a
+few exit points on the edge of the area. A pedestrian appears at a random spawn point of its
+area and walks straight, at a constant speed drawn from 0.2-1.8 m/s, to random points of the same
+area (spawn points or exits); about half of its legs cross the road, on the ego's path for the
+south and west crossings, and the diagonal legs cut through the middle of the turn. Reaching an
+exit it leaves the scene, so the crowd thins out unless renewed. At reset 5 to 30 of them
+(uniform) are present; 5 more appear every 10 s (pre-allocated padded slots switched on at
+their arrival step), so 50 slots cover the 45 s episode.
+
+They do not yield to the car: they walk in front of it whatever its speed. They only never walk
+into its body (:attr:`EnvParams.avoid_car`): without that, a car that stops for them gets walked
+into, and with the rule-based driver over 90 % of collisions happened with the car standing
+still, which no driver can avoid; the paper's DDQN reached 100 % collision-free episodes.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from crowdsim import pedestrians as P
-from crowdsim.observation import ObsConfig, ego_grid, footprint_mask, observe
+from crowdsim.observation import ObsConfig, atan2, ego_grid, footprint_mask, observe
 from crowdsim.vehicle import Vehicle
 
 CFG = ObsConfig()
@@ -28,14 +28,23 @@ def _grid(local, yaw, speed=0.0, ped_vel_local=None, active=None, origin=(3.0, -
     n = len(local)
     vel_local = np.zeros((n, 2)) if ped_vel_local is None else np.asarray(ped_vel_local, float)
     vel = _world(vel_local, yaw, (0.0, 0.0))
-    heading = np.arctan2(vel[:, 1], vel[:, 0])
     obs = ego_grid(
         jnp.asarray(origin, jnp.float32), jnp.float32(yaw), jnp.float32(speed),
         jnp.asarray(_world(local, yaw, origin), jnp.float32), jnp.asarray(vel, jnp.float32),
-        jnp.asarray(heading, jnp.float32),
+        jnp.asarray(vel, jnp.float32),
         jnp.ones(n, bool) if active is None else jnp.asarray(active), CFG, FOOT,
     )
     return np.asarray(obs.grid), float(obs.speed)
+
+
+def test_polynomial_atan2_matches_numpy():
+    rng = np.random.default_rng(0)
+    y, x = rng.normal(size=(2, 10000)).astype(np.float32)
+    y[:4], x[:4] = [0.0, 1.0, -1.0, 0.0], [0.0, 0.0, 0.0, -1.0]  # axes and the origin
+    got = np.asarray(atan2(jnp.asarray(y), jnp.asarray(x)))
+    want = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    assert np.abs(got - want).max() < 5e-7
+    assert got[0] == 0.0 and got[3] == pytest.approx(np.pi)
 
 
 def test_shape_and_the_paper_ego_cell():
@@ -75,8 +84,8 @@ def test_pedestrian_lands_in_its_cell_with_relative_speed_and_heading(yaw):
 @pytest.mark.parametrize("yaw", HEADINGS)
 def test_oncoming_pedestrian_behind_and_left(yaw):
     # 3.1 m behind, 6.9 m left: row floor(19.1/0.5) = 38, column floor(0.6/0.5) = 1. Walking
-    # towards the ego's rear (ego-frame heading 180 deg, wrapped to -180) at 1.0 m/s, ego at
-    # 2 m/s: relative velocity (-3, 0), 3 m/s.
+    # towards the ego's rear (ego-frame heading 180 deg, up to rounding +-180) at 1.0 m/s, ego
+    # at 2 m/s: relative velocity (-3, 0), 3 m/s.
     g, _ = _grid([[-3.1, 6.9]], yaw, speed=2.0, ped_vel_local=[[-1.0, 0.0]])
     assert g[0, 38, 1] == 1.0
     assert g[1, 38, 1] == pytest.approx(3.0, abs=1e-4)
@@ -126,7 +135,7 @@ def _reference(car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_heading, activ
         taken[r, k] = True
         g[0, r, k] = 1.0
         g[1, r, k] = np.linalg.norm(ped_vel[i] - ego_v)
-        g[2, r, k] = np.rad2deg((ped_heading[i] - car_yaw + np.pi) % (2 * np.pi) - np.pi)
+        g[2, r, k] = np.rad2deg(-((car_yaw - ped_heading[i] + np.pi) % (2 * np.pi) - np.pi))
     return g
 
 
@@ -144,7 +153,7 @@ def test_matches_a_per_pedestrian_loop_on_random_crowds():
         act = rng.uniform(size=n) < 0.8
         f32 = [np.float32(x) for x in (yaw, v)]
         got = np.asarray(fn(car.astype(np.float32), f32[0], f32[1], pos.astype(np.float32),
-                            vel.astype(np.float32), head.astype(np.float32), act))
+                            vel.astype(np.float32), vel.astype(np.float32), act))
         # Compare on float32 inputs so both sides bin the same points.
         want = _reference(car.astype(np.float32).astype(float), float(f32[0]), float(f32[1]),
                           pos.astype(np.float32).astype(float), vel.astype(np.float32),
