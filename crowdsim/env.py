@@ -57,7 +57,7 @@ from crowdsim.pedestrians import destination_index
 from crowdsim.reward import bumper_distances, conditional_reward
 from crowdsim.scenarios import SCENARIOS, EnvParams, make_params
 
-MAX_PED_SPEED = ped_lib.SPEED_RANGE_MPS[1]  # m/s; bounds the relative speed with the car's
+MAX_PED_SPEED = ped_lib.SPEED_RANGE_MPS[1]  # m/s; with the car top speed, bounds relative speed
 
 
 class Discrete:

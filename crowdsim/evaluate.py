@@ -183,9 +183,15 @@ def main(argv=None) -> None:
     ap.add_argument("--episodes", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", choices=["rule", "random", "brake", "throttle"], default="rule")
+    rule = RuleDriverParams()
+    ap.add_argument("--corridor-margin", type=float, default=rule.corridor_margin_m,
+                    help="rule policy: metres beyond the car's half width each side")
+    ap.add_argument("--predict-s", type=float, default=rule.predict_s,
+                    help="rule policy: also look where pedestrians will be this much later")
     args = ap.parse_args(argv)
+    rule = RuleDriverParams(corridor_margin_m=args.corridor_margin, predict_s=args.predict_s)
     policy = {
-        "rule": rule_based_policy,
+        "rule": lambda: rule_based_policy(rule),
         "random": random_policy,
         "brake": lambda: constant_policy(0),
         "throttle": lambda: constant_policy(3),
@@ -193,7 +199,10 @@ def main(argv=None) -> None:
     for name in args.scenario:
         env, params = make(name)
         res = evaluate(env, params, policy, jax.random.key(args.seed), args.episodes)
-        print(format_summary(f"{name} ({args.policy} policy, seed {args.seed})", res.summary()))
+        label = f"{name} ({args.policy} policy, seed {args.seed}"
+        if args.policy == "rule":
+            label += f", corridor_margin_m={rule.corridor_margin_m}, predict_s={rule.predict_s}"
+        print(format_summary(label + ")", res.summary()))
 
 
 if __name__ == "__main__":
