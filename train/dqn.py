@@ -255,27 +255,35 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         ep_ret = state.episode_return + reward
         zero_i = jnp.zeros(n_envs, bool)
 
-        def do_updates(carry):
-            learner, rstate = carry
+        # The updates always run and are discarded until the buffer is ready: a lax.cond here
+        # made XLA copy the whole replay storage at every iteration (and under vmap over seeds
+        # a cond is a select anyway); the waste is the first learning_starts / num_envs
+        # iterations only. Only the tree and the learner go through the scan carry; the
+        # storage is read from the closure.
+        storage = rstate.storage
 
-            def one(c, k):
-                lrn, rs = c
-                lrn, rs, (loss, q) = update(lrn, rs, k, beta)
-                return (lrn, rs), (loss, q)
+        def one(c, k):
+            lrn, nodes, maxp = c
+            rs = rstate.replace(nodes=nodes, max_priority=maxp)
+            lrn, rs, (loss, q) = update(lrn, rs, k, beta)
+            return (lrn, rs.nodes, rs.max_priority), (loss, q)
 
-            (learner, rstate), (loss, q) = jax.lax.scan(
-                one, (learner, rstate), jax.random.split(k_upd, config.updates_per_iteration)
-            )
-            return (learner, rstate), (jnp.sum(loss), jnp.sum(q),
-                                       jnp.asarray(config.updates_per_iteration, jnp.int32))
-
-        def no_updates(carry):
-            return carry, (jnp.float32(0), jnp.float32(0), jnp.asarray(0, jnp.int32))
-
-        ready = rstate.size >= max(config.learning_starts, 1)
-        (learner, rstate), (loss_sum, q_sum, n_upd) = jax.lax.cond(
-            ready, do_updates, no_updates, (state.learner, rstate)
+        (learner, nodes, maxp), (loss, q) = jax.lax.scan(
+            one, (state.learner, rstate.nodes, rstate.max_priority),
+            jax.random.split(k_upd, config.updates_per_iteration),
         )
+        ready = rstate.size >= max(config.learning_starts, 1)
+
+        def pick(new, old):
+            return jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+
+        learner = pick(learner, state.learner)
+        rstate = ReplayState(storage=storage, nodes=pick(nodes, rstate.nodes),
+                             max_priority=pick(maxp, rstate.max_priority),
+                             position=rstate.position, size=rstate.size)
+        loss_sum = jnp.where(ready, jnp.sum(loss), 0.0)
+        q_sum = jnp.where(ready, jnp.sum(q), 0.0)
+        n_upd = jnp.where(ready, config.updates_per_iteration, 0).astype(jnp.int32)
         stats = {
             "episodes": jnp.sum(done.astype(jnp.int32)),
             "return_sum": jnp.sum(jnp.where(done, ep_ret, 0.0)),

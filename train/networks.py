@@ -22,6 +22,49 @@ SPEED_SCALE_MPS = 10.0  # the speed limit
 HEADING_SCALE_DEG = 180.0
 
 
+def _same_pad(x, k: int, stride: int):
+    """x [B, H, W, C] zero-padded as "SAME" for a k x k window; returns (x, Ho, Wo)."""
+    _, h, w, _ = x.shape
+    ho, wo = -(-h // stride), -(-w // stride)
+    ph, pw = max((ho - 1) * stride + k - h, 0), max((wo - 1) * stride + k - w, 0)
+    x = jnp.pad(x, ((0, 0), (ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2), (0, 0)))
+    return x, ho, wo
+
+
+def _windows(x, k: int, stride: int):
+    """The k*k shifted strided views of x [B, H, W, C] ("SAME"), each [B, Ho, Wo, C]."""
+    x, ho, wo = _same_pad(x, k, stride)
+    return [x[:, i: i + (ho - 1) * stride + 1: stride, j: j + (wo - 1) * stride + 1: stride, :]
+            for i in range(k) for j in range(k)]
+
+
+class Conv(nn.Module):
+    """k x k convolution, "SAME" padding, as slices + one matmul (im2col).
+
+    Same result as ``nn.Conv(features, (k, k), strides, padding="SAME")`` with kernel
+    f32[k, k, C, F]. Why not ``nn.Conv``: on XLA's CPU backend a convolution inside a
+    ``lax.scan``/``while`` body runs about 10x slower than at top level, and the trainer is one
+    scan; slices and a dot do not have that problem.
+    """
+
+    features: int
+    kernel_size: int = 3
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x):
+        k, c = self.kernel_size, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        cols = jnp.concatenate(_windows(x, k, self.stride), axis=-1)
+        return cols @ kernel.reshape(k * k * c, self.features) + bias
+
+
+def avg_pool(x, k: int, stride: int):
+    """Average pool, "SAME" zero padding counted in the mean (as ``nn.avg_pool``), by slices."""
+    return sum(_windows(x, k, stride)) / (k * k)
+
+
 def _inputs(obs):
     """(grid f32[B, H, W, 3] scaled, speed f32[B, 1] scaled) with leading dims flattened."""
     grid = jnp.asarray(obs.grid).astype(jnp.float32)
@@ -44,8 +87,8 @@ class PaperQNetwork(nn.Module):
     def __call__(self, obs):
         x, speed, lead = _inputs(obs)
         for _ in range(3):
-            x = nn.relu(nn.Conv(self.filters, (3, 3), padding="SAME")(x))
-            x = nn.avg_pool(x, (5, 5), strides=(3, 3), padding="SAME")
+            x = nn.relu(Conv(self.filters, 3, 1)(x))
+            x = avg_pool(x, 5, 3)
         x = jnp.concatenate([x.reshape(x.shape[0], -1), speed], axis=-1)
         for h in self.hidden:
             x = nn.relu(nn.Dense(h)(x))
@@ -69,7 +112,7 @@ class LightQNetwork(nn.Module):
     def __call__(self, obs):
         x, speed, lead = _inputs(obs)
         for f in self.filters:
-            x = nn.relu(nn.Conv(f, (3, 3), strides=(2, 2), padding="SAME")(x))
+            x = nn.relu(Conv(f, 3, 2)(x))
         x = jnp.concatenate([x.reshape(x.shape[0], -1), speed], axis=-1)
         for h in self.hidden:
             x = nn.relu(nn.Dense(h)(x))
