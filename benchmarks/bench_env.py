@@ -36,37 +36,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 import crowdsim  # noqa: E402
 from crowdsim.atomic import write_text  # noqa: E402
+from crowdsim.numpy_baseline import destination_index, to_local  # noqa: E402
 
 F32 = np.float32
-GOLDEN = np.uint32(0x9E3779B9)
 THROTTLE = np.array(crowdsim.ACTION_THROTTLE, F32)
 
 
 # --------------------------------------------------------------------------------------------
 # (b) The env in plain NumPy.
 # --------------------------------------------------------------------------------------------
-def _hash(x):
-    x = np.asarray(x).astype(np.uint32)
-    with np.errstate(over="ignore"):
-        x = x ^ (x >> np.uint32(16))
-        x = x * np.uint32(0x7FEB352D)
-        x = x ^ (x >> np.uint32(15))
-        x = x * np.uint32(0x846CA68B)
-        return x ^ (x >> np.uint32(16))
-
-
-def _dest_index(seed, leg, n):
-    with np.errstate(over="ignore"):
-        h = _hash(seed ^ (leg.astype(np.uint32) * GOLDEN))
-    return (h % np.maximum(n, 1).astype(np.uint32)).astype(np.int64)
-
-
-def _local(points, origin, yaw):
-    d = points - origin
-    c, s = np.cos(yaw, dtype=F32), np.sin(yaw, dtype=F32)
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
 class NumpyEnv:
     """One intersection env, float32 NumPy, same model as crowdsim.env (no auto-reset)."""
 
@@ -103,7 +81,7 @@ class NumpyEnv:
             car_pos=xy[0].astype(F32), car_yaw=F32(np.arctan2(d[1], d[0])), car_speed=F32(0),
             car_seg=0, car_progress=F32(0), arrived=False,
             pos=p["points"][group, start].astype(F32),
-            dest=p["points"][group, _dest_index(seed, leg, p["n_points"][group])].astype(F32),
+            dest=p["points"][group, destination_index(seed, leg, p["n_points"][group])].astype(F32),
             speed=rng.uniform(0.2, 1.8, n).astype(F32), group=group, leg=leg, seed=seed,
             present=present, active=present & initial, waiting=np.zeros(n, bool), time=0,
         ))
@@ -122,7 +100,7 @@ class NumpyEnv:
         look = F32(np.clip(2.0 + 0.6 * v, 3.0, 12.0))
         n = int(self.p["route_n"])
         ti = min(s["car_seg"] + 1 + int(np.ceil(look)), n - 1)
-        tgt = _local(xy[ti], s["car_pos"], s["car_yaw"])
+        tgt = to_local(xy[ti], s["car_pos"], s["car_yaw"])
         dist = max(F32(np.sqrt(np.sum(tgt * tgt))), F32(1e-3))
         alpha = np.arctan2(tgt[1], tgt[0])
         steer = np.clip(np.arctan2(F32(2.0 * vp.wheelbase_m) * np.sin(alpha), dist),
@@ -154,23 +132,23 @@ class NumpyEnv:
         frac = np.where(arrived, F32(1), reach / np.maximum(dist, F32(1e-6)))
         moved = np.where(act[:, None], old_pos + delta * frac[:, None], old_pos)
         leg = np.where(act, old_leg + arrived.astype(np.uint32), old_leg)
-        dest = np.where((arrived & act)[:, None],
-                        p["points"][s["group"], _dest_index(s["seed"], leg, n_grp)], s["dest"])
+        nxt = p["points"][s["group"], destination_index(s["seed"], leg, n_grp)]
+        dest = np.where((arrived & act)[:, None], nxt, s["dest"])
         # keep off the car
         reach_m = F32(0.3) + self.margin
         hl, hw = F32(0.5 * vp.length_m) + reach_m, F32(0.5 * vp.width_m) + reach_m
 
         def near(q):
-            lo = _local(q, s["car_pos"], s["car_yaw"])
+            lo = to_local(q, s["car_pos"], s["car_yaw"])
             return (np.abs(lo[:, 0]) <= hl) & (np.abs(lo[:, 1]) <= hw)
 
         blocked = near(moved) & ~near(old_pos) & act
         leg = leg + blocked.astype(np.uint32)
-        turn = p["points"][s["group"], _dest_index(s["seed"], leg, n_grp)]
+        turn = p["points"][s["group"], destination_index(s["seed"], leg, n_grp)]
         moved = np.where(blocked[:, None], old_pos, moved)
         dest = np.where(blocked[:, None], turn, dest)
         # exits, arrivals
-        left = act & arrived & ~blocked & (_dest_index(s["seed"], old_leg, n_grp)
+        left = act & arrived & ~blocked & (destination_index(s["seed"], old_leg, n_grp)
                                            >= p["n_spawn"][s["group"]])
         s["present"] = s["present"] & ~left
         s["time"] += 1
@@ -178,7 +156,7 @@ class NumpyEnv:
                  active=s["present"] & (p["arrival"] <= s["time"]))
         # contact, reward
         act = s["active"]
-        lo = _local(s["pos"], s["car_pos"], s["car_yaw"])
+        lo = to_local(s["pos"], s["car_pos"], s["car_yaw"])
         dx = np.maximum(np.abs(lo[:, 0]) - F32(0.5 * vp.length_m), F32(0))
         dy = np.maximum(np.abs(lo[:, 1]) - F32(0.5 * vp.width_m), F32(0))
         gap = np.where(act, np.sqrt(dx * dx + dy * dy) - F32(0.3), np.inf)
@@ -213,7 +191,7 @@ class NumpyEnv:
         s, cfg = self.s, self.cfg
         grid = np.zeros((3, cfg.n_rows, cfg.n_cols), F32)
         grid[0] = self.footprint
-        lo = _local(s["pos"], s["car_pos"], s["car_yaw"])
+        lo = to_local(s["pos"], s["car_pos"], s["car_yaw"])
         row = np.floor((F32(cfg.ahead_m) - lo[:, 0]) / F32(cfg.cell_m)).astype(np.int64)
         col = np.floor((F32(0.5 * cfg.width_m) - lo[:, 1]) / F32(cfg.cell_m)).astype(np.int64)
         ok = s["active"] & (row >= 0) & (row < cfg.n_rows) & (col >= 0) & (col < cfg.n_cols)
@@ -224,7 +202,7 @@ class NumpyEnv:
         vel = np.where(moving, delta / np.maximum(dist, F32(1e-6)) * s["speed"][:, None], 0)
         ego = s["car_speed"] * np.array([np.cos(s["car_yaw"]), np.sin(s["car_yaw"])], F32)
         rel = np.sqrt(np.sum((vel - ego) ** 2, -1))
-        dl = _local(delta, np.zeros(2, F32), s["car_yaw"])  # walking direction, ego frame
+        dl = to_local(delta, np.zeros(2, F32), s["car_yaw"])  # walking direction, ego frame
         head = np.rad2deg(np.arctan2(dl[:, 1], dl[:, 0]))
         r, c = row[idx], col[idx]
         grid[0, r, c] = 1.0

@@ -314,13 +314,7 @@ class IntersectionEnv(Environment):
         car = veh_lib.step(state.car, veh_lib.throttle_of(action), params.route, vp, dt)
         peds = ped_lib.step(state.peds, params.points, params.n_points, dt)
         if sim.pedestrians_yield:
-            half_w = 0.5 * vp.width_m + sim.rule_driver.corridor_margin_m + sim.yield_margin_m
-            zone = (
-                0.5 * vp.length_m + sim.yield_margin_m,
-                0.5 * vp.length_m + sim.yield_gap_m + car.speed * sim.yield_time_s,
-                half_w,
-                0.5 * vp.length_m,
-            )
+            zone = sim.yield_zone(car.speed)
             peds = ped_lib.yield_to_car(state.peds, peds, car.pos, car.yaw, zone, dt)
         old = state.peds
         arrived = peds.leg != old.leg  # reached the destination it walked to

@@ -17,7 +17,8 @@ F32 = np.float32
 _GOLDEN = np.uint32(0x9E3779B9)
 
 
-def _hash_u32(x: np.ndarray) -> np.ndarray:
+def hash_u32(x: np.ndarray) -> np.ndarray:
+    """NumPy twin of crowdsim.pedestrians.hash_u32."""
     x = x.astype(np.uint32)
     with np.errstate(over="ignore"):
         x = x ^ (x >> np.uint32(16))
@@ -27,13 +28,14 @@ def _hash_u32(x: np.ndarray) -> np.ndarray:
         return x ^ (x >> np.uint32(16))
 
 
-def _dest_index(seed, leg, n):
+def destination_index(seed, leg, n):
+    """NumPy twin of crowdsim.pedestrians.destination_index."""
     with np.errstate(over="ignore"):
-        h = _hash_u32(seed ^ (leg.astype(np.uint32) * _GOLDEN))
+        h = hash_u32(seed ^ (leg.astype(np.uint32) * _GOLDEN))
     return (h % np.maximum(n, 1).astype(np.uint32)).astype(np.int64)
 
 
-def _local(points, origin, yaw):
+def to_local(points, origin, yaw):
     d = points - origin
     c, s = np.cos(yaw, dtype=F32), np.sin(yaw, dtype=F32)
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
@@ -85,7 +87,7 @@ def run_traversal(
             action = _rule_action(run, route, config)
             _vehicle_step(run, F32((-1.0, -0.4, 0.2, 1.0)[action]), route, vp, dt)
             _pedestrian_step(run, points, n_points, dt, config)
-            loc = _local(run.ped_pos, run.car_pos, run.car_yaw)
+            loc = to_local(run.ped_pos, run.car_pos, run.car_yaw)
             dx = np.maximum(np.abs(loc[:, 0]) - F32(0.5 * vp.length_m), F32(0))
             dy = np.maximum(np.abs(loc[:, 1]) - F32(0.5 * vp.width_m), F32(0))
             gap = np.sqrt(dx * dx + dy * dy) - F32(0.3)
@@ -117,8 +119,8 @@ def _velocity(run: NumpyRun) -> np.ndarray:
 
 def _rule_action(run: NumpyRun, route: dict, config: SimConfig) -> int:
     vp, rd = config.vehicle, config.rule_driver
-    now = _local(run.ped_pos, run.car_pos, run.car_yaw)
-    later = _local(run.ped_pos + F32(rd.predict_s) * _velocity(run), run.car_pos, run.car_yaw)
+    now = to_local(run.ped_pos, run.car_pos, run.car_yaw)
+    later = to_local(run.ped_pos + F32(rd.predict_s) * _velocity(run), run.car_pos, run.car_yaw)
     half_w = F32(0.5 * vp.width_m + rd.corridor_margin_m)
     front = F32(0.5 * vp.length_m + 0.3)
     in_way = run.ped_active & (now[:, 0] > 0) & (now[:, 0] < F32(rd.lookahead_m))
@@ -144,7 +146,7 @@ def _vehicle_step(run: NumpyRun, throttle, route: dict, vp, dt) -> None:
     look = F32(np.clip(2.0 + 0.6 * speed, 3.0, 12.0))
     n = int(route["n"])
     ti = min(run.car_seg + 1 + int(np.ceil(look / F32(1.0))), n - 1)
-    tgt = _local(route["xy"][ti], run.car_pos, run.car_yaw)
+    tgt = to_local(route["xy"][ti], run.car_pos, run.car_yaw)
     dist = max(F32(np.sqrt(np.sum(tgt * tgt))), F32(1e-3))
     alpha = np.arctan2(tgt[1], tgt[0])
     steer = np.clip(np.arctan2(F32(2.0 * vp.wheelbase_m) * np.sin(alpha), dist),
@@ -174,7 +176,7 @@ def _pedestrian_step(run: NumpyRun, points, n_points, dt, config: SimConfig) -> 
     frac = np.where(arrived, F32(1.0), reach / np.maximum(dist, F32(1e-6)))
     moved = old_pos + delta * frac[:, None]
     leg = old_leg + arrived.astype(np.uint32)
-    nxt = points[run.ped_group, _dest_index(run.ped_seed, leg, n_points[run.ped_group])]
+    nxt = points[run.ped_group, destination_index(run.ped_seed, leg, n_points[run.ped_group])]
     act = run.ped_active
     pos = np.where(act[:, None], moved, old_pos)
     dest = np.where((arrived & act)[:, None], nxt, old_dest)
@@ -186,15 +188,15 @@ def _pedestrian_step(run: NumpyRun, points, n_points, dt, config: SimConfig) -> 
             config.yield_time_s
         )
         half_w = F32(0.5 * vp.width_m + rd.corridor_margin_m + config.yield_margin_m)
-        lo_old = _local(old_pos, run.car_pos, run.car_yaw)
-        lo_new = _local(pos, run.car_pos, run.car_yaw)
+        lo_old = to_local(old_pos, run.car_pos, run.car_yaw)
+        lo_new = to_local(pos, run.car_pos, run.car_yaw)
 
         def inside(lo):
             return (lo[:, 0] >= -behind) & (lo[:, 0] <= ahead) & (np.abs(lo[:, 1]) <= half_w)
 
         inside_old = inside(lo_old) & act
         wait = inside(lo_new) & ~inside_old & act
-        y_dest = _local(old_dest, run.car_pos, run.car_yaw)[:, 1]
+        y_dest = to_local(old_dest, run.car_pos, run.car_yaw)[:, 1]
         beside = np.abs(lo_old[:, 0]) <= F32(0.5 * vp.length_m)
         side = np.where(beside, np.sign(lo_old[:, 1]), np.sign(y_dest)).astype(F32)
         side = np.where(side == 0, F32(1.0), side)

@@ -50,6 +50,17 @@ class SimConfig:
     vehicle: veh_lib.VehicleParams = field(default_factory=veh_lib.VehicleParams)
     rule_driver: RuleDriverParams = field(default_factory=RuleDriverParams)
 
+    def yield_zone(self, speed):
+        """(behind, ahead, half width, body half length) in metres of the space pedestrians
+        keep out of around a car moving at `speed` m/s (see pedestrians.yield_to_car)."""
+        vp = self.vehicle
+        return (
+            0.5 * vp.length_m + self.yield_margin_m,
+            0.5 * vp.length_m + self.yield_gap_m + speed * self.yield_time_s,
+            0.5 * vp.width_m + self.rule_driver.corridor_margin_m + self.yield_margin_m,
+            0.5 * vp.length_m,
+        )
+
     def __post_init__(self):
         checks = {
             "fps": self.fps >= 1,
@@ -222,13 +233,7 @@ def frame_step(carry: _Carry, route, world: World, driver: Driver, config: SimCo
     car = veh_lib.step(carry.car, veh_lib.throttle_of(action), route, vp, dt)
     peds = ped_lib.step(carry.peds, world.points, world.n_points, dt)
     if config.pedestrians_yield:
-        half_w = 0.5 * vp.width_m + config.rule_driver.corridor_margin_m + config.yield_margin_m
-        zone = (
-            0.5 * vp.length_m + config.yield_margin_m,
-            0.5 * vp.length_m + config.yield_gap_m + car.speed * config.yield_time_s,
-            half_w,
-            0.5 * vp.length_m,
-        )
+        zone = config.yield_zone(car.speed)
         peds = ped_lib.yield_to_car(carry.peds, peds, car.pos, car.yaw, zone, dt)
     local = to_local(peds.pos, car.pos, car.yaw)
     gap = box_disc_distance(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - ped_lib.RADIUS_M
