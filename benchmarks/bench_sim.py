@@ -103,7 +103,11 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--numpy-runs", type=int, default=6)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_sim.json"))
+    ap.add_argument("--one-device", action="store_true",
+                    help="do not split the CPU into one JAX device per core")
     args = ap.parse_args()
+    if not args.one_device:
+        rollout.use_all_cpu_cores()
     town = crowdsim.load_town()
     info = machine()
     print(f"bench_sim on {info['processor']}, {info['cpu_count']} CPUs, jax {info['jax']} "

@@ -100,7 +100,9 @@ def _render(args) -> None:
 def main(argv=None) -> None:
     args = _parser().parse_args(argv)
     from crowdsim.atomic import enable_compilation_cache
+    from crowdsim.rollout import use_all_cpu_cores
 
+    use_all_cpu_cores()  # before JAX starts its backend: one host device per core
     enable_compilation_cache()
     try:
         {"simulate": _simulate, "render": _render}[args.command](args)

@@ -412,6 +412,30 @@ def slot_bucket(n_active: int) -> int:
     return SLOT_QUANTUM * max(1, -(-int(n_active) // SLOT_QUANTUM))
 
 
+def _run_sharding():
+    """Sharding of the run axis over all local devices, or None with a single device."""
+    devices = jax.local_devices()
+    if len(devices) < 2:
+        return None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    return NamedSharding(Mesh(np.array(devices), ("runs",)), PartitionSpec("runs"))
+
+
+def use_all_cpu_cores() -> None:
+    """Expose every CPU core as a JAX host device (call before JAX is imported).
+
+    XLA runs one program per device on one core; with the run axis sharded over one device per
+    core, the Monte Carlo engine uses them all. Does nothing if XLA_FLAGS already sets it.
+    """
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        n = os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def run_keys(key, traversal: np.ndarray, run: np.ndarray):
     """Per-run keys: fold_in(fold_in(key, traversal), run), independent of chunking. key[N]."""
     return jax.vmap(lambda t, r: jax.random.fold_in(jax.random.fold_in(key, t), r))(
@@ -459,16 +483,23 @@ def simulate_traversals(
     t_of = np.repeat(np.arange(len(grid)), n_runs)
     r_of = np.tile(np.arange(n_runs), len(grid))
     total = len(t_of)
-    # Whole multiples of the SIMD width keep per-run results independent of the chunk size.
-    size = SLOT_QUANTUM * -(-min(chunk_size, total) // SLOT_QUANTUM)
+    # Runs are split over all local devices (several host CPU devices, or GPUs): each device
+    # takes an equal share of every chunk. Whole multiples of the SIMD width per device keep
+    # per-run results independent of the chunk size and of the number of devices.
+    shard = _run_sharding()
+    quantum = SLOT_QUANTUM * (1 if shard is None else shard.mesh.size)
+    size = quantum * -(-min(chunk_size, total) // quantum)
+
+    def place(x):
+        return x if shard is None else jax.device_put(x, shard)
 
     def args(idx):
         t, r = t_of[idx], r_of[idx]
         return (
-            run_keys(key, t, r),
-            jnp.asarray(grid.path_idx[t]),
-            jnp.asarray(grid.day_idx[t]),
-            jnp.asarray(grid.time_idx[t]),
+            place(run_keys(key, t, r)),
+            place(jnp.asarray(grid.path_idx[t])),
+            place(jnp.asarray(grid.day_idx[t])),
+            place(jnp.asarray(grid.time_idx[t])),
             world,
         )
 
@@ -512,9 +543,10 @@ def simulate_traversals(
         lanes = jax.tree.map(
             lambda *xs: jnp.concatenate(xs), *[_pad_slots(s, n_slots) for _, s in stragglers]
         )
-        width = SLOT_QUANTUM * -(-len(idx) // SLOT_QUANTUM)
+        width = quantum * -(-len(idx) // quantum)
         pick = jnp.asarray(_padded(np.arange(len(idx)), width))
-        lanes = _compiled_finish(driver, config)(jax.tree.map(lambda x: x[pick], lanes), world)
+        lanes = jax.tree.map(lambda x: place(x[pick]), lanes)
+        lanes = _compiled_finish(driver, config)(lanes, world)
         store(idx, _outputs(lanes, config))
         if progress is not None:
             progress(total, total)

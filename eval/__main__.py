@@ -60,6 +60,9 @@ def _check_inputs(config: ExperimentConfig) -> None:
 
 
 def main(argv=None) -> int:
+    from crowdsim.rollout import use_all_cpu_cores
+
+    use_all_cpu_cores()  # before JAX starts its backend: one host device per core
     t_start = time.perf_counter()
     try:
         config = config_from_args(argv)

@@ -1,4 +1,8 @@
 import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
 
 import jax
 import numpy as np
@@ -151,3 +155,23 @@ def test_batched_engine_equals_one_run_at_a_time(town, small):
         out = one(key, grid.path_idx[t], grid.day_idx[t], grid.time_idx[t])
         for f in FIELDS:
             assert np.array_equal(np.asarray(out[f]), getattr(res, f)[t, r]), (t, r, f)
+
+
+def test_sharded_over_four_host_devices_equals_one_device(small, tmp_path):
+    """The run axis split over 4 host CPU devices gives bit-identical results."""
+    _, res = small
+    script = textwrap.dedent(f"""
+        import jax, numpy as np, crowdsim
+        assert jax.device_count() == 4
+        town = crowdsim.load_town()
+        grid = crowdsim.traversal_grid(town, days=["Mon", "Sat"], times=["09:00", "19:00"])
+        res = crowdsim.simulate_traversals(jax.random.key(0), town, grid, n_runs=6,
+                                           chunk_size=64)
+        np.savez({str(tmp_path / "sharded.npz")!r}, **{{f: getattr(res, f) for f in {FIELDS!r}}})
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    subprocess.run([sys.executable, "-c", script], check=True, env=env, timeout=600)
+    sharded = np.load(tmp_path / "sharded.npz")
+    for f in FIELDS:
+        assert np.array_equal(sharded[f], getattr(res, f)), f
