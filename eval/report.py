@@ -110,6 +110,12 @@ def report_markdown(result) -> str:
             f"| which {e}? | {a['accuracy']:.1%} | {a['ci_low']:.1%} - {a['ci_high']:.1%} | "
             f"{a['folds']} | {PAPER_ACCURACY[e]:.0%} |"
         )
+    lines += ["", "The right answer (least risky option of the held-out traversals) across folds:", ""]
+    names = {"path": list(result.town.path_names), "day": list(DAYS), "time": list(TIMES)}
+    for e, f in result.folds.items():
+        counts = np.bincount(f.truth, minlength=len(names[e]))
+        parts = [f"{names[e][i]} {n}/{len(f.truth)}" for i in np.argsort(-counts) if counts[i]]
+        lines.append(f"- which {e}: " + ", ".join(parts))
     share = float(np.mean(result.risk_normalized < c.low_risk_threshold))
     lines += ["", "## Normalised risk (paper Fig. 3)", "",
               f"Share of traversals with normalised risk below {c.low_risk_threshold:g}: "
@@ -179,6 +185,10 @@ def _discussion(result, share, both, missed, extra) -> list[str]:
         "exact accident network, summed over the traversal, averaged over Monte Carlo runs; the "
         "same three leave-one-out experiments. The town, the demand profiles and the network's "
         "probabilities are our own (the paper's are not published), so numbers need not match.",
+        "- Where one option is the right answer in (nearly) every fold, leave-one-out finds it "
+        "from the other folds and accuracy is (nearly) 100%; the paper's lower day and time "
+        "accuracies mean its least risky day and time changed from fold to fold more than ours "
+        "(see the right answers above).",
         f"- Least risky path on average: **{best}** (the paper: B, which avoids the crowds). "
         f"Weekend mean risk is {weekend / weekday:.2f}x the weekday mean "
         f"(the paper: an overall drop at weekends).",
