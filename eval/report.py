@@ -110,11 +110,12 @@ def report_markdown(result) -> str:
             f"| which {e}? | {a['accuracy']:.1%} | {a['ci_low']:.1%} - {a['ci_high']:.1%} | "
             f"{a['folds']} | {PAPER_ACCURACY[e]:.0%} |"
         )
-    lines += ["", "The right answer (least risky option of the held-out traversals) across folds:", ""]
+    lines += ["", "The right answer (the least risky option of the held-out traversals):", ""]
     names = {"path": list(result.town.path_names), "day": list(DAYS), "time": list(TIMES)}
     for e, f in result.folds.items():
         counts = np.bincount(f.truth, minlength=len(names[e]))
-        parts = [f"{names[e][i]} {n}/{len(f.truth)}" for i in np.argsort(-counts) if counts[i]]
+        order = np.argsort(-counts, kind="stable")
+        parts = [f"{names[e][i]} {counts[i]}/{len(f.truth)}" for i in order if counts[i]]
         lines.append(f"- which {e}: " + ", ".join(parts))
     share = float(np.mean(result.risk_normalized < c.low_risk_threshold))
     lines += ["", "## Normalised risk (paper Fig. 3)", "",
