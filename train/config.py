@@ -58,6 +58,9 @@ class TrainConfig:
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_decay_steps: int = 200_000
+    # Training-side reward changes (train.shaping); 1.0 and 0.0 keep the env's reward.
+    slowdown_reward_scale: float = 1.0  # multiplies r4 (+0.25 for slowing near a pedestrian)
+    goal_bonus: float = 0.0  # added when the path is completed without collision
     # Seeds
     seed: int = 0
     num_seeds: int = 1  # agents trained at once (vmap)
@@ -121,6 +124,8 @@ def validate(c: TrainConfig) -> None:
         ("tau", finite(c.tau) and 0 < c.tau <= 1, "in (0, 1]"),
         ("eps_start", finite(c.eps_start) and 0 <= c.eps_start <= 1, "in [0, 1]"),
         ("eps_end", finite(c.eps_end) and 0 <= c.eps_end <= 1, "in [0, 1]"),
+        ("slowdown_reward_scale", finite(c.slowdown_reward_scale), "a finite number"),
+        ("goal_bonus", finite(c.goal_bonus), "a finite number"),
     ]
     for name, ok, what in checks:
         if not ok:

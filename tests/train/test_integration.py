@@ -1,0 +1,54 @@
+"""The trainer on crowdsim's intersection env, the exported controller, Table V evaluation."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import crowdsim
+from train import evaluate as ev
+from train.config import TrainConfig
+from train.controller import Controller, load_controller, save_controller
+from train.dqn import make_train
+
+
+def test_trainer_and_evaluation_on_the_intersection(tmp_path, capsys, monkeypatch):
+    cfg = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=64,
+                      buffer_size=64, learning_starts=16, batch_size=8)
+    tr = make_train(cfg)
+    state, m = jax.jit(tr.run_chunk)(tr.init(jax.random.key(0)))
+    # Grids are stored as float16 and restored exactly enough; actions and flags are kept.
+    assert state.replay.storage.obs.grid.dtype == jnp.float16
+    assert state.replay.storage.obs.grid.shape == (64, 3, 40, 30)
+    assert int(state.replay.size) == 64 and int(m.n_updates) == 64 // 2 - 16 // 2 + 1
+    grid = np.asarray(state.obs.grid)
+    np.testing.assert_allclose(grid.astype(np.float16).astype(np.float32), grid, rtol=1e-3,
+                               atol=0.07)
+    assert np.isfinite(float(m.loss_sum))
+
+    path = tmp_path / "c.msgpack"
+    save_controller(path, "light", state.learner.params, {"n_actions": 4})
+    ctrl = load_controller(path)
+    assert isinstance(ctrl, Controller)
+    env, params = crowdsim.make("intersection-3way")
+    obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 3), params)
+    a = np.asarray(jax.jit(ctrl.act)(obs))
+    assert a.shape == (3,) and ((a >= 0) & (a < 4)).all()
+
+    res = ev.evaluate_all(ctrl, episodes=2, scenarios=("intersection-3way",))
+    for pol in ("dqn", "rule"):
+        f = res["intersection-3way"][pol]
+        assert set(ev.FIELDS) <= set(f)
+        assert 0.0 <= f["collision_free"] <= 1.0 and 0.0 <= f["success"] <= 1.0
+    # The command line prints one JSON object of the same shape (the evaluation itself is the
+    # one above, not run again).
+    monkeypatch.setattr(ev, "evaluate_all", lambda *a, **k: res)
+    assert ev.main(["--episodes", "2", "--json", "--controller", str(path),
+                    "--scenario", "intersection-3way", "--policy", "rule"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"intersection-3way"} and set(out["intersection-3way"]) == {"dqn", "rule"}
+    want = {k: (None if isinstance(v, float) and np.isnan(v) else v)
+            for k, v in res["intersection-3way"]["rule"].items()}  # NaN is written as null
+    assert out["intersection-3way"]["rule"] == want
+    assert "collision-free" in ev.table(res)
