@@ -60,6 +60,7 @@ class TrainConfig:
     eps_decay_steps: int = 200_000
     # Training-side reward changes (train.shaping); 1.0 and 0.0 keep the env's reward.
     slowdown_reward_scale: float = 1.0  # multiplies r4 (+0.25 for slowing near a pedestrian)
+    progress_reward_scale: float = 1.0  # multiplies r1 (per metre of progress, free driving)
     goal_bonus: float = 0.0  # added when the path is completed without collision
     step_penalty: float = 0.0  # subtracted at every step (a cost of time)
     # Seeds
@@ -126,6 +127,7 @@ def validate(c: TrainConfig) -> None:
         ("eps_start", finite(c.eps_start) and 0 <= c.eps_start <= 1, "in [0, 1]"),
         ("eps_end", finite(c.eps_end) and 0 <= c.eps_end <= 1, "in [0, 1]"),
         ("slowdown_reward_scale", finite(c.slowdown_reward_scale), "a finite number"),
+        ("progress_reward_scale", finite(c.progress_reward_scale), "a finite number"),
         ("goal_bonus", finite(c.goal_bonus), "a finite number"),
         ("step_penalty", finite(c.step_penalty), "a finite number"),
     ]

@@ -198,11 +198,15 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         env_params = default if env_params is None else env_params
     elif env_params is None:
         env_params = env.default_params
-    if (config.slowdown_reward_scale, config.goal_bonus, config.step_penalty) != (1.0, 0.0, 0.0):
+    if (config.slowdown_reward_scale, config.progress_reward_scale) != (1.0, 1.0):
+        from train.shaping import shape_params
+
+        env_params = shape_params(env_params, config.slowdown_reward_scale,
+                                  config.progress_reward_scale)
+    if (config.goal_bonus, config.step_penalty) != (0.0, 0.0):
         from train.shaping import ShapedEnv
 
-        env = ShapedEnv(env, config.slowdown_reward_scale, config.goal_bonus,
-                        config.step_penalty)
+        env = ShapedEnv(env, config.goal_bonus, config.step_penalty)
     n_envs = config.num_envs
     network = make_network(config.network, env.num_actions)
     optimizer = make_optimizer(config)

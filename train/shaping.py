@@ -13,11 +13,15 @@ every approach to a pedestrian costs r6/r7, so the greedy policy braked for the 
 (0% success, 100% time-outs). Nothing in the published reward charges for time, so
 ``step_penalty`` adds a cost per step.
 
-``ShapedEnv(env, slowdown_scale, goal_bonus, step_penalty)`` has the env's gymnax interface;
-the reward of a step becomes ``r`` with r4 replaced by ``slowdown_scale * r4`` (the r4 branch is
-recognised by its exact value, which no other branch of the chart produces), plus
-``goal_bonus`` when ``info["goal"]`` (the path was completed without collision), minus
-``step_penalty``.
+The third run (plus a step cost of 0.01) still stood still: with gamma 0.99 and truncation
+bootstrapped, standing forever is worth -1 while crossing the crowd costs as much in time plus
+the near-pedestrian penalties, and the progress reward (r1 = 0.005 per metre) is too small to
+matter. So r1 can be scaled too.
+
+:func:`shape_params` scales r4 and r1 in the env params (``RewardParams`` fields);
+``ShapedEnv(env, goal_bonus, step_penalty)`` has the env's gymnax interface and adds
+``goal_bonus`` when ``info["goal"]`` (the path was completed without collision) and subtracts
+``step_penalty`` at every step.
 """
 
 from __future__ import annotations
@@ -25,13 +29,19 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
+def shape_params(env_params, slowdown_scale: float = 1.0, progress_scale: float = 1.0):
+    """The env params with r4 (slowing near a pedestrian) and r1 (per metre of progress, free
+    driving) of ``env_params.reward`` multiplied by the given scales."""
+    rp = env_params.reward
+    return env_params.replace(reward=rp.replace(r4=rp.r4 * slowdown_scale,
+                                                r1=rp.r1 * progress_scale))
+
+
 class ShapedEnv:
     """The env with its reward changed as described in the module docstring."""
 
-    def __init__(self, env, slowdown_scale: float = 1.0, goal_bonus: float = 0.0,
-                 step_penalty: float = 0.0):
+    def __init__(self, env, goal_bonus: float = 0.0, step_penalty: float = 0.0):
         self._env = env
-        self.slowdown_scale = float(slowdown_scale)
         self.goal_bonus = float(goal_bonus)
         self.step_penalty = float(step_penalty)
 
@@ -49,8 +59,6 @@ class ShapedEnv:
         params = self._env.default_params if params is None else params
         obs, state, reward, terminated, truncated, info = self._env.step(key, state, action,
                                                                          params)
-        r4 = jnp.float32(params.reward.r4)
-        reward = jnp.where(reward == r4, jnp.float32(self.slowdown_scale) * r4, reward)
         goal = info["goal"] & ~info["collision"]
         reward = reward + jnp.where(goal, jnp.float32(self.goal_bonus), 0.0)
         reward = reward - jnp.float32(self.step_penalty)
