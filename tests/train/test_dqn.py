@@ -124,21 +124,19 @@ def test_stored_transitions_keep_termination_and_final_observation(tiny):
     np.testing.assert_array_equal(np.asarray(s.next_obs.grid[:n, 0]).sum(axis=(1, 2)), 1.0)
 
 
-def test_same_key_same_result_and_seeds_differ(tiny):
+def test_same_key_same_result_and_vmapped_train_shapes(tiny):
     tr, run_chunk, state = tiny
     a, _ = run_chunk(state)
     b, _ = run_chunk(state)
     chex.assert_trees_all_equal(a.learner.params, b.learner.params)
     assert int(a.learner.updates) > 0
-    # The whole run as one scan, vmapped over two seeds (a short run: 2 chunks).
-    cfg = TrainConfig(**{**TINY, "total_steps": 400})
-    tr = make_train(cfg, MatchEnv())
-    both, metrics = jax.jit(jax.vmap(tr.train))(jax.random.split(jax.random.key(4), 2))
-    p0 = jax.tree.map(lambda x: x[0], both.learner.params)
-    p1 = jax.tree.map(lambda x: x[1], both.learner.params)
-    assert not jax.tree.all(jax.tree.map(lambda x, y: np.array_equal(x, y), p0, p1))
-    assert metrics.env_steps.shape == (2, cfg.num_chunks)
-    np.testing.assert_array_equal(np.asarray(metrics.env_steps[:, -1]), cfg.total_steps)
+    # The whole run as one scan, vmapped over seeds: traced only (compiling it here would cost
+    # as much as the rest of the file; test_run trains two seeds through vmap for real).
+    cfg = TrainConfig(**TINY)
+    keys = jax.random.split(jax.random.key(4), 3)
+    final, metrics = jax.eval_shape(jax.vmap(tr.train), keys)
+    assert metrics.env_steps.shape == (3, cfg.num_chunks)
+    assert final.replay.storage.obs.grid.shape == (3, cfg.buffer_size, 3, 4, 4)
 
 
 def test_tiny_config_learns_the_toy_task(tiny):

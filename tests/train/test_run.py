@@ -31,6 +31,9 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
     chex.assert_trees_all_equal(full.replay, resumed.replay)
     chex.assert_trees_all_equal(jax.random.key_data(full.key), jax.random.key_data(resumed.key))
     assert rec_res == rec_full
+    # The two seeds (vmapped) are different agents.
+    p = full.learner.params
+    assert not jax.tree.all(jax.tree.map(lambda x: np.array_equal(x[0], x[1]), p))
     lines = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["chunk"] for x in lines] == [0, 0, 1, 1, 2, 2]
     assert (tmp_path / "cut" / "learning_curve.png").stat().st_size > 1000
