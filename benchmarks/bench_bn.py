@@ -53,19 +53,6 @@ def best_of(fn, repeats: int) -> float:
     return min(times)
 
 
-def forward_sample(net: bn.Network, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Ancestral samples of every variable of ``net``: name -> i32[n]."""
-    out: dict[str, np.ndarray] = {}
-    for v in net.topological_order:
-        cpt = np.asarray(net.cpts[v])
-        idx = tuple(out[p] for p in net.parents[v])
-        probs = cpt[idx] if idx else np.broadcast_to(cpt, (n, cpt.shape[-1]))
-        cum = np.cumsum(probs, axis=-1)
-        u = rng.random(n)[:, None] * cum[:, -1:]
-        out[v] = np.minimum((u >= cum).sum(axis=-1), cpt.shape[-1] - 1).astype(np.int32)
-    return out
-
-
 def pgmpy_per_query(ve, query: str, rows: list[dict], state: str | None = None):
     """Time pgmpy's VariableElimination on each evidence dict; (seconds per query, answers)."""
     answers = []
@@ -154,7 +141,7 @@ def bench_alarm(rows: int, sample: int, rng: np.random.Generator) -> None:
     print(f"  bn.read_bif: {(time.perf_counter() - t) * 1e3:.1f} ms, {net}")
     model = bn.to_pgmpy(net)
     ve = VariableElimination(model)
-    data = forward_sample(net, rows, rng)
+    data = bn.forward_sample(net, rows, rng)
     ratios = []
     for label, (query, ev_vars) in ALARM_EVIDENCE.items():
         ev = {v: jnp.asarray(data[v]) for v in ev_vars}

@@ -14,6 +14,7 @@ from .inference import (
 )
 from .network import SUM_TOLERANCE, Network, NetworkError
 from .pgmpy_convert import from_pgmpy, to_pgmpy
+from .sampling import forward_sample
 
 __all__ = [
     "BIFError",
@@ -25,6 +26,7 @@ __all__ = [
     "conditional_table",
     "evidence_probability",
     "format_bif",
+    "forward_sample",
     "from_pgmpy",
     "joint_table",
     "parse_bif",

@@ -1,26 +1,30 @@
 """Fixtures for the bn tests: float64 JAX on demand, restored afterwards."""
 
+import contextlib
+
 import jax
 import pytest
+
+
+@contextlib.contextmanager
+def _x64_set_to(value: bool):
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", value)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", old)
 
 
 @pytest.fixture
 def x64():
     """Enable jax_enable_x64 for one test, restoring the previous value afterwards."""
-    old = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    try:
+    with _x64_set_to(True):
         yield
-    finally:
-        jax.config.update("jax_enable_x64", old)
 
 
 @pytest.fixture
 def no_x64():
     """Run one test with jax_enable_x64 off (the default), restoring it afterwards."""
-    old = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", False)
-    try:
+    with _x64_set_to(False):
         yield
-    finally:
-        jax.config.update("jax_enable_x64", old)

@@ -43,19 +43,6 @@ def pgmpy_model(name: str):
             return BIFReader(string=fh.read()).get_model()
 
 
-def forward_sample(net, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Ancestral samples of every variable: name -> i[n] (rows have P > 0 under ``net``)."""
-    out: dict[str, np.ndarray] = {}
-    for v in net.topological_order:
-        cpt = np.asarray(net.cpts[v])
-        idx = tuple(out[p] for p in net.parents[v])
-        probs = cpt[idx] if idx else np.broadcast_to(cpt, (n, cpt.shape[-1]))
-        cum = np.cumsum(probs, axis=-1)
-        u = rng.random(n)[:, None] * cum[:, -1:]
-        out[v] = np.minimum((u >= cum).sum(axis=-1), cpt.shape[-1] - 1)
-    return out
-
-
 def brute_force_joint(net) -> tuple[tuple[str, ...], np.ndarray]:
     """Full joint P(all variables) by enumerating every assignment: (names, f64[|v1|, ...])."""
     names = net.variables

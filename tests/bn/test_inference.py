@@ -240,3 +240,23 @@ def test_long_chain_many_labels_matches_matrix_power(x64):
     post = np.asarray(bn.posterior(net, names[40], {names[0]: 0, names[-1]: 1}))[0]
     ref = np.linalg.matrix_power(t, 40)[0] * np.linalg.matrix_power(t, 39)[:, 1]
     np.testing.assert_allclose(post, ref / ref.sum(), atol=1e-12)
+
+
+def test_forward_sample_frequencies_match_the_joint():
+    """Ancestral samples of a 2-node network follow P(A) P(B | A) (chi-square, fixed seed)."""
+    import numpy as np
+
+    import bn
+
+    net = bn.Network(
+        states={"A": ["a0", "a1"], "B": ["b0", "b1", "b2"]},
+        parents={"B": ["A"]},
+        cpts={"A": [0.3, 0.7], "B": [[0.2, 0.5, 0.3], [0.6, 0.1, 0.3]]},
+    )
+    n = 20000
+    s = bn.forward_sample(net, n, np.random.default_rng(0))
+    counts = np.zeros((2, 3))
+    np.add.at(counts, (s["A"], s["B"]), 1)
+    expected = n * np.array([0.3, 0.7])[:, None] * np.array([[0.2, 0.5, 0.3], [0.6, 0.1, 0.3]])
+    chi2 = ((counts - expected) ** 2 / expected).sum()
+    assert chi2 < 20.5  # 5 degrees of freedom, p = 0.001

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import bn
-from tests.bn.helpers import example_models_dir, forward_sample, pgmpy_model, small_example_networks
+from bn import forward_sample
+from tests.bn.helpers import example_models_dir, pgmpy_model, small_example_networks
 
 pytest.importorskip("pgmpy")
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")  # pgmpy deprecation notes
