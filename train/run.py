@@ -83,7 +83,7 @@ def plot_learning_curve(records: list[dict], path: str | Path, title: str = "") 
             y = [np.nan if r[key] is None else r[key] for r in rs]
             ax.plot(x, y, label=f"seed {s}")
     axes[0].set_ylabel("mean episode return")
-    axes[1].set_ylabel("success fraction (episodes ending in the chunk)")
+    axes[1].set_ylabel("success fraction (per chunk)")
     for ax in axes:
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
