@@ -69,7 +69,7 @@ def run_traversal(
 
     route: dict of NumPy arrays xy f32[W, 2], n, spacing_m, length_m, advisory_speed f32[W].
     """
-    vp, rd = config.vehicle, config.rule_driver
+    vp = config.vehicle
     dt = F32(1.0 / config.fps)
     near = np.zeros(n_seconds, np.int32)
     valid = np.zeros(n_seconds, bool)
@@ -100,7 +100,6 @@ def run_traversal(
                     min_gap = min(min_gap, F32(gap[run.ped_active].min()))
                 max_speed = max(max_speed, run.car_speed)
         sec += 1
-    del rd
     return {
         "near_counts": near, "valid": valid, "collisions": collisions,
         "duration_s": F32(frames) / F32(config.fps), "stalled": not run.arrived,

@@ -6,6 +6,7 @@ adds progress bars and writes the outputs through :mod:`eval.report`.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -56,15 +57,14 @@ class ExperimentResult:
         return np.asarray(values).reshape(self.cube_shape)
 
 
+@contextlib.contextmanager
 def _stage(timings: dict, name: str):
-    class _T:
-        def __enter__(self):
-            self.t0 = time.perf_counter()
-
-        def __exit__(self, *exc):
-            timings[name] = timings.get(name, 0.0) + time.perf_counter() - self.t0
-
-    return _T()
+    """Add the wall time of the `with` block to timings[name] (seconds)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
 
 
 def run_experiment(
