@@ -457,6 +457,7 @@ def simulate_traversals(
     demand: Demand | None = None,
     config: SimConfig | None = None,
     driver: Driver | None = None,
+    first_run: int = 0,
     chunk_size: int = 1024,
     progress: Callable[[int, int], None] | None = None,
 ) -> TraversalResult:
@@ -464,10 +465,15 @@ def simulate_traversals(
 
     Runs are processed in chunks of `chunk_size` (bounded memory); each run's randomness comes
     from its (traversal, run) indices only, so results do not depend on the chunk size.
+    `first_run` numbers the runs first_run .. first_run + n_runs - 1: they are the same runs
+    (same keys, same crowds) as those of a longer simulation (crowdsim.distributed gives each
+    process one range of runs).
     `progress(done_runs, total_runs)` is called after each chunk.
     """
     if not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
         raise ValueError(f"n_runs: must be a positive integer (got {n_runs!r})")
+    if not isinstance(first_run, (int, np.integer)) or first_run < 0:
+        raise ValueError(f"first_run: must be a non-negative integer (got {first_run!r})")
     if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ValueError(f"chunk_size: must be a positive integer (got {chunk_size!r})")
     if len(grid) == 0:
@@ -481,7 +487,7 @@ def simulate_traversals(
     n_seconds = horizon_seconds(town, config)
 
     t_of = np.repeat(np.arange(len(grid)), n_runs)
-    r_of = np.tile(np.arange(n_runs), len(grid))
+    r_of = np.tile(np.arange(first_run, first_run + n_runs), len(grid))
     total = len(t_of)
     # Runs are split over all local devices (several host CPU devices, or GPUs): each device
     # takes an equal share of every chunk. Whole multiples of the SIMD width per device keep
