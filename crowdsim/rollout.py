@@ -460,6 +460,7 @@ def simulate_traversals(
     first_run: int = 0,
     chunk_size: int = 1024,
     progress: Callable[[int, int], None] | None = None,
+    traversal_ids=None,
 ) -> TraversalResult:
     """Simulate `n_runs` Monte Carlo runs of every traversal of `grid`.
 
@@ -468,6 +469,9 @@ def simulate_traversals(
     `first_run` numbers the runs first_run .. first_run + n_runs - 1: they are the same runs
     (same keys, same crowds) as those of a longer simulation (crowdsim.distributed gives each
     process one range of runs).
+    `traversal_ids` (int[T], default 0..T-1) are the traversal numbers that seed the runs: give
+    a subset of a larger grid its indices in that grid and its runs are the very same runs
+    (same crowds) as in the larger grid's simulation with the same key and driver.
     `progress(done_runs, total_runs)` is called after each chunk.
     """
     if not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
@@ -480,6 +484,12 @@ def simulate_traversals(
         raise ValueError("grid: holds no traversal")
     if grid.path_names != town.path_names:
         raise ValueError(f"grid: built for paths {grid.path_names}, town has {town.path_names}")
+    ids = np.arange(len(grid)) if traversal_ids is None else np.asarray(traversal_ids)
+    if ids.shape != (len(grid),) or not np.issubdtype(ids.dtype, np.integer) or (ids < 0).any():
+        raise ValueError(
+            f"traversal_ids: must be {len(grid)} non-negative integers, one per traversal "
+            f"(got {traversal_ids!r})"
+        )
     config = config or SimConfig()
     demand = demand or load_demand()
     driver = driver or make_rule_based_driver(config.rule_driver, config.vehicle)
@@ -502,7 +512,7 @@ def simulate_traversals(
     def args(idx):
         t, r = t_of[idx], r_of[idx]
         return (
-            place(run_keys(key, t, r)),
+            place(run_keys(key, ids[t], r)),
             place(jnp.asarray(grid.path_idx[t])),
             place(jnp.asarray(grid.day_idx[t])),
             place(jnp.asarray(grid.time_idx[t])),

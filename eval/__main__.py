@@ -30,6 +30,19 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, default=Path(d.out_dir), help="output folder")
     ap.add_argument("--bootstrap", type=int, default=d.bootstrap, help="bootstrap resamples")
     ap.add_argument("--chunk-size", type=int, default=d.chunk_size)
+    ap.add_argument("--driver", default=d.driver, choices=None,
+                    help="who drives the chosen traversals: rule or dqn (default: dqn, the "
+                         "shipped trained controller); the other driver is compared on the "
+                         "same runs")
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="controller.msgpack (or its folder) for the dqn driver "
+                         "(default: the shipped controller)")
+    ap.add_argument("--risk-driver", default=d.risk_driver,
+                    help="who drives the Monte Carlo runs of the risk table: rule or dqn")
+    ap.add_argument("--drive-runs", type=int, default=d.drive_runs,
+                    help="runs per chosen traversal to drive (the first ones; at most --runs)")
+    ap.add_argument("--no-drive", action="store_true",
+                    help="skip driving the chosen traversals")
     return ap
 
 
@@ -42,6 +55,8 @@ def config_from_args(argv=None) -> ExperimentConfig:
         town_path=None if a.town is None else str(a.town),
         demand_path=None if a.demand is None else str(a.demand),
         out_dir=str(a.out), bootstrap=a.bootstrap, chunk_size=a.chunk_size,
+        driver=a.driver, checkpoint=None if a.checkpoint is None else str(a.checkpoint),
+        risk_driver=a.risk_driver, drive=not a.no_drive, drive_runs=a.drive_runs,
     )
 
 
@@ -87,7 +102,7 @@ def main(argv=None) -> int:
         if bar is None:
             for other in bars.values():
                 other.close()
-            unit = "run" if stage == "simulate" else "resample"
+            unit = "resample" if stage == "bootstrap" else "run"
             bar = bars[stage] = tqdm(total=total, desc=stage, unit=unit, leave=False)
         bar.update(done - bar.n)
 
@@ -115,6 +130,14 @@ def main(argv=None) -> int:
     print(f"normalised risk < {config.low_risk_threshold:g}: {share:.1%} of traversals "
           f"(paper ~92%); spikes >= {config.spike_factor:g}x path mean: "
           f"{', '.join(s['traversal'] for s in result.spikes) or 'none'}")
+    if result.driving is not None:
+        n = result.driving.stats[config.driver].runs
+        print(f"chosen traversals driven ({len(result.driving.chosen)} traversals, {n} runs):")
+        for name, st in result.driving.stats.items():
+            print(f"  {name:<4}: {st.collisions} collisions, {st.near_misses} near misses, "
+                  f"{st.speeding} speeding, {st.timeouts} time-outs, mean travel time "
+                  f"{st.mean_duration_s:.1f} s, mean risk ${st.mean_risk:,.0f}  (paper: 0 "
+                  "collisions)")
     print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items()))
     print(f"wrote {out}/report.md and the tables and figures beside it")
     return 0

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from bn.accident import WEATHERS
+from eval.drivers import DRIVERS, resolve_checkpoint
 
 # A temperate city's climate (share of days): used when weather = "climate". The default is a
 # fixed clear sky instead, because the paper keeps Weather constant over all traversals, so that
@@ -37,6 +38,13 @@ class ExperimentConfig:
     spike_factor: float = 2.0  # a spike: risk >= this x its path's mean
     low_risk_threshold: float = 0.03  # the paper's normalised-risk threshold
     chunk_size: int = 1024  # Monte Carlo runs per compiled batch (memory bound)
+    driver: str = "dqn"  # who drives the chosen traversals (compared with the other driver)
+    checkpoint: str | None = None  # controller weights for "dqn" (default: the shipped one)
+    risk_driver: str = "rule"  # who drives the Monte Carlo runs of the risk table
+    drive: bool = True  # drive the chosen traversals after the decisions
+    # Runs per chosen traversal to drive (the first ones of the risk table's, <= runs). On a
+    # 2-core CPU the Q-network costs ~10x the rule per frame; 100 = every run, as in the paper.
+    drive_runs: int = 20
     extra: dict = field(default_factory=dict)  # free-form notes carried into the report
 
     def __post_init__(self):
@@ -63,6 +71,15 @@ def validate(c: ExperimentConfig) -> None:
     _positive_int("--runs", c.runs)
     _positive_int("--bootstrap", c.bootstrap)
     _positive_int("--chunk-size", c.chunk_size)
+    _positive_int("--drive-runs", c.drive_runs)
+    for opt, name in (("--driver", c.driver), ("--risk-driver", c.risk_driver)):
+        if name not in DRIVERS:
+            raise ConfigError(f"{opt}: unknown driver {name!r}; expected one of {list(DRIVERS)}")
+    if c.checkpoint is not None:
+        try:
+            resolve_checkpoint(c.checkpoint)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     if not isinstance(c.seed, int) or isinstance(c.seed, bool) or c.seed < 0:
         raise ConfigError(f"--seed: must be a non-negative integer (got {c.seed!r})")
     if c.weather != "climate" and c.weather not in WEATHERS:

@@ -19,9 +19,12 @@ from bn import accident as acc
 from crowdsim.demand import DAYS, TIMES
 from eval import loo
 from eval.config import ExperimentConfig
+from eval.drivers import make_driver
+from eval.driving import DrivingResult, chosen_traversals, driving_stats, subgrid, take_runs
 from eval.loss import LifeLoss
 from eval.risk import draw_weather, normalise_by_path, per_run_risk, summarise, traversal_states
 
+SPEED_LIMIT = crowdsim.VehicleParams().speed_limit  # m/s
 Progress = Callable[[str, int, int], None]
 
 
@@ -42,6 +45,7 @@ class ExperimentResult:
     accuracy: dict  # experiment -> {"accuracy", "ci_low", "ci_high", "folds"}
     runs_curve: dict  # n_runs -> experiment -> {"accuracy", "ci_low", "ci_high"}
     spikes: list  # dicts: traversal label, normalised risk, ratio to path mean, drivers
+    driving: DrivingResult | None = None  # the chosen traversals driven by each driver
     timings: dict = field(default_factory=dict)  # stage -> seconds
 
     @property
@@ -73,7 +77,10 @@ def run_experiment(
     driver=None,
     loss=None,
 ) -> ExperimentResult:
-    """Run the paper's experiment with `config`; `progress(stage, done, total)` reports work."""
+    """Run the paper's experiment with `config`; `progress(stage, done, total)` reports work.
+
+    `driver` overrides ``config.risk_driver`` for the risk table (any crowdsim driver).
+    """
     timings: dict = {}
     say = progress or (lambda stage, done, total: None)
     with _stage(timings, "load"):
@@ -83,6 +90,8 @@ def run_experiment(
         table = acc.accident_table(net, dtype=np.float32)
         grid = crowdsim.traversal_grid(town)
         loss = loss or LifeLoss(config.w1_dollars)
+        if driver is None:
+            driver = make_driver(config.risk_driver, config.checkpoint)
     key = jax.random.key(config.seed)
     with _stage(timings, "simulate"):
         sim = crowdsim.simulate_traversals(
@@ -124,10 +133,37 @@ def run_experiment(
                 for e in loo.EXPERIMENTS
             }
     spikes = find_spikes(town, demand, grid, risk_norm, config.spike_factor)
+    driving = None
+    if config.drive:
+        with _stage(timings, "drive"):
+            chosen = chosen_traversals(folds, shape)
+            sub = subgrid(grid, chosen)
+            n_drive = min(config.drive_runs, config.runs)
+
+            def risk_of(s):
+                return np.asarray(per_run_risk(s.near_counts, s.valid, night[chosen],
+                                               weekday[chosen], weather[chosen, :n_drive],
+                                               table, loss))
+
+            stats = {}
+            other = "rule" if config.driver == "dqn" else "dqn"
+            for name in (config.driver, other):
+                if name == config.risk_driver:  # the risk table's own runs: same keys
+                    s = take_runs(sim, chosen, n_drive, sub)
+                else:
+                    s = crowdsim.simulate_traversals(
+                        jax.random.fold_in(key, 0), town, sub, n_drive, demand=demand,
+                        driver=make_driver(name, config.checkpoint),
+                        chunk_size=config.chunk_size, traversal_ids=chosen,
+                        progress=lambda d, t, n=name: say(f"drive ({n})", d, t),
+                    )
+                stats[name] = driving_stats(name, s, risk_of(s), SPEED_LIMIT)
+            driving = DrivingResult(chosen=chosen, labels=[grid.label(int(t)) for t in chosen],
+                                    stats=stats, primary=config.driver)
     return ExperimentResult(
         config=config, town=town, demand=demand, sim=sim, weather=weather, run_risk=run_risk,
         risk_mean=risk_mean, risk_se=risk_se, risk_normalized=risk_norm, folds=folds,
-        accuracy=accuracy, runs_curve=curve, spikes=spikes, timings=timings,
+        accuracy=accuracy, runs_curve=curve, spikes=spikes, driving=driving, timings=timings,
     )
 
 

@@ -157,14 +157,8 @@ def report_markdown(result) -> str:
             lines.append(f"(Not run: {', '.join(map(str, skipped))} runs; "
                          f"use `--runs {max(skipped)}` for them.)")
         lines += ["", "![accuracy against runs](accuracy_vs_runs.png)", ""]
-    sim = result.sim
-    lines += ["## Driving", "",
-              f"Rule-based driver: {int(sim.collisions.sum())} collisions in "
-              f"{sim.collisions.size} runs ({np.mean(sim.collisions > 0):.1%} of runs with one), "
-              f"{int(sim.stalled.sum())} runs stalled at the horizon; mean duration "
-              f"{sim.duration_s.mean():.1f} s. (The paper drove with its trained controller and "
-              "saw zero collisions; the learned driver is a later step.)", "",
-              "## Where we agree with the paper and where we differ", ""]
+    lines += driving_section(result)
+    lines += ["## Where we agree with the paper and where we differ", ""]
     lines += _discussion(result, share, both, missed, extra)
     lines += ["", "## Resolved configuration", "", "```json",
               json.dumps(c.to_dict(), indent=2), "```", "",
@@ -173,6 +167,51 @@ def report_markdown(result) -> str:
               "|" + "---|" * len(result.timings),
               "| " + " | ".join(f"{v:.1f}" for v in result.timings.values()) + " |", ""]
     return "\n".join(lines)
+
+
+DRIVER_NAMES = {"dqn": "learned controller (Double DQN/PER)", "rule": "rule-based (TTC)"}
+
+
+def driving_section(result) -> list[str]:
+    """Markdown lines: the risk table's driver, and the chosen traversals driven by both."""
+    c, sim = result.config, result.sim
+    lines = ["## Driving", "",
+             f"The risk table's {sim.collisions.size} runs were driven by the "
+             f"{DRIVER_NAMES.get(c.risk_driver, c.risk_driver)} driver: "
+             f"{int(sim.collisions.sum())} collisions ({np.mean(sim.collisions > 0):.1%} of runs "
+             f"with one), {int(sim.stalled.sum())} runs timed out; mean duration "
+             f"{sim.duration_s.mean():.1f} s.", ""]
+    d = result.driving
+    if d is None:
+        return lines + ["(The chosen traversals were not driven: `--no-drive`.)", ""]
+    order = [d.primary] + [k for k in d.stats if k != d.primary]
+    lines += ["### The chosen traversals, driven (paper: zero collisions)", "",
+              f"The {len(d.chosen)} distinct traversals chosen by the leave-one-out decisions, "
+              f"each driven for the first {d.stats[d.primary].runs // max(len(d.chosen), 1)} "
+              "of its "
+              f"{c.runs} Monte Carlo runs (`--drive-runs`) by each driver, on the same runs "
+              "(same keys, so the same crowds at the start).", "",
+              "| driver | runs | collisions | runs with a collision | near misses (< 1 m) | "
+              "speeding runs (> 10 m/s) | time-outs | mean travel time (s) | mean risk ($) |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for k in order:
+        st = d.stats[k]
+        lines.append(f"| {DRIVER_NAMES.get(k, k)} | {st.runs} | {st.collisions} | "
+                     f"{st.runs_with_collision} | {st.near_misses} | {st.speeding} | "
+                     f"{st.timeouts} | {st.mean_duration_s:.1f} | {st.mean_risk:,.0f} |")
+    lines.append("| paper (its trained controller) | 147 x 100 | 0 | 0 | - | - | - | - | - |")
+    if len(order) == 2:
+        a, b = (d.stats[k] for k in order)
+        ratio = a.risk / np.maximum(b.risk, 1e-12)
+        lines += ["", f"Risk of the chosen traversals with the {a.driver} driver relative to "
+                  f"the {b.driver} driver: mean {a.mean_risk / max(b.mean_risk, 1e-12):.3f}x, "
+                  f"per traversal {ratio.min():.3f}x to {ratio.max():.3f}x. The risk counts "
+                  "the pedestrians within 20 m each second, so a slower driver accumulates more "
+                  "risk on the same crowd. Decisions change with the driver only through the "
+                  f"risk table: this one was driven by the {c.risk_driver} driver "
+                  f"(`--risk-driver {'dqn' if c.risk_driver == 'rule' else 'rule'}` "
+                  "recomputes it with the other one)."]
+    return lines + [""]
 
 
 def _discussion(result, share, both, missed, extra) -> list[str]:
@@ -237,6 +276,8 @@ def write_outputs(result, out_dir: str | Path) -> dict[str, Path]:
         "spikes.json": json.dumps(result.spikes, indent=2),
         "config.json": json.dumps(result.config.to_dict(), indent=2),
     }
+    if result.driving is not None:
+        files["driving.json"] = json.dumps(result.driving.to_dict(), indent=2)
     written = {}
     for name, text in files.items():
         write_text(out / name, text)

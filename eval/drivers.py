@@ -1,0 +1,83 @@
+"""Drivers of the town traversals: the rule-based one and the trained Double DQN controller.
+
+Both are ``crowdsim`` drivers, plain ``DriverInput -> i32[]`` action functions that the Monte
+Carlo engine calls once per frame and per run (it vmaps them over runs). The DQN driver sees the
+town exactly as the controller saw its intersections: the ego-centric 40 x 30 grid of
+:mod:`crowdsim.observation` (occupancy, relative speed, relative heading of the pedestrians)
+and the ego speed, and picks one of the same four throttle actions; steering still follows the
+path's waypoints (pure pursuit). It knows nothing of the town's turns or speed advice.
+
+``make_driver("rule")`` / ``make_driver("dqn", checkpoint=None)``: the shipped controller by
+default, or a ``controller.msgpack`` file (or a folder holding one) written by ``python -m
+train``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from crowdsim.driver import DriverInput, make_rule_based_driver
+from crowdsim.observation import ObsConfig, footprint_mask, observe
+from crowdsim.rollout import SimConfig
+
+DRIVERS = ("rule", "dqn")
+
+
+@dataclass(frozen=True, eq=False)
+class DqnDriver:
+    """The greedy action of a trained Q-network on the town's ego-centric grid.
+
+    Hashed by identity: the engine compiles once per driver object, with the weights baked in.
+    """
+
+    controller: object  # train.controller.Controller
+    obs_config: ObsConfig
+    footprint: np.ndarray  # bool[rows, cols], the ego's cells of layer 0
+    name: str = "dqn"
+
+    def __call__(self, view: DriverInput) -> jax.Array:
+        obs = observe(view.car, view.peds, self.obs_config, self.footprint)
+        return self.controller.act(obs)
+
+
+def resolve_checkpoint(checkpoint: str | Path | None) -> Path | None:
+    """The controller weights file for ``--checkpoint`` (a file, or a folder holding
+    ``controller.msgpack``); None for the shipped controller. Raises ValueError naming it."""
+    if checkpoint is None:
+        return None
+    path = Path(checkpoint)
+    if path.is_dir():
+        path = path / "controller.msgpack"
+    if not path.is_file():
+        raise ValueError(f"--checkpoint: no controller weights at {str(path)!r}")
+    if not path.with_suffix(".json").is_file():
+        raise ValueError(
+            f"--checkpoint: {str(path)!r} has no description {path.stem}.json beside it"
+        )
+    return path
+
+
+def make_dqn_driver(checkpoint=None, config: SimConfig | None = None,
+                    obs_config: ObsConfig | None = None) -> DqnDriver:
+    """The DQN driver of the controller at `checkpoint` (default: the shipped one)."""
+    from train.controller import load_controller
+
+    config = config or SimConfig()
+    obs_config = obs_config or ObsConfig()
+    controller = load_controller(resolve_checkpoint(checkpoint))
+    footprint = footprint_mask(obs_config, config.vehicle.length_m, config.vehicle.width_m)
+    return DqnDriver(controller=controller, obs_config=obs_config, footprint=footprint)
+
+
+def make_driver(name: str, checkpoint=None, config: SimConfig | None = None):
+    """The driver called `name` ("rule" or "dqn"); `checkpoint` only for "dqn"."""
+    if name not in DRIVERS:
+        raise ValueError(f"--driver: unknown driver {name!r}; expected one of {list(DRIVERS)}")
+    config = config or SimConfig()
+    if name == "rule":
+        return make_rule_based_driver(config.rule_driver, config.vehicle)
+    return make_dqn_driver(checkpoint, config)
