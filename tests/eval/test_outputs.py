@@ -21,6 +21,10 @@ from eval.config import ConfigError
         (["--bn", "/no/such.bif"], "--bn"),
         (["--town", "/no/such.json"], "--town"),
         (["--bootstrap", "0"], "--bootstrap"),
+        (["--driver", "human"], "--driver"),
+        (["--risk-driver", "dqn2"], "--risk-driver"),
+        (["--drive-runs", "0"], "--drive-runs"),
+        (["--checkpoint", "/no/such/controller.msgpack"], "--checkpoint"),
     ],
 )
 def test_bad_options_name_the_option(argv, fragment):
@@ -84,3 +88,16 @@ def test_end_to_end_outputs_exist_and_parse(tmp_path):
         with Image.open(out / png) as im:
             assert im.size[0] > 300
     assert json.loads((out / "config.json").read_text())["runs"] == 2
+    # The chosen traversals were driven by both drivers, on every one of their runs.
+    driving = json.loads((out / "driving.json").read_text())
+    chosen = set()
+    for f in folds:
+        cell = {a: f[a] for a in ("path", "day", "time")} | {f["experiment"]: f["predicted"]}
+        chosen.add(f"{cell['path']} {cell['day']} {cell['time']}")
+    assert set(driving["chosen"]) == chosen
+    assert driving["primary"] == "dqn" and set(driving["drivers"]) == {"dqn", "rule"}
+    for stats in driving["drivers"].values():
+        assert stats["runs"] == 2 * len(chosen)
+        assert 0 <= stats["timeouts"] <= stats["runs"]
+        assert 0 <= stats["runs_with_collision"] <= min(stats["collisions"], stats["runs"])
+    assert "zero collisions" in report

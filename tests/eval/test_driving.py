@@ -1,0 +1,102 @@
+"""Driving the decisions: the chosen traversals, the driver interface, same runs for a subset."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import crowdsim
+from crowdsim.driver import DriverInput
+from crowdsim.rollout import SimConfig, build_world, init_run
+from eval import loo
+from eval.drivers import DqnDriver, make_driver, resolve_checkpoint
+from eval.driving import chosen_traversals, driving_stats, subgrid, take_runs
+
+
+def test_chosen_traversals_of_a_hand_made_cube():
+    # Path 1 is least risky everywhere except (day 0, time 0), where path 2 is; day 3 and
+    # time 5 are least risky for every path.
+    cube = np.ones((3, 7, 7))
+    cube[0] += 1.0
+    cube[2] += 0.5
+    cube[2, 0, 0] = 0.1
+    cube[:, 3, :] -= 0.25
+    cube[:, :, 5] -= 0.25
+    folds = {e: loo.leave_one_out(cube, e) for e in loo.EXPERIMENTS}
+    chosen = chosen_traversals(folds, cube.shape)
+    cells = {tuple(int(i) for i in np.unravel_index(t, cube.shape)) for t in chosen}
+    # which path?: every (day, time) fold predicts path 1 (mean over the others).
+    expected = {(1, d, h) for d in range(7) for h in range(7)}
+    expected |= {(p, 3, h) for p in range(3) for h in range(7)}  # which day?: day 3
+    expected |= {(p, d, 5) for p in range(3) for d in range(7)}  # which time?: time 5
+    assert cells == expected
+    assert list(chosen) == sorted(chosen)
+
+
+@pytest.fixture(scope="module")
+def batch_view():
+    town = crowdsim.load_town()
+    config = SimConfig()
+    world = build_world(town, crowdsim.load_demand(), config)
+    keys = jax.random.split(jax.random.key(3), 8)
+    car, peds, route = jax.vmap(lambda k: init_run(k, 0, 4, 5, world))(keys)  # A Fri 17:00
+    return DriverInput(car=car, route=route, peds=peds)
+
+
+@pytest.mark.parametrize("name", ["rule", "dqn"])
+def test_drivers_give_valid_actions_for_a_batch(name, batch_view):
+    driver = make_driver(name)
+    actions = jax.jit(jax.vmap(driver))(batch_view)
+    assert actions.shape == (8,) and actions.dtype == jnp.int32
+    assert bool(jnp.all((actions >= 0) & (actions < 4)))
+
+
+def test_dqn_driver_loads_the_shipped_controller_and_acts_greedily(batch_view):
+    driver = make_driver("dqn")
+    assert isinstance(driver, DqnDriver)
+    from crowdsim.observation import observe
+
+    obs = jax.vmap(lambda c, p: observe(c, p, driver.obs_config, driver.footprint))(
+        batch_view.car, batch_view.peds)
+    q = driver.controller.q_values(obs)
+    np.testing.assert_array_equal(jax.vmap(driver)(batch_view), np.argmax(q, axis=-1))
+
+
+def test_checkpoint_errors_name_the_option(tmp_path):
+    with pytest.raises(ValueError, match="--checkpoint"):
+        resolve_checkpoint(tmp_path)  # a folder without controller.msgpack
+    (tmp_path / "controller.msgpack").write_bytes(b"")
+    with pytest.raises(ValueError, match="--checkpoint.*controller.json"):
+        resolve_checkpoint(tmp_path)
+    with pytest.raises(ValueError, match="--driver"):
+        make_driver("human")
+
+
+def test_a_subset_with_its_traversal_ids_repeats_the_full_grids_runs():
+    town = crowdsim.load_town()
+    grid = crowdsim.traversal_grid(town, paths=["A"], days=["Sun"], times=["07:00", "09:00"])
+    key = jax.random.key(11)
+    full = crowdsim.simulate_traversals(key, town, grid, 3, chunk_size=32)
+    idx = np.array([1])
+    sub = crowdsim.simulate_traversals(key, town, subgrid(grid, idx), 3, chunk_size=32,
+                                       traversal_ids=idx)
+    picked = take_runs(full, idx, 3, subgrid(grid, idx))
+    for name in ("near_counts", "collisions", "duration_s", "min_gap_m", "n_pedestrians"):
+        np.testing.assert_array_equal(getattr(sub, name), getattr(picked, name))
+    with pytest.raises(ValueError, match="traversal_ids"):
+        crowdsim.simulate_traversals(key, town, grid, 1, traversal_ids=[0])
+
+
+def test_driving_stats_count_by_hand():
+    class Sim:  # two traversals x two runs
+        collisions = np.array([[0, 2], [0, 0]])
+        min_gap_m = np.array([[0.5, -0.1], [3.0, 0.9]])
+        max_speed = np.array([[8.0, 10.5], [9.9, 12.0]])
+        stalled = np.array([[False, False], [True, False]])
+        duration_s = np.array([[100.0, 110.0], [300.0, 90.0]])
+
+    st = driving_stats("x", Sim, np.array([[1.0, 3.0], [5.0, 7.0]]), speed_limit=10.0)
+    assert (st.runs, st.collisions, st.runs_with_collision) == (4, 2, 1)
+    assert (st.near_misses, st.speeding, st.timeouts) == (2, 2, 1)
+    assert st.mean_duration_s == pytest.approx(150.0) and st.mean_risk == pytest.approx(4.0)
+    np.testing.assert_allclose(st.risk, [2.0, 6.0])
