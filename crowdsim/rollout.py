@@ -224,12 +224,30 @@ def start_carry(car: veh_lib.Vehicle, peds: ped_lib.Pedestrians) -> _Carry:
     )
 
 
+def frames_per_decision(driver: Driver, config: SimConfig) -> int:
+    """How many frames the driver holds each action: its ``frames_per_decision`` attribute
+    (a learned controller's decision interval), 1 (every frame) when it has none. Must divide
+    the frame rate, so decisions fall on the same frames of every second."""
+    k = int(getattr(driver, "frames_per_decision", 1))
+    if k < 1 or config.fps % k:
+        raise ValueError(
+            f"driver.frames_per_decision: must divide fps = {config.fps} (got {k!r})"
+        )
+    return k
+
+
 def frame_step(carry: _Carry, route, world: World, driver: Driver, config: SimConfig) -> _Carry:
     """One frame: the driver acts, car and pedestrians move, contacts are counted."""
+    action = driver(DriverInput(car=carry.car, route=route, peds=carry.peds))
+    return frame_step_with_action(carry, action, route, world, config)
+
+
+def frame_step_with_action(carry: _Carry, action, route, world: World,
+                           config: SimConfig) -> _Carry:
+    """One frame with a given action (i32[]): car and pedestrians move, contacts are counted."""
     vp = config.vehicle
     dt = 1.0 / config.fps
     was_arrived = carry.car.arrived
-    action = driver(DriverInput(car=carry.car, route=route, peds=carry.peds))
     car = veh_lib.step(carry.car, veh_lib.throttle_of(action), route, vp, dt)
     peds = ped_lib.step(carry.peds, world.points, world.n_points, dt)
     if config.pedestrians_yield:
@@ -304,10 +322,21 @@ def _lane_second(lane: _Lane, world: World, *, driver, config) -> _Lane:
     near = lane.near.at[lane.sec].set(jnp.sum(inside, dtype=jnp.int32), mode="drop")
     valid = lane.valid.at[lane.sec].set(True, mode="drop")
 
-    def frame(c, _):
-        return frame_step(c, route, world, driver, config), None
+    hold = frames_per_decision(driver, config)
+    if hold == 1:
+        def frame(c, _):
+            return frame_step(c, route, world, driver, config), None
 
-    carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
+        carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
+    else:  # one decision, then `hold` frames with that action
+        def decision(c, _):
+            action = driver(DriverInput(car=c.car, route=route, peds=c.peds))
+            c, _ = jax.lax.scan(
+                lambda c2, _: (frame_step_with_action(c2, action, route, world, config), None),
+                c, None, length=hold)
+            return c, None
+
+        carry, _ = jax.lax.scan(decision, carry, None, length=config.fps // hold)
     new = lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
     live = lane.live
     return jax.tree.map(lambda old, nw: jnp.where(live, nw, old), lane, new)

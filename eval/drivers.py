@@ -39,6 +39,11 @@ class DqnDriver:
     footprint: np.ndarray  # bool[rows, cols], the ego's cells of layer 0
     name: str = "dqn"
 
+    @property
+    def frames_per_decision(self) -> int:
+        """Frames each action is held: the decision interval the controller was trained with."""
+        return int(getattr(self.controller, "action_repeat", 1))
+
     def __call__(self, view: DriverInput) -> jax.Array:
         obs = observe(view.car, view.peds, self.obs_config, self.footprint)
         return self.controller.act(obs)

@@ -175,3 +175,45 @@ def test_sharded_over_four_host_devices_equals_one_device(small, tmp_path):
     sharded = np.load(tmp_path / "sharded.npz")
     for f in FIELDS:
         assert np.array_equal(sharded[f], getattr(res, f)), f
+
+
+class _HeldDriver:
+    """The rule driver deciding only every `frames_per_decision` frames (hashable)."""
+
+    def __init__(self, frames_per_decision):
+        self.frames_per_decision = frames_per_decision
+        self.rule = crowdsim.make_rule_based_driver()
+
+    def __call__(self, view):
+        return self.rule(view)
+
+
+def test_a_decision_interval_holds_each_action_for_its_frames(town):
+    """With frames_per_decision = 3 the engine equals a hand-written loop that decides on
+    frames 0, 3, 6, ... and holds the action; it differs from deciding every frame."""
+    config = rollout.SimConfig()
+    world = rollout.build_world(town, crowdsim.load_demand(), config)
+    held = _HeldDriver(3)
+    key = rollout.run_keys(jax.random.key(4), np.array([0]), np.array([0]))[0]
+    car, peds, route = rollout.init_run(key, 0, 4, 5, world)  # A Fri 17:00: crowds
+    lane = rollout._init_lane(key, 0, 4, 5, world, n_slots=288, n_seconds=400)
+    engine = jax.jit(lambda ln: rollout._lane_second(ln, world, driver=held, config=config))
+    step = jax.jit(lambda c, a: rollout.frame_step_with_action(c, a, route, world, config))
+    decide = jax.jit(lambda c: held(crowdsim.DriverInput(car=c.car, route=route, peds=c.peds)))
+    carry = lane.carry
+    for _ in range(4):  # four seconds
+        lane = engine(lane)
+        for frame in range(config.fps):
+            if frame % 3 == 0:
+                action = decide(carry)
+            carry = step(carry, action)
+    for a, b in zip(jax.tree.leaves(lane.carry), jax.tree.leaves(carry)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    every = jax.jit(lambda ln: rollout._lane_second(
+        ln, world, driver=crowdsim.make_rule_based_driver(), config=config))
+    lane1 = rollout._init_lane(key, 0, 4, 5, world, n_slots=288, n_seconds=400)
+    for _ in range(4):
+        lane1 = every(lane1)
+    assert not np.array_equal(np.asarray(lane1.carry.car.pos), np.asarray(lane.carry.car.pos))
+    with pytest.raises(ValueError, match="frames_per_decision"):
+        rollout.frames_per_decision(_HeldDriver(4), config)
