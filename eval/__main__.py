@@ -41,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="who drives the Monte Carlo runs of the risk table: rule or dqn")
     ap.add_argument("--drive-runs", type=int, default=d.drive_runs,
                     help="runs per chosen traversal to drive (the first ones; at most --runs)")
+    ap.add_argument("--compare-risk", action="store_true",
+                    help="drive every traversal with the other driver too (--drive-runs runs) "
+                         "and redo the decisions from its risk")
     ap.add_argument("--no-drive", action="store_true",
                     help="skip driving the chosen traversals")
     return ap
@@ -57,6 +60,7 @@ def config_from_args(argv=None) -> ExperimentConfig:
         out_dir=str(a.out), bootstrap=a.bootstrap, chunk_size=a.chunk_size,
         driver=a.driver, checkpoint=None if a.checkpoint is None else str(a.checkpoint),
         risk_driver=a.risk_driver, drive=not a.no_drive, drive_runs=a.drive_runs,
+        compare_risk=a.compare_risk,
     )
 
 

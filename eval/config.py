@@ -45,6 +45,9 @@ class ExperimentConfig:
     # Runs per chosen traversal to drive (the first ones of the risk table's, <= runs). On a
     # 2-core CPU the Q-network costs ~10x the rule per frame; 100 = every run, as in the paper.
     drive_runs: int = 20
+    # Also drive EVERY traversal with the other driver (drive_runs runs each) and make the
+    # decisions again from its risk: how much the driver changes risk and decisions.
+    compare_risk: bool = False
     extra: dict = field(default_factory=dict)  # free-form notes carried into the report
 
     def __post_init__(self):

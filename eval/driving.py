@@ -100,7 +100,34 @@ class DrivingResult:
     labels: list  # "A Mon 07:00" per chosen traversal
     stats: dict  # driver name -> DrivingStats
     primary: str  # the driver that drives the decisions (--driver)
+    comparison: dict | None = None  # compare_decisions() of both drivers (--compare-risk)
 
     def to_dict(self) -> dict:
         return {"chosen": self.labels, "primary": self.primary,
-                "drivers": {k: s.to_dict() for k, s in self.stats.items()}}
+                "drivers": {k: s.to_dict() for k, s in self.stats.items()},
+                "comparison": self.comparison}
+
+
+def compare_decisions(run_risk: dict, shape) -> dict:
+    """How the driver changes risk and decisions, from the same runs driven by each driver.
+
+    `run_risk`: driver -> f[T, R] dollars (every traversal of the grid, the same R runs).
+    Returns {"drivers": [a, b], "risk_ratio": {path index -> mean risk b / a}, "experiments":
+    {experiment -> {"accuracy": {a: .., b: ..}, "changed": folds whose predicted option differs,
+    "folds": n}}}.
+    """
+    (a, ra), (b, rb) = run_risk.items()
+    cube_a = np.asarray(ra, np.float64).mean(axis=1).reshape(shape)
+    cube_b = np.asarray(rb, np.float64).mean(axis=1).reshape(shape)
+    out = {"drivers": [a, b],
+           "risk_ratio": [float(cube_b[p].mean() / max(cube_a[p].mean(), 1e-12))
+                          for p in range(shape[0])],
+           "experiments": {}}
+    for e in loo.EXPERIMENTS:
+        fa, fb = loo.leave_one_out(cube_a, e), loo.leave_one_out(cube_b, e)
+        out["experiments"][e] = {
+            "accuracy": {a: fa.accuracy, b: fb.accuracy},
+            "changed": int(np.sum(fa.predicted != fb.predicted)),
+            "folds": int(len(fa.predicted)),
+        }
+    return out

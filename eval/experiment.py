@@ -7,6 +7,7 @@ adds progress bars and writes the outputs through :mod:`eval.report`.
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,7 +21,14 @@ from crowdsim.demand import DAYS, TIMES
 from eval import loo
 from eval.config import ExperimentConfig
 from eval.drivers import make_driver
-from eval.driving import DrivingResult, chosen_traversals, driving_stats, subgrid, take_runs
+from eval.driving import (
+    DrivingResult,
+    chosen_traversals,
+    compare_decisions,
+    driving_stats,
+    subgrid,
+    take_runs,
+)
 from eval.loss import LifeLoss
 from eval.risk import draw_weather, normalise_by_path, per_run_risk, summarise, traversal_states
 
@@ -136,35 +144,59 @@ def run_experiment(
     driving = None
     if config.drive:
         with _stage(timings, "drive"):
-            chosen = chosen_traversals(folds, shape)
-            sub = subgrid(grid, chosen)
-            n_drive = min(config.drive_runs, config.runs)
-
-            def risk_of(s):
-                return np.asarray(per_run_risk(s.near_counts, s.valid, night[chosen],
-                                               weekday[chosen], weather[chosen, :n_drive],
-                                               table, loss))
-
-            stats = {}
-            other = "rule" if config.driver == "dqn" else "dqn"
-            for name in (config.driver, other):
-                if name == config.risk_driver:  # the risk table's own runs: same keys
-                    s = take_runs(sim, chosen, n_drive, sub)
-                else:
-                    s = crowdsim.simulate_traversals(
-                        jax.random.fold_in(key, 0), town, sub, n_drive, demand=demand,
-                        driver=make_driver(name, config.checkpoint),
-                        chunk_size=config.chunk_size, traversal_ids=chosen,
-                        progress=lambda d, t, n=name: say(f"drive ({n})", d, t),
-                    )
-                stats[name] = driving_stats(name, s, risk_of(s), SPEED_LIMIT)
-            driving = DrivingResult(chosen=chosen, labels=[grid.label(int(t)) for t in chosen],
-                                    stats=stats, primary=config.driver)
+            risk_of = functools.partial(_run_risk, night=night, weekday=weekday,
+                                        weather=weather, table=table, loss=loss)
+            driving = drive_decisions(config, jax.random.fold_in(key, 0), town, demand, sim,
+                                      run_risk, folds, risk_of, say)
     return ExperimentResult(
         config=config, town=town, demand=demand, sim=sim, weather=weather, run_risk=run_risk,
         risk_mean=risk_mean, risk_se=risk_se, risk_normalized=risk_norm, folds=folds,
         accuracy=accuracy, runs_curve=curve, spikes=spikes, driving=driving, timings=timings,
     )
+
+
+def _run_risk(s, idx, *, night, weekday, weather, table, loss) -> np.ndarray:
+    """f32[T, R] dollars of the runs of simulation `s`, whose traversals are `idx` of the grid."""
+    n = s.collisions.shape[1]
+    return np.asarray(per_run_risk(s.near_counts, s.valid, night[idx], weekday[idx],
+                                   weather[idx, :n], table, loss))
+
+
+def drive_decisions(config, sim_key, town, demand, sim, run_risk, folds, risk_of,
+                    say) -> DrivingResult:
+    """Drive the chosen traversals with both drivers on the same runs (see eval.driving).
+
+    The risk table's driver reuses the table's own runs. With ``config.compare_risk`` the other
+    driver drives every traversal (``drive_runs`` runs each) and the leave-one-out decisions are
+    made again from its risk, beside the table driver's decisions from the same runs.
+    """
+    grid = sim.grid
+    shape = (len(town.paths), len(DAYS), len(TIMES))
+    chosen = chosen_traversals(folds, shape)
+    sub = subgrid(grid, chosen)
+    n_drive = min(config.drive_runs, config.runs)
+    everything = np.arange(len(grid))
+    stats, comparison = {}, None
+    other = "rule" if config.driver == "dqn" else "dqn"
+    for name in (config.driver, other):
+        if name == config.risk_driver:  # the risk table's own runs: same keys
+            s = take_runs(sim, chosen, n_drive, sub)
+        else:
+            idx = everything if config.compare_risk else chosen
+            s = crowdsim.simulate_traversals(
+                sim_key, town, subgrid(grid, idx), n_drive, demand=demand,
+                driver=make_driver(name, config.checkpoint), chunk_size=config.chunk_size,
+                traversal_ids=idx, progress=lambda d, t, n=name: say(f"drive ({n})", d, t),
+            )
+            if config.compare_risk:
+                other_risk = risk_of(s, everything)
+                comparison = compare_decisions(
+                    {config.risk_driver: run_risk[:, :n_drive], name: other_risk}, shape)
+                comparison["runs"] = n_drive
+                s = take_runs(s, chosen, n_drive, sub)
+        stats[name] = driving_stats(name, s, risk_of(s, chosen), SPEED_LIMIT)
+    return DrivingResult(chosen=chosen, labels=[grid.label(int(t)) for t in chosen],
+                         stats=stats, primary=config.driver, comparison=comparison)
 
 
 def find_spikes(town, demand, grid, risk_norm: np.ndarray, factor: float) -> list[dict]:

@@ -210,8 +210,26 @@ def driving_section(result) -> list[str]:
                   "risk on the same crowd. Decisions change with the driver only through the "
                   f"risk table: this one was driven by the {c.risk_driver} driver "
                   f"(`--risk-driver {'dqn' if c.risk_driver == 'rule' else 'rule'}` "
-                  "recomputes it with the other one)."]
+                  "recomputes it with the other one; `--compare-risk` redoes the decisions "
+                  "with both)."]
+    if d.comparison is not None:
+        lines += _comparison_lines(d.comparison, result.town.path_names)
     return lines + [""]
+
+
+def _comparison_lines(comp: dict, path_names) -> list[str]:
+    a, b = comp["drivers"]
+    n = comp.get("runs", "the same")
+    lines = ["", f"### How the driver changes risk and decisions ({a} vs {b}, {n} runs per "
+             "traversal, the same runs)", "",
+             f"Mean risk with the {b} driver / with the {a} driver, per path: "
+             + ", ".join(f"{p} {r:.3f}x" for p, r in zip(path_names, comp["risk_ratio"])) + ".",
+             "", f"| experiment | accuracy ({a}) | accuracy ({b}) | folds whose decision "
+             "changes |", "|---|---|---|---|"]
+    for e, x in comp["experiments"].items():
+        lines.append(f"| which {e}? | {x['accuracy'][a]:.1%} | {x['accuracy'][b]:.1%} | "
+                     f"{x['changed']} of {x['folds']} |")
+    return lines
 
 
 def _discussion(result, share, both, missed, extra) -> list[str]:

@@ -10,7 +10,13 @@ from crowdsim.driver import DriverInput
 from crowdsim.rollout import SimConfig, build_world, init_run
 from eval import loo
 from eval.drivers import DqnDriver, make_driver, resolve_checkpoint
-from eval.driving import chosen_traversals, driving_stats, subgrid, take_runs
+from eval.driving import (
+    chosen_traversals,
+    compare_decisions,
+    driving_stats,
+    subgrid,
+    take_runs,
+)
 
 
 def test_chosen_traversals_of_a_hand_made_cube():
@@ -100,3 +106,27 @@ def test_driving_stats_count_by_hand():
     assert (st.near_misses, st.speeding, st.timeouts) == (2, 2, 1)
     assert st.mean_duration_s == pytest.approx(150.0) and st.mean_risk == pytest.approx(4.0)
     np.testing.assert_allclose(st.risk, [2.0, 6.0])
+
+
+def test_compare_decisions_counts_changed_folds_by_hand():
+    shape = (3, 7, 7)
+    rng = np.random.default_rng(0)
+    base = rng.uniform(1.0, 2.0, shape)
+    base[1] -= 0.9  # path 1 clearly least risky: every "which path?" fold picks it
+    other = base.copy()
+    other[[0, 1]] = other[[1, 0]]  # the other driver makes path 0 the least risky instead
+    runs_a = np.repeat(base.reshape(-1, 1), 2, axis=1)  # two identical runs per traversal
+    runs_b = np.repeat(other.reshape(-1, 1), 2, axis=1) * 3.0
+    comp = compare_decisions({"rule": runs_a, "dqn": runs_b}, shape)
+    assert comp["drivers"] == ["rule", "dqn"]
+    ratios = [other[p].mean() * 3.0 / base[p].mean() for p in range(3)]
+    np.testing.assert_allclose(comp["risk_ratio"], ratios, rtol=1e-12)
+    path = comp["experiments"]["path"]
+    assert path["folds"] == 49 and path["changed"] == 49
+    expected = {e: loo.leave_one_out(c, e).accuracy for e in loo.EXPERIMENTS
+                for c in [base]}
+    for e in loo.EXPERIMENTS:
+        assert comp["experiments"][e]["accuracy"]["rule"] == expected[e]
+    # Identical risk (scaled): no decision changes.
+    same = compare_decisions({"rule": runs_a, "dqn": runs_a * 2.0}, shape)
+    assert all(x["changed"] == 0 for x in same["experiments"].values())
