@@ -1,5 +1,7 @@
 """``python -m eval``: the paper's risk experiment, end to end, on its built-in defaults.
 
+``python -m eval online --help``: offline-only vs online re-planning at the B/C fork.
+
 Simulates every traversal (3 paths x 7 days x 7 times) with Monte Carlo runs, computes its risk
 with the accident network, makes the three leave-one-out decisions and writes risk.csv,
 folds.csv, accuracy.json, report.md, normalized_risk.png and town.png to --out.
@@ -79,6 +81,11 @@ def _check_inputs(config: ExperimentConfig) -> None:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["online"]:  # python -m eval online ...: offline vs online re-planning
+        from eval.online import main as online_main
+
+        return online_main(argv[1:])
     from crowdsim.rollout import use_all_cpu_cores
 
     use_all_cpu_cores()  # before JAX starts its backend: one host device per core
