@@ -64,7 +64,7 @@ def pgmpy_per_query(ve, query: str, rows: list[dict], state: str | None = None):
     return (time.perf_counter() - t) / len(rows), answers
 
 
-def bench_accident(steps: int, sample: int, rng: np.random.Generator) -> None:
+def bench_accident(steps: int, sample: int, rng: np.random.Generator) -> dict:
     from pgmpy.inference import VariableElimination
 
     print(f"\n(a) accident probabilities, {steps:.3g} timesteps")
@@ -129,9 +129,13 @@ def bench_accident(steps: int, sample: int, rng: np.random.Generator) -> None:
     print(f"  ratio pgmpy / bn per query: {t_pg / per_step:.3g}x")
     print(f"  max |P_bn - P_pgmpy| on the sample: {err_p:.2e}; max |risk diff| {err_r:.2e}")
     print(f"  target >= 1e8 / s: {'MET' if rate >= 1e8 else 'NOT MET'}")
+    return {"steps": steps, "table_ms": t_table * 1e3, "compile_ms": t_compile * 1e3,
+            "run_s": t_run, "per_s": rate, "engine_rows": n_eng, "engine_rows_per_s": n_eng / t_eng,
+            "pgmpy_queries": sample, "pgmpy_ms_per_query": t_pg * 1e3,
+            "ratio": t_pg / per_step, "max_err_p": float(err_p), "max_err_risk": float(err_r)}
 
 
-def bench_alarm(rows: int, sample: int, rng: np.random.Generator) -> None:
+def bench_alarm(rows: int, sample: int, rng: np.random.Generator) -> dict:
     from pgmpy.inference import VariableElimination
 
     alarm = Path(__import__("pgmpy").__file__).parent / "utils/example_models/alarm.bif.gz"
@@ -142,7 +146,7 @@ def bench_alarm(rows: int, sample: int, rng: np.random.Generator) -> None:
     model = bn.to_pgmpy(net)
     ve = VariableElimination(model)
     data = bn.forward_sample(net, rows, rng)
-    ratios = []
+    ratios, queries = [], []
     for label, (query, ev_vars) in ALARM_EVIDENCE.items():
         ev = {v: jnp.asarray(data[v]) for v in ev_vars}
         t = time.perf_counter()
@@ -158,12 +162,29 @@ def bench_alarm(rows: int, sample: int, rng: np.random.Generator) -> None:
         per_row = t_run / rows
         ratio = t_pg / per_row
         ratios.append(ratio)
+        queries.append({"evidence": label, "query": query, "first_call_ms": t_first * 1e3,
+                        "us_per_row": per_row * 1e6, "pgmpy_ms_per_query": t_pg * 1e3,
+                        "ratio": ratio, "max_err": float(err)})
         print(f"  P({query} | {label}): plan + compile + first call {t_first * 1e3:.0f} ms; "
               f"{rows} rows in {t_run * 1e3:.2f} ms = {per_row * 1e6:.3f} us per row; "
               f"pgmpy {t_pg * 1e3:.3f} ms per query; ratio {ratio:.3g}x; "
               f"max |diff| {err:.1e} (float32)")
     print(f"  target >= 1000x pgmpy per query: "
           f"{'MET' if min(ratios) >= 1000 else 'NOT MET'} (smallest ratio {min(ratios):.3g}x)")
+    return {"rows": rows, "pgmpy_queries": sample, "queries": queries, "min_ratio": min(ratios)}
+
+
+def run(steps: int = 10_000_000, rows: int = 10_000, sample: int = 200, seed: int = 0) -> dict:
+    """Both measurements, printed as they go; their figures as a dict."""
+    warnings.filterwarnings("ignore", category=FutureWarning)  # pgmpy deprecation notes
+    import pgmpy
+
+    print(f"bn benchmark: jax {jax.__version__} on {jax.devices()[0].platform}, "
+          f"pgmpy {pgmpy.__version__}, numpy {np.__version__}, python {platform.python_version()}, "
+          f"{os.cpu_count()} CPUs, float32 (jax_enable_x64={jax.config.jax_enable_x64})")
+    rng = np.random.default_rng(seed)
+    return {"accident": bench_accident(int(steps), sample, rng),
+            "alarm": bench_alarm(rows, sample, rng), "pgmpy": pgmpy.__version__}
 
 
 def main() -> None:
@@ -173,15 +194,7 @@ def main() -> None:
     ap.add_argument("--sample", type=int, default=200, help="pgmpy queries per measurement")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
-    warnings.filterwarnings("ignore", category=FutureWarning)  # pgmpy deprecation notes
-    import pgmpy
-
-    print(f"bn benchmark: jax {jax.__version__} on {jax.devices()[0].platform}, "
-          f"pgmpy {pgmpy.__version__}, numpy {np.__version__}, python {platform.python_version()}, "
-          f"{os.cpu_count()} CPUs, float32 (jax_enable_x64={jax.config.jax_enable_x64})")
-    rng = np.random.default_rng(a.seed)
-    bench_accident(int(a.steps), a.sample, rng)
-    bench_alarm(a.rows, a.sample, rng)
+    run(a.steps, a.rows, a.sample, a.seed)
 
 
 if __name__ == "__main__":

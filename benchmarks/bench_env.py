@@ -25,9 +25,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 # Expose the CPU cores as separate XLA devices (set before JAX starts), so that a batch can be
 # split over them; a run on one device is unaffected.
-HOST_DEVICES = os.cpu_count() or 1
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                           + f" --xla_force_host_platform_device_count={HOST_DEVICES}").strip()
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
+                               f"device_count={os.cpu_count() or 1}").strip()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -313,6 +313,44 @@ def numpy_rate(params, n_steps: int) -> dict:
     return {"steps": n_steps, "seconds": dt, "env_steps_per_s": n_steps / dt}
 
 
+def run(work: int = 50_000, batches=(1, 64, 1024, 4096), numpy_steps: int = 3000,
+        scenario: str = "intersection-3way") -> dict:
+    """Both measurements, printed as they go; their figures as a dict."""
+    env, params = crowdsim.make(scenario)
+
+    print(f"{scenario}: {params.n_slots} pedestrian slots, grid {params.obs.shape}, "
+          f"{jax.default_backend()} ({os.cpu_count()} CPUs)")
+    same = check_same_model(env, params)
+    print("NumPy port vs JAX env from one state, random actions (worst |difference|): "
+          + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                      for k, v in same.items()))
+    rows = []
+    n_dev = len(jax.devices()) if jax.default_backend() == "cpu" else 1
+    for b in batches:
+        for d in sorted({1, n_dev}):
+            if b % d:
+                continue
+            r = jax_rate(env, params, b, max(50, work // b), devices=d)
+            rows.append(r)
+            print(f"  JAX   B={b:5d} on {d} device(s) {r['env_steps_per_s']:12.4g} env steps/s  "
+                  f"({r['steps']} steps in {r['seconds']:.3f} s, "
+                  f"compile {r['compile_s']:.1f} s)")
+    npr = numpy_rate(params, numpy_steps)
+    print(f"  NumPy 1 env, Python loop  {npr['env_steps_per_s']:10.4g} env steps/s  "
+          f"({npr['steps']} steps in {npr['seconds']:.3f} s)")
+    best = max(rows, key=lambda r: r["env_steps_per_s"])
+    ratio = best["env_steps_per_s"] / npr["env_steps_per_s"]
+    print(f"best JAX (B={best['batch']}, {best['devices']} device(s)) / NumPy = {ratio:.1f}x; "
+          f"target >= 1e5 env steps/s: "
+          f"{'met' if best['env_steps_per_s'] >= 1e5 else 'NOT met'} "
+          f"({best['env_steps_per_s']:.3g})")
+    return {"scenario": scenario, "jax": rows, "numpy": npr, "ratio": ratio, "best": best,
+            "same_model": same, "machine": {"python": platform.python_version(),
+                                            "jax": jax.__version__,
+                                            "backend": jax.default_backend(),
+                                            "cpus": os.cpu_count()}}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=int, default=50_000, help="env steps per timed JAX call "
@@ -322,40 +360,8 @@ def main(argv=None) -> None:
     ap.add_argument("--scenario", default="intersection-3way")
     ap.add_argument("--out", default=None, help="also write the figures as JSON here")
     args = ap.parse_args(argv)
-    env, params = crowdsim.make(args.scenario)
-
-    print(f"{args.scenario}: {params.n_slots} pedestrian slots, grid {params.obs.shape}, "
-          f"{jax.default_backend()} ({os.cpu_count()} CPUs)")
-    same = check_same_model(env, params)
-    print("NumPy port vs JAX env from one state, random actions (worst |difference|): "
-          + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                      for k, v in same.items()))
-    rows = []
-    n_dev = len(jax.devices()) if jax.default_backend() == "cpu" else 1
-    for b in args.batches:
-        for d in sorted({1, n_dev}):
-            if b % d:
-                continue
-            r = jax_rate(env, params, b, max(50, args.work // b), devices=d)
-            rows.append(r)
-            print(f"  JAX   B={b:5d} on {d} device(s) {r['env_steps_per_s']:12.4g} env steps/s  "
-                  f"({r['steps']} steps in {r['seconds']:.3f} s, "
-                  f"compile {r['compile_s']:.1f} s)")
-    npr = numpy_rate(params, args.numpy_steps)
-    print(f"  NumPy 1 env, Python loop  {npr['env_steps_per_s']:10.4g} env steps/s  "
-          f"({npr['steps']} steps in {npr['seconds']:.3f} s)")
-    best = max(rows, key=lambda r: r["env_steps_per_s"])
-    ratio = best["env_steps_per_s"] / npr["env_steps_per_s"]
-    print(f"best JAX (B={best['batch']}, {best['devices']} device(s)) / NumPy = {ratio:.1f}x; "
-          f"target >= 1e5 env steps/s: "
-          f"{'met' if best['env_steps_per_s'] >= 1e5 else 'NOT met'} "
-          f"({best['env_steps_per_s']:.3g})")
+    doc = run(args.work, args.batches, args.numpy_steps, args.scenario)
     if args.out:
-        doc = {"scenario": args.scenario, "jax": rows, "numpy": npr, "ratio": ratio,
-               "same_model": same, "machine": {"python": platform.python_version(),
-                                               "jax": jax.__version__,
-                                               "backend": jax.default_backend(),
-                                               "cpus": os.cpu_count()}}
         write_text(args.out, json.dumps(doc, indent=2) + "\n")
 
 

@@ -98,21 +98,13 @@ def bench_numpy(town, res, n_sample: int) -> dict:
             "pedestrian_steps_per_s": steps / wall, "runs_identical_to_jax": agree}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=100)
-    ap.add_argument("--numpy-runs", type=int, default=6)
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_sim.json"))
-    ap.add_argument("--one-device", action="store_true",
-                    help="do not split the CPU into one JAX device per core")
-    args = ap.parse_args()
-    if not args.one_device:
-        rollout.use_all_cpu_cores()
+def run(n_runs: int = 100, numpy_runs: int = 6) -> dict:
+    """Both measurements, printed as they go; machine, figures, ratio and targets as a dict."""
     town = crowdsim.load_town()
     info = machine()
     print(f"bench_sim on {info['processor']}, {info['cpu_count']} CPUs, jax {info['jax']} "
           f"({info['backend']}: {', '.join(info['devices'])})")
-    j, res = bench_jax(town, args.runs)
+    j, res = bench_jax(town, n_runs)
     print(f"(a) JAX engine: {j['traversals']} traversals x {j['runs']} runs at {j['fps']} FPS, "
           f"{j['mean_pedestrians']:.1f} pedestrians per run on average, "
           f"mean duration {j['mean_duration_s']:.1f} s, {j['stalled_runs']} stalled runs")
@@ -120,7 +112,7 @@ def main() -> None:
           f"+ run {j['run_s']:.1f} s")
     print(f"    {j['pedestrian_steps']:.3e} pedestrian-steps in {j['run_s']:.1f} s = "
           f"{j['pedestrian_steps_per_s']:.3e} pedestrian-steps/s")
-    n = bench_numpy(town, res, args.numpy_runs)
+    n = bench_numpy(town, res, numpy_runs)
     print(f"(b) NumPy baseline: {n['runs']} sampled runs, {n['pedestrian_steps']:.3e} "
           f"pedestrian-steps in {n['run_s']:.1f} s = {n['pedestrian_steps_per_s']:.3e} /s "
           f"({n['runs_identical_to_jax']}/{n['runs']} runs identical to the JAX engine)")
@@ -135,8 +127,21 @@ def main() -> None:
     for name, ok in targets.items():
         verdict = "not measured (needs --runs 100)" if ok is None else ("MET" if ok else "MISSED")
         print(f"    target {name}: {verdict}")
-    write_text(args.out, json.dumps({"machine": info, "jax": j, "numpy": n, "ratio": ratio,
-                                     "targets": targets}, indent=2))
+    return {"machine": info, "jax": j, "numpy": n, "ratio": ratio, "targets": targets}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=100)
+    ap.add_argument("--numpy-runs", type=int, default=6)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_sim.json"))
+    ap.add_argument("--one-device", action="store_true",
+                    help="do not split the CPU into one JAX device per core")
+    args = ap.parse_args()
+    if not args.one_device:
+        rollout.use_all_cpu_cores()
+    doc = run(args.runs, args.numpy_runs)
+    write_text(args.out, json.dumps(doc, indent=2))
     print(f"wrote {args.out}")
 
 

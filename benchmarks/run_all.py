@@ -1,0 +1,314 @@
+"""Every benchmark in one go: simulator, env, BN, trainer and the whole experiment. Not a test.
+
+Runs bench_sim, bench_env and bench_bn in this process (their ``run`` functions), bench_train
+and ``python -m eval`` as subprocesses (timed, their output kept; a failure is recorded, not
+raised), then writes ``benchmarks/results.json`` (machine, jax, devices, date, load average,
+per benchmark: sizes, figures, baseline, ratio, targets met or missed) and
+``benchmarks/results.md`` (the table), both atomically.
+
+Sizes: the default finishes in about 10-15 minutes on a 2-core CPU; ``--quick`` in about 3;
+``--full`` uses the sizes of the issue (147 traversals x 100 runs, the experiment at 100 runs).
+
+Run: .venv/bin/python benchmarks/run_all.py [--quick | --full] [--only sim env bn train eval]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from crowdsim.rollout import use_all_cpu_cores  # noqa: E402  (imports jax, starts no backend)
+
+use_all_cpu_cores()  # before any JAX computation: one host device per core
+
+import jax  # noqa: E402
+
+from crowdsim.atomic import write_text  # noqa: E402
+
+SIZES = {
+    "quick": {
+        "sim": {"n_runs": 5, "numpy_runs": 2},
+        "env": {"work": 20_000, "batches": (64, 1024), "numpy_steps": 1000},
+        "bn": {"steps": 1_000_000, "rows": 2_000, "sample": 50},
+        "train": ["--iterations", "100"],
+        "eval": ["--runs", "5"],
+    },
+    "default": {
+        "sim": {"n_runs": 30, "numpy_runs": 4},
+        "env": {"work": 50_000, "batches": (1, 64, 1024, 4096), "numpy_steps": 3000},
+        "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
+        "train": ["--iterations", "200"],
+        "eval": ["--runs", "20"],
+    },
+    "full": {
+        "sim": {"n_runs": 100, "numpy_runs": 6},
+        "env": {"work": 50_000, "batches": (1, 64, 1024, 4096), "numpy_steps": 3000},
+        "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
+        "train": ["--iterations", "400"],
+        "eval": ["--runs", "100"],
+    },
+}
+ORDER = ("sim", "env", "bn", "train", "eval")
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine() -> dict:
+    return {
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def target(name: str, met) -> dict:
+    return {"target": name, "met": None if met is None else bool(met)}
+
+
+# --------------------------------------------------------------------------------------------
+# One function per benchmark: (sizes, list of table rows); a row holds the headline figure,
+# the baseline measured in the same run, the ratio, the targets and the raw figures.
+# --------------------------------------------------------------------------------------------
+def bench_sim(sizes: dict) -> list[dict]:
+    import bench_sim
+
+    d = bench_sim.run(**sizes)
+    j, n = d["jax"], d["numpy"]
+    return [{
+        "name": "simulator (bench_sim)",
+        "sizes": f"{j['traversals']} traversals x {j['runs']} runs, {j['fps']} FPS; NumPy on "
+                 f"{n['runs']} sampled runs",
+        "figure": f"{j['pedestrian_steps_per_s']:.3g} pedestrian-steps/s ({j['run_s']:.1f} s "
+                  f"after {j['compile_s']:.1f} s compile)",
+        "baseline": f"NumPy, one run at a time: {n['pedestrian_steps_per_s']:.3g} "
+                    "pedestrian-steps/s",
+        "ratio": d["ratio"],
+        "targets": [target(k, v) for k, v in d["targets"].items()],
+        "figures": d,
+    }]
+
+
+def bench_env(sizes: dict) -> list[dict]:
+    import bench_env
+
+    d = bench_env.run(**sizes)
+    b, n = d["best"], d["numpy"]
+    return [{
+        "name": "env (bench_env)",
+        "sizes": f"{d['scenario']}, batches {', '.join(str(x) for x in sizes['batches'])}, "
+                 f"{sizes['work']} env steps per call",
+        "figure": f"{b['env_steps_per_s']:.3g} env steps/s with observations "
+                  f"(B={b['batch']}, {b['devices']} device(s))",
+        "baseline": f"NumPy env in a Python loop: {n['env_steps_per_s']:.4g} env steps/s",
+        "ratio": d["ratio"],
+        "targets": [target(">= 1e5 env steps/s", b["env_steps_per_s"] >= 1e5)],
+        "figures": d,
+    }]
+
+
+def bench_bn(sizes: dict) -> list[dict]:
+    import bench_bn
+
+    d = bench_bn.run(**sizes)
+    a, al = d["accident"], d["alarm"]
+    per_row = [q["us_per_row"] for q in al["queries"]]
+    pg = [q["pgmpy_ms_per_query"] for q in al["queries"]]
+    ratios = [q["ratio"] for q in al["queries"]]
+    return [{
+        "name": "BN: accident probability + risk (bench_bn)",
+        "sizes": f"{a['steps']:.3g} timesteps; pgmpy on {a['pgmpy_queries']}",
+        "figure": f"{a['per_s']:.3g} per s",
+        "baseline": f"pgmpy VariableElimination: {a['pgmpy_ms_per_query']:.3g} ms per query",
+        "ratio": a["ratio"],
+        "targets": [target(">= 1e8 per s", a["per_s"] >= 1e8)],
+        "figures": a,
+    }, {
+        "name": "BN: alarm posteriors (bench_bn)",
+        "sizes": f"{al['rows']} evidence rows, 3/8/14 evidence; pgmpy on {al['pgmpy_queries']}",
+        "figure": f"{min(per_row):.3g}-{max(per_row):.3g} us per row",
+        "baseline": f"pgmpy: {min(pg):.3g}-{max(pg):.3g} ms per query",
+        "ratio": min(ratios),
+        "ratio_range": [min(ratios), max(ratios)],
+        "targets": [target(">= 1000x pgmpy per query", min(ratios) >= 1000)],
+        "figures": al,
+    }]
+
+
+def _subprocess(cmd: list[str], timeout_s: float) -> dict:
+    """Run `cmd` from the repository root; wall time, exit status and the end of its output."""
+    env = dict(os.environ, RISKAWARE_JAX_CACHE="0")  # no compiled programs from earlier runs
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=timeout_s)
+        rc, out = p.returncode, p.stdout + p.stderr
+    except subprocess.TimeoutExpired as e:
+        rc, out = "timeout", f"{e.stdout or ''}{e.stderr or ''}"
+        out = out.decode() if isinstance(out, bytes) else out
+    wall = time.perf_counter() - t0
+    for line in out.strip().splitlines()[-12:]:
+        print(f"    | {line}")
+    return {"command": " ".join(cmd[1:] if cmd[0] == sys.executable else cmd),
+            "returncode": rc, "wall_s": wall, "output_tail": out[-4000:]}
+
+
+def bench_train(args: list[str]) -> list[dict]:
+    out = ROOT / "benchmarks/results/run_all_train.json"
+    out.unlink(missing_ok=True)
+    cmd = [sys.executable, "benchmarks/bench_train.py", *args, "--out", str(out.relative_to(ROOT))]
+    run = _subprocess(cmd, timeout_s=1800)
+    doc = json.loads(out.read_text()) if out.exists() else {}
+    row = {"name": "trainer (bench_train)", "sizes": " ".join(args), "figures": doc,
+           "run": run, "targets": [], "ratio": None}
+    if run["returncode"] != 0 or not doc:
+        row.update(figure=f"failed (exit {run['returncode']})", baseline="",
+                   error=run["output_tail"][-1500:],
+                   targets=[target(">= 10x the plain loop", None)])
+        return [row]
+    jit, plain = doc.get("jitted", {}), doc.get("plain", {})
+    nan = float("nan")
+    ratio = doc.get("ratio", {})
+    ratio = ratio.get("env_steps_per_s") if isinstance(ratio, dict) else ratio
+    row.update(
+        figure=f"{jit.get('env_steps_per_s', nan):.4g} env steps/s, "
+               f"{jit.get('updates_per_s', nan):.3g} updates/s (jitted scan)",
+        baseline=f"plain Python loop of jitted calls: {plain.get('env_steps_per_s', nan):.4g} "
+                 "env steps/s",
+        ratio=ratio,
+        targets=[target(">= 10x the plain loop", None if ratio is None else ratio >= 10)],
+    )
+    return [row]
+
+
+def bench_eval(args: list[str]) -> list[dict]:
+    out = "benchmarks/results/run_all_eval"
+    cmd = [sys.executable, "-m", "eval", *args, "--out", out]
+    run = _subprocess(cmd, timeout_s=3600)
+    ok = run["returncode"] == 0
+    return [{
+        "name": "whole experiment (python -m eval)",
+        "sizes": " ".join(args) + " (147 traversals), compilation included",
+        "figure": f"{run['wall_s']:.0f} s wall" if ok else f"failed (exit {run['returncode']})",
+        "baseline": "", "ratio": None, "run": run, "targets": [],
+        **({} if ok else {"error": run["output_tail"][-1500:]}),
+    }]
+
+
+BENCHES = {"sim": bench_sim, "env": bench_env, "bn": bench_bn, "train": bench_train,
+           "eval": bench_eval}
+
+
+def verdict(t: dict) -> str:
+    return {True: "met", False: "MISSED", None: "not measured"}[t["met"]]
+
+
+def markdown(doc: dict) -> str:
+    m = doc["machine"]
+    la = doc["loadavg_start"]
+    lines = [
+        f"Machine: {m['cpu']}, {m['cpu_count']} CPUs, {m['platform']}; python {m['python']}, "
+        f"jax {m['jax']} ({m['backend']}, {len(m['devices'])} devices). {doc['date']}, "
+        f"`{doc['command']}` ({doc['mode']} sizes), {doc['wall_s'] / 60:.1f} min in all. "
+        f"Load average (1/5/15 min) {la[0]:.2f}/{la[1]:.2f}/{la[2]:.2f} at the start, "
+        f"{'/'.join(f'{x:.2f}' for x in doc['loadavg_end'])} at the end: the machine was "
+        f"shared with other jobs.",
+        "",
+        "| benchmark | sizes | figure | baseline (same run) | ratio | targets |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in doc["benchmarks"]:
+        if r.get("ratio_range"):
+            lo, hi = r["ratio_range"]
+            ratio = f"{lo:.3g}-{hi:.3g}x"
+        else:
+            ratio = "" if r.get("ratio") is None else f"{r['ratio']:.3g}x"
+        targets = "; ".join(f"{t['target']}: {verdict(t)}" for t in r["targets"]) or "-"
+        lines.append(f"| {r['name']} | {r['sizes']} | {r['figure']} | {r['baseline'] or '-'} | "
+                     f"{ratio or '-'} | {targets} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plain(x):
+    """JSON for NumPy scalars and the like."""
+    if hasattr(x, "item"):
+        return x.item()
+    if isinstance(x, (tuple, set)):
+        return list(x)
+    return str(x)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    size = ap.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="small sizes, about 3 minutes")
+    size.add_argument("--full", action="store_true", help="the issue's sizes (long)")
+    ap.add_argument("--only", nargs="+", choices=ORDER, default=list(ORDER))
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks",
+                    help="folder for results.json and results.md")
+    a = ap.parse_args(argv)
+    mode = "quick" if a.quick else "full" if a.full else "default"
+    names = [n for n in ORDER if n in a.only]
+    doc = {"date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+           "command": "python benchmarks/run_all.py" + ("" if mode == "default" else f" --{mode}")
+           + ("" if names == list(ORDER) else " --only " + " ".join(names)),
+           "mode": mode, "machine": machine(), "loadavg_start": list(os.getloadavg()),
+           "benchmarks": []}
+    m = doc["machine"]
+    print(f"run_all ({mode}): {m['cpu']}, {m['cpu_count']} CPUs, jax {m['jax']} on "
+          f"{', '.join(m['devices'])}; load average {doc['loadavg_start'][0]:.2f}")
+    t_all = time.perf_counter()
+    for i, name in enumerate(names, 1):
+        sizes = SIZES[mode][name]
+        print(f"\n[{i}/{len(names)}] {name} {sizes} (load average {os.getloadavg()[0]:.2f})",
+              flush=True)
+        load = os.getloadavg()
+        t0 = time.perf_counter()
+        try:
+            rows = BENCHES[name](sizes)
+        except Exception as e:  # record and go on: one broken benchmark must not hide the rest
+            traceback.print_exc()
+            rows = [{"name": name, "sizes": str(sizes), "figure": f"failed: {e!r}"[:200],
+                     "baseline": "", "ratio": None, "targets": [],
+                     "error": traceback.format_exc()[-1500:]}]
+        wall = time.perf_counter() - t0
+        for r in rows:
+            r.update(key=name, size_args=sizes, wall_s=wall, loadavg_before=list(load))
+        doc["benchmarks"] += rows
+        print(f"[{i}/{len(names)}] {name} done in {wall:.0f} s", flush=True)
+    doc["wall_s"] = time.perf_counter() - t_all
+    doc["loadavg_end"] = list(os.getloadavg())
+    md = markdown(doc)
+    write_text(a.out / "results.json", json.dumps(doc, indent=2, default=_plain) + "\n")
+    write_text(a.out / "results.md", md)
+    print("\n" + md)
+    print(f"wrote {a.out / 'results.json'} and {a.out / 'results.md'} "
+          f"({doc['wall_s'] / 60:.1f} min)")
+
+
+if __name__ == "__main__":
+    main()
