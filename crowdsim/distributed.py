@@ -196,3 +196,64 @@ def simulate_traversals_distributed(
         raise ValueError("process_index, process_count: taken from JAX here (see simulate_share)")
     local = simulate_share(key, town, grid, n_runs, **kwargs)
     return gather(local, n_runs)
+
+
+def main(argv=None) -> None:
+    """``python -m crowdsim.distributed``: the same command on every host (see module doc)."""
+    import argparse
+    import time
+    from pathlib import Path
+
+    from crowdsim.rollout import use_all_cpu_cores
+
+    ap = argparse.ArgumentParser(
+        prog="python -m crowdsim.distributed",
+        description="Monte Carlo runs of the town's traversals split over every process and "
+        "device; process 0 writes the whole result (.npz). Start the same command on every "
+        "host with JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID set (or the "
+        "flags below); with none set it runs as one process.",
+    )
+    ap.add_argument("--runs", type=int, default=100, help="Monte Carlo runs per traversal")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--path", nargs="+", default=None, help="path name(s) (default: all)")
+    ap.add_argument("--day", nargs="+", default=None, help="day(s) (default: all)")
+    ap.add_argument("--time", nargs="+", default=None, help="time(s) (default: all)")
+    ap.add_argument("--out", type=Path, default=Path("results/traversals.npz"))
+    ap.add_argument("--coordinator", default=None, help="host:port of process 0")
+    ap.add_argument("--num-processes", type=int, default=None)
+    ap.add_argument("--process-id", type=int, default=None)
+    a = ap.parse_args(argv)
+    use_all_cpu_cores()  # CPU only: one host device per core (GPUs are used as they are)
+    multi = a.coordinator or a.num_processes or os.environ.get(ENV_COORDINATOR) or any(
+        os.environ.get(v) for v in (ENV_NUM_PROCESSES, ENV_PROCESS_ID)
+    )
+    if multi:
+        initialize(a.coordinator, a.num_processes, a.process_id)
+    import jax
+
+    from crowdsim.atomic import atomic_path
+    from crowdsim.rollout import traversal_grid
+    from crowdsim.town import load_town
+
+    town = load_town()
+    grid = traversal_grid(town, paths=a.path, days=a.day, times=a.time)
+    p, n_proc = jax.process_index(), jax.process_count()
+    first, count = run_range(a.runs, p, n_proc)
+    print(f"process {p} of {n_proc}: runs {first}..{first + count - 1} of {len(grid)} "
+          f"traversals on {jax.local_device_count()} local device(s) "
+          f"({jax.device_count()} in all)", flush=True)
+    t0 = time.perf_counter()
+    res = simulate_traversals_distributed(jax.random.key(a.seed), town, grid, a.runs)
+    wall = time.perf_counter() - t0
+    if p == 0:
+        with atomic_path(a.out) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **{name: getattr(res, name) for name in _PER_RUN_FIELDS},
+                     path_idx=grid.path_idx, day_idx=grid.day_idx, time_idx=grid.time_idx)
+        print(f"{len(grid)} traversals x {a.runs} runs in {wall:.1f} s "
+              f"(compilation included); {int(res.collisions.sum())} collisions; wrote {a.out}")
+    if multi:
+        jax.distributed.shutdown()
+
+
+if __name__ == "__main__":
+    main()
