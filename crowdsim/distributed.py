@@ -222,10 +222,13 @@ def main(argv=None) -> None:
     ap.add_argument("--coordinator", default=None, help="host:port of process 0")
     ap.add_argument("--num-processes", type=int, default=None)
     ap.add_argument("--process-id", type=int, default=None)
+    ap.add_argument("--detect-cluster", action="store_true",
+                    help="join the cluster JAX detects (SLURM, Open MPI, Kubernetes) without "
+                    "the variables above")
     a = ap.parse_args(argv)
     use_all_cpu_cores()  # CPU only: one host device per core (GPUs are used as they are)
-    multi = a.coordinator or a.num_processes or os.environ.get(ENV_COORDINATOR) or any(
-        os.environ.get(v) for v in (ENV_NUM_PROCESSES, ENV_PROCESS_ID)
+    multi = a.detect_cluster or a.coordinator or a.num_processes or any(
+        os.environ.get(v) for v in (ENV_COORDINATOR, ENV_NUM_PROCESSES, ENV_PROCESS_ID)
     )
     if multi:
         initialize(a.coordinator, a.num_processes, a.process_id)
