@@ -233,7 +233,9 @@ def make_online_sim(town: Town, demand, dp: DecisionPoint, *, capacity=None, onl
     ``offline_*`` and ``online_*`` (near i32[S], valid bool[S], collisions, duration_s, stalled,
     min_gap_m), ``chosen`` i32 (index into dp.candidates), ``estimate`` f32[C] remaining risk
     (dollars) of each continuation, ``decided`` bool (the decision point was reached).
-    `capacity` i32[L]: pedestrian slots per landmark (>= its maximum; room for planted crowds).
+    `capacity` i32[L]: pedestrian slots per landmark (>= its maximum; room for planted crowds:
+    a planted count above it is cut to it). plant i32[R, L]: pedestrians planted per landmark,
+    -1 to draw from the demand.
     """
     from crowdsim.driver import make_rule_based_driver
     from eval.loss import LifeLoss

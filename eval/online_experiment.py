@@ -163,6 +163,14 @@ def run_online_experiment(cfg: OnlineExperimentConfig, progress=None) -> dict:
     todo = {"demand": np.arange(N), "event": np.flatnonzero(happens)}
     total = sum(len(v) for v in todo.values())
     done = 0
+    devices = jax.local_devices()
+    place = lambda x: x  # noqa: E731
+    if len(devices) > 1:  # split each chunk's runs over the host devices (same results)
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        shard = NamedSharding(Mesh(np.array(devices), ("runs",)), PartitionSpec("runs"))
+        place = lambda x: jax.device_put(x, shard)  # noqa: E731
+    size = len(devices) * -(-cfg.chunk_size // len(devices))
     fns = {}  # plan path -> (decision point, compiled batch function), shared by the scenarios
     for s in SCENARIOS:
         plant = np.full((N, L), -1, np.int32)
@@ -175,11 +183,12 @@ def run_online_experiment(cfg: OnlineExperimentConfig, progress=None) -> dict:
                                              online=cfg.online, loss=loss)
             dp, fn = fns[p]
             idx = todo[s][path_of[todo[s]] == p]
-            for lo in range(0, len(idx), cfg.chunk_size):
-                part = idx[lo: lo + cfg.chunk_size]
-                pad = np.concatenate([part, np.full(cfg.chunk_size - len(part), part[0])])
-                out = fn(keys[pad], day[pad], tim[pad], nig[pad], wkd[pad], weather[pad],
-                         plant[pad], table)
+            for lo in range(0, len(idx), size):
+                part = idx[lo: lo + size]
+                pad = np.concatenate([part, np.full(size - len(part), part[0])])
+                args = (keys[pad], day[pad], tim[pad], nig[pad], wkd[pad], weather[pad],
+                        plant[pad])
+                out = fn(*map(place, args), table)
                 out = {k: np.asarray(v)[: len(part)] for k, v in out.items()}
                 out["chosen_path"] = np.asarray(dp.candidates)[out.pop("chosen")]
                 out.pop("estimate")
@@ -215,9 +224,13 @@ def run_online_experiment(cfg: OnlineExperimentConfig, progress=None) -> dict:
                 "stalled": int(res[f"{pol}_stalled"].sum()),
                 "switched": 0 if pol == "offline" else int((res["chosen_path"] != path_of).sum()),
             }
+        sw = res["chosen_path"] != path_of
         rows["online_minus_offline"] = {
             "risk_mean": float(diff.mean()),
             "risk_se": float(diff.std(ddof=1) / np.sqrt(N)) if N > 1 else 0.0,
+            "switched_runs": int(sw.sum()),
+            "risk_change_where_switched": float(diff[sw].mean()) if sw.any() else 0.0,
+            "switches_that_lowered_risk": int((diff[sw] < 0).sum()),
         }
         per_cell = []
         for ci, (d, t) in enumerate(cells):
@@ -254,9 +267,30 @@ def markdown_table(result: dict) -> str:
                 f"± {r['risk_se'] / 1e6:,.1f} | {r['collisions']} ({r['runs_with_collision']}) "
                 f"| {r['travel_time_s']:.1f} | {r['stalled']} | {r['switched']} |")
         d = block["policies"]["online_minus_offline"]
+        where = (f"{d['risk_change_where_switched'] / 1e6:+,.1f} per switched run, "
+                 f"{d['switches_that_lowered_risk']}/{d['switched_runs']} lower"
+                 if d["switched_runs"] else "")
         lines.append(f"| {s} | online - offline | | {d['risk_mean'] / 1e6:+,.1f} "
-                     f"± {d['risk_se'] / 1e6:,.1f} | | | | |")
+                     f"± {d['risk_se'] / 1e6:,.1f} | | | | {where} |")
     return "\n".join(lines) + "\n"
+
+
+def describe(result: dict) -> str:
+    """A few lines saying what the table compares (for online.md)."""
+    c = result["config"]
+    o = c["online"]
+    return (
+        f"{c['runs']} driven runs per (day, time) for days {', '.join(c['days'])} at "
+        f"{', '.join(c['times'])}, weather {c['weather']}, seed {c['seed']}; plans from an "
+        f"offline risk cube of {c['offline_runs']} runs per traversal. Online: at the fork "
+        f"{o['decide_before_m']:g} m ahead, landmarks within {o['sensing_radius_m']:g} m of it "
+        f"are seen, {o['forward_runs']} forward runs per continuation, switch if "
+        f"{o['hysteresis']:.0%} less risky. Scenario `event`: with probability "
+        f"{c['event_prob']:g} a run holds {c['event_count']} pedestrians at landmark "
+        f"{c['event_landmark']} instead of its demand draw ({result['events']} runs); its other "
+        f"runs are those of `demand`. Same keys for both policies; risk as in the offline "
+        f"cube (paper Eqs. 1-4) over the whole driven run.\n"
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -305,6 +339,9 @@ def config_from_args(argv=None) -> OnlineExperimentConfig:
 
 
 def main(argv=None) -> int:
+    from crowdsim.rollout import use_all_cpu_cores
+
+    use_all_cpu_cores()  # before JAX starts its backend: one host device per core
     t_start = time.perf_counter()
     try:
         cfg = config_from_args(argv)
@@ -341,7 +378,8 @@ def main(argv=None) -> int:
     table = markdown_table(result)
     out = Path(cfg.out_dir)
     write_text(out / "online.json", json.dumps(result, indent=1) + "\n")
-    write_text(out / "online.md", "# Offline-only against online re-planning\n\n" + table)
+    write_text(out / "online.md", "# Offline-only against online re-planning\n\n"
+               + describe(result) + "\n" + table)
     print(table)
     print("time per stage (s): " + ", ".join(f"{k} {v:.1f}"
                                               for k, v in result["timings_s"].items()))
