@@ -17,7 +17,13 @@ from crowdsim.town import LANDMARK_KINDS, parse_town
 from eval.config import ConfigError
 from eval.loss import LifeLoss
 from eval.online import OnlineConfig, decision_point, make_online_sim, shared_length
-from eval.online_experiment import OnlineExperimentConfig, config_from_args, main
+from eval.online_experiment import (
+    OnlineExperimentConfig,
+    config_from_args,
+    describe,
+    main,
+    markdown_table,
+)
 
 
 def _landmark(lid, pos, xs, ys):
@@ -135,6 +141,9 @@ def test_online_config_names_the_bad_option(kwargs, option):
     (["--offline-runs", "0"], "--offline-runs"),
     (["--forward-runs", "0"], "--forward-runs"),
     (["--hysteresis", "-0.1"], "--hysteresis"),
+    (["--chunk-size", "0"], "--chunk-size"),
+    (["--w1", "0"], "--w1"),
+    (["--day", "Mon", "mon"], "--day"),
 ])
 def test_cli_rejects_bad_options(argv, option):
     with pytest.raises(ConfigError, match=option):
@@ -153,3 +162,17 @@ def test_cli_defaults_and_all():
     assert cfg == OnlineExperimentConfig()
     every = config_from_args(["--day", "all", "--time", "all"])
     assert every.days == DAYS and every.times == TIMES
+
+
+def test_table_lists_both_policies_of_each_scenario():
+    pol = {"runs": 2, "risk_mean": 3e8, "risk_se": 1e7, "collisions": 1,
+           "runs_with_collision": 1, "travel_time_s": 150.0, "stalled": 0, "switched": 1}
+    diff = {"risk_mean": -1e8, "risk_se": 1e7, "switched_runs": 1,
+            "risk_change_where_switched": -2e8, "switches_that_lowered_risk": 1}
+    block = {"policies": {"offline": pol, "online": pol, "online_minus_offline": diff}}
+    result = {"config": OnlineExperimentConfig().to_dict(), "events": 1,
+              "scenarios": {"demand": block, "event": block}}
+    table = markdown_table(result)
+    assert table.count("| offline |") == 2 and table.count("| online |") == 2
+    assert "| 300.0 ± 10.0 |" in table and "-200.0 per switched run, 1/1 lower" in table
+    assert "forward runs per continuation" in describe(result)
