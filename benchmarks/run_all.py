@@ -39,18 +39,18 @@ from crowdsim.atomic import write_text  # noqa: E402
 
 SIZES = {
     "quick": {
-        "sim": {"n_runs": 5, "numpy_runs": 2},
+        "sim": {"n_runs": 2, "numpy_runs": 2},
         "env": {"work": 20_000, "batches": (64, 1024), "numpy_steps": 1000},
         "bn": {"steps": 1_000_000, "rows": 2_000, "sample": 50},
         "train": ["--iterations", "100"],
-        "eval": ["--runs", "5"],
+        "eval": ["--runs", "1"],
     },
     "default": {
-        "sim": {"n_runs": 30, "numpy_runs": 4},
+        "sim": {"n_runs": 20, "numpy_runs": 4},
         "env": {"work": 50_000, "batches": (1, 64, 1024, 4096), "numpy_steps": 3000},
         "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
         "train": ["--iterations", "200"],
-        "eval": ["--runs", "20"],
+        "eval": ["--runs", "5"],
     },
     "full": {
         "sim": {"n_runs": 100, "numpy_runs": 6},
