@@ -213,15 +213,20 @@ def _onto(lane: _Lane, path_i: int, subset, world, peds=None, touching=None, fre
 
 
 def _draw(key, lay: _Layout, day, time, plant, world, max_peds):
-    """Pedestrians of every slot: planted counts where plant[l] >= 0, else from the demand."""
-    k_count, k_spawn = jax.random.split(key)
-    group = jnp.asarray(lay.group)
-    rank = jnp.asarray(lay.rank)
-    drawn = (rank < max_peds[group]) & (
-        jax.random.uniform(k_count, group.shape) < world.presence[group, day, time]
-    )
-    active = jnp.where(plant[group] >= 0, rank < plant[group], drawn)
-    return ped_lib.spawn(k_spawn, group, active, world.points, world.n_points)
+    """Pedestrians of every slot: planted counts where plant[l] >= 0, else from the demand.
+
+    Slot (landmark l, rank k) draws from fold_in(fold_in(key, l), k) only, so a run's crowd does
+    not depend on the slot layout (e.g. on the room kept for a planted crowd).
+    """
+    plant, max_peds = jnp.asarray(plant), jnp.asarray(max_peds)
+
+    def one(g, r):
+        k_count, k_spawn = jax.random.split(jax.random.fold_in(jax.random.fold_in(key, g), r))
+        drawn = (r < max_peds[g]) & (jax.random.uniform(k_count) < world.presence[g, day, time])
+        active = jnp.where(plant[g] >= 0, r < plant[g], drawn)
+        return ped_lib.spawn(k_spawn, g, active, world.points, world.n_points)
+
+    return jax.vmap(one)(jnp.asarray(lay.group), jnp.asarray(lay.rank))
 
 
 def make_online_sim(town: Town, demand, dp: DecisionPoint, *, capacity=None, online=None,

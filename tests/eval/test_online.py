@@ -176,3 +176,23 @@ def test_table_lists_both_policies_of_each_scenario():
     assert table.count("| offline |") == 2 and table.count("| online |") == 2
     assert "| 300.0 ± 10.0 |" in table and "-200.0 per switched run, 1/1 lower" in table
     assert "forward runs per continuation" in describe(result)
+
+
+def test_crowd_draw_does_not_depend_on_room_for_plants():
+    from crowdsim.rollout import build_world
+    from eval.online import _draw, _layout
+
+    town, sim = crowdsim.load_town(), SimConfig()
+    dp = decision_point(town, "B", OnlineConfig())
+    world = build_world(town, crowdsim.load_demand(), sim)
+    maxima = np.array([lm.max_pedestrians for lm in town.landmarks])
+    roomy = maxima.copy()
+    roomy[8] = 60
+    plant = np.full(len(maxima), -1, np.int32)
+    small, big = _layout(town, dp, maxima, sim), _layout(town, dp, roomy, sim)
+    a = _draw(jax.random.key(3), small, 4, 5, plant, world, maxima)
+    b = _draw(jax.random.key(3), big, 4, 5, plant, world, maxima)
+    keep = big.rank < maxima[big.group]
+    assert len(big.group) == len(small.group) + 52 and not np.asarray(b.active)[~keep].any()
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y)[keep])
