@@ -58,7 +58,26 @@ class TrainConfig:
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_decay_steps: int = 200_000
-    # Training-side reward changes (train.shaping); 1.0 and 0.0 keep the env's reward.
+    # Probabilities of the four actions in an exploratory step, as "p0,p1,p2,p3" ("" =
+    # uniform, the paper's). Uniform throttles brake on average (-6/-2.4/+0.6/+3 m/s^2), so a
+    # random driver hardly leaves the start and never sees the goal; e.g. "0.1,0.2,0.3,0.4"
+    # drifts at +0.3 m/s^2.
+    explore_probs: str = ""
+    # Probability that an exploratory action is the scripted creeping driver's (train.guide,
+    # privileged: it reads the true car and pedestrians) rather than a random one; 0: none.
+    guide_prob: float = 0.0
+    # Decisions and the reward the learner sees (train.shaping.TrainingEnv). With
+    # action_repeat k > 1 one decision (one transition, one "env step" below) spans k frames of
+    # the 15 FPS simulator. reward: "progress" (train.shaping.ProgressReward: progress pays
+    # everywhere, finishing pays, time costs, r4 once per slow-down) or "env" (the env's
+    # reward, crowdsim.reward's reading of the published chart, which does not learn to cross).
+    action_repeat: int = 1
+    reward: str = "progress"
+    progress_per_m: float = 0.01  # "progress": reward per metre advanced along the path
+    time_cost: float = 0.001  # "progress": cost per frame
+    finish_bonus: float = 1.0  # "progress": paid when the path is completed
+    near_penalty_scale: float = 1.0  # "progress": multiplies r6 and r7 (proximity, per frame)
+    # Further training-side reward changes (train.shaping); 1.0 and 0.0 keep the env's reward.
     slowdown_reward_scale: float = 1.0  # multiplies r4 (+0.25 for slowing near a pedestrian)
     progress_reward_scale: float = 1.0  # multiplies r1 (per metre of progress, free driving)
     goal_bonus: float = 0.0  # added when the path is completed without collision
@@ -93,6 +112,27 @@ def _positive_int(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool) and x >= 1
 
 
+def explore_probabilities(text: str) -> tuple[float, ...] | None:
+    """The exploration distribution of ``explore_probs`` (normalised), None for uniform."""
+    if text == "":
+        return None
+    p = [float(x) for x in text.split(",")]
+    total = sum(p)
+    return tuple(x / total for x in p)
+
+
+def _probs_ok(text) -> bool:
+    if not isinstance(text, str):
+        return False
+    if text == "":
+        return True
+    try:
+        p = [float(x) for x in text.split(",")]
+    except ValueError:
+        return False
+    return (len(p) == 4 and all(math.isfinite(x) and x >= 0 for x in p) and sum(p) > 0)
+
+
 def validate(c: TrainConfig) -> None:
     """Raise one ValueError naming the first bad field and its value."""
     checks: list[tuple[str, bool, str]] = [
@@ -101,9 +141,10 @@ def validate(c: TrainConfig) -> None:
         ("optimizer", c.optimizer in ("rmsprop", "adam"), "'rmsprop' or 'adam'"),
         ("loss", c.loss in ("huber", "mse"), "'huber' or 'mse'"),
         ("obs_dtype", c.obs_dtype in ("float16", "float32"), "'float16' or 'float32'"),
+        ("reward", c.reward in ("progress", "env"), "'progress' or 'env'"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
-                 "updates_per_iteration", "target_update_every", "num_seeds"):
+                 "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat"):
         checks.append((name, _positive_int(getattr(c, name)), "a positive integer"))
     for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed"):
         v = getattr(c, name)
@@ -126,11 +167,18 @@ def validate(c: TrainConfig) -> None:
         ("tau", finite(c.tau) and 0 < c.tau <= 1, "in (0, 1]"),
         ("eps_start", finite(c.eps_start) and 0 <= c.eps_start <= 1, "in [0, 1]"),
         ("eps_end", finite(c.eps_end) and 0 <= c.eps_end <= 1, "in [0, 1]"),
+        ("guide_prob", finite(c.guide_prob) and 0 <= c.guide_prob <= 1, "in [0, 1]"),
         ("slowdown_reward_scale", finite(c.slowdown_reward_scale), "a finite number"),
         ("progress_reward_scale", finite(c.progress_reward_scale), "a finite number"),
         ("goal_bonus", finite(c.goal_bonus), "a finite number"),
         ("step_penalty", finite(c.step_penalty), "a finite number"),
+        ("progress_per_m", finite(c.progress_per_m), "a finite number"),
+        ("time_cost", finite(c.time_cost), "a finite number"),
+        ("finish_bonus", finite(c.finish_bonus), "a finite number"),
+        ("near_penalty_scale", finite(c.near_penalty_scale), "a finite number"),
     ]
+    checks.append(("explore_probs", _probs_ok(c.explore_probs),
+                   "'' or four non-negative numbers 'p0,p1,p2,p3' with a positive sum"))
     for name, ok, what in checks:
         if not ok:
             raise ValueError(f"{name}: must be {what} (got {getattr(c, name)!r})")

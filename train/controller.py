@@ -25,7 +25,11 @@ DEFAULT_CONTROLLER = DATA_DIR / "controller.msgpack"
 
 @dataclass(frozen=True)
 class Controller:
-    """A greedy Q-network driver. ``act(obs)``: i32[B] actions for observations with batch [B]."""
+    """A greedy Q-network driver. ``act(obs)``: i32[B] actions for observations with batch [B].
+
+    ``action_repeat``: each action is meant to be held for that many simulator frames (the
+    decision interval it was trained with; 1 for controllers that record none).
+    """
 
     network_name: str
     params: Any
@@ -34,6 +38,11 @@ class Controller:
     @property
     def network(self):
         return make_network(self.network_name, int(self.meta.get("n_actions", 4)))
+
+    @property
+    def action_repeat(self) -> int:
+        """Frames (of the 15 FPS simulator) each decision is held for; 1 when not recorded."""
+        return int(self.meta.get("action_repeat", 1))
 
     def q_values(self, obs) -> jax.Array:
         """f32[..., 4]: Q-values (obs: ``grid f32[..., 3, 40, 30]``, ``speed f32[...]`` m/s)."""
@@ -44,7 +53,9 @@ class Controller:
         return jnp.argmax(self.q_values(obs), axis=-1).astype(jnp.int32)
 
     def policy(self):
-        """As a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]``."""
+        """As a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]`` (one decision
+        per call: with ``action_repeat > 1`` the caller holds it for that many frames, as
+        :func:`train.evaluate.evaluate_all` does)."""
 
         def policy(key, obs, state, env_params):
             del key, state, env_params

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from train.config import TrainConfig
+from train.config import TrainConfig, explore_probabilities
 from train.networks import make_network
 from train.replay import PrioritizedReplay, ReplayState
 
@@ -185,12 +185,9 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
     return update
 
 
-def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
-    """The jitted-able trainer of `config` on `env` (default: ``crowdsim.make(config.scenario)``).
-
-    `env` follows gymnax 1.0 (``reset``, ``step`` with auto-reset and ``final_observation``,
-    ``num_actions``); its observations are pytrees with ``grid`` and ``speed``.
-    """
+def make_env(config: TrainConfig, env=None, env_params=None):
+    """(env, env_params) the learner sees: `env` (default ``crowdsim.make(config.scenario)``)
+    with the training-side reward and decision interval of `config` (:mod:`train.shaping`)."""
     if env is None:
         import crowdsim
 
@@ -203,10 +200,27 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
 
         env_params = shape_params(env_params, config.slowdown_reward_scale,
                                   config.progress_reward_scale)
-    if (config.goal_bonus, config.step_penalty) != (0.0, 0.0):
+    if config.reward == "progress" or config.action_repeat > 1:
+        from train.shaping import ProgressReward, TrainingEnv
+
+        env = TrainingEnv(env, config.action_repeat, config.reward,
+                          ProgressReward(config.progress_per_m, config.time_cost,
+                                         config.finish_bonus, config.near_penalty_scale),
+                          config.goal_bonus, config.step_penalty)
+    elif (config.goal_bonus, config.step_penalty) != (0.0, 0.0):
         from train.shaping import ShapedEnv
 
         env = ShapedEnv(env, config.goal_bonus, config.step_penalty)
+    return env, env_params
+
+
+def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
+    """The jitted-able trainer of `config` on `env` (default: ``crowdsim.make(config.scenario)``).
+
+    `env` follows gymnax 1.0 (``reset``, ``step`` with auto-reset and ``final_observation``,
+    ``num_actions``); its observations are pytrees with ``grid`` and ``speed``.
+    """
+    env, env_params = make_env(config, env, env_params)
     n_envs = config.num_envs
     network = make_network(config.network, env.num_actions)
     optimizer = make_optimizer(config)
@@ -219,15 +233,31 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     total_iters = config.total_iterations
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+    if config.guide_prob > 0:
+        from train.guide import env_guide
 
-    def act(params, obs, key, epsilon):
-        """Epsilon-greedy actions i32[B] for a batch of observations."""
+        v_guide = jax.vmap(env_guide, in_axes=(0, None))
+
+    probs = explore_probabilities(config.explore_probs)
+    if probs is not None and len(probs) != env.num_actions:
+        raise ValueError(f"explore_probs: needs {env.num_actions} probabilities "
+                         f"(got {config.explore_probs!r})")
+
+    def act(params, obs, key, epsilon, guide=None):
+        """Epsilon-greedy actions i32[B] for a batch of observations; `guide` i32[B]: actions
+        an exploratory step takes with probability ``config.guide_prob`` (train.guide)."""
         q = network.apply(params, obs)
         greedy = jnp.argmax(q, axis=-1).astype(jnp.int32)
-        k_u, k_a = jax.random.split(key)
+        k_u, k_a, k_g = jax.random.split(key, 3)
         b = greedy.shape[0]
         explore = jax.random.uniform(k_u, (b,)) < epsilon
-        rand = jax.random.randint(k_a, (b,), 0, env.num_actions, jnp.int32)
+        if probs is None:
+            rand = jax.random.randint(k_a, (b,), 0, env.num_actions, jnp.int32)
+        else:
+            rand = jax.random.choice(k_a, env.num_actions, (b,), p=jnp.asarray(probs))
+            rand = rand.astype(jnp.int32)
+        if guide is not None:
+            rand = jnp.where(jax.random.uniform(k_g, (b,)) < config.guide_prob, guide, rand)
         return jnp.where(explore, rand, greedy)
 
     def init(key) -> TrainState:
@@ -251,7 +281,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         epsilon = linear_schedule(config.eps_start, config.eps_end, config.eps_decay_steps,
                                   env_steps)
         beta = linear_schedule(config.beta_start, config.beta_end, total_iters, state.iteration)
-        action = act(state.learner.params, state.obs, k_act, epsilon)
+        guide = v_guide(state.env_state, env_params) if config.guide_prob > 0 else None
+        action = act(state.learner.params, state.obs, k_act, epsilon, guide)
         obs, env_state, reward, terminated, truncated, info = v_step(
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
         )

@@ -154,6 +154,7 @@ def run(config: TrainConfig, out_dir: str | Path, resume: bool = False, env=None
             "config": config.to_dict(),
             "command": command,
             "seed_index": export_seed,
+            "action_repeat": int(config.action_repeat),
         })
     if make_figure and records:
         plot_learning_curve(records, out / "learning_curve.png",

@@ -26,7 +26,11 @@ matter. So r1 can be scaled too.
 
 from __future__ import annotations
 
+from typing import Any
+
+import jax
 import jax.numpy as jnp
+from flax import struct
 
 
 def shape_params(env_params, slowdown_scale: float = 1.0, progress_scale: float = 1.0):
@@ -63,3 +67,159 @@ class ShapedEnv:
         reward = reward + jnp.where(goal, jnp.float32(self.goal_bonus), 0.0)
         reward = reward - jnp.float32(self.step_penalty)
         return obs, state, reward, terminated, truncated, info
+
+
+# ---------------------------------------------------------------------------------------------
+# The training reading of the chart ("progress") and the decision interval (action repeat)
+# ---------------------------------------------------------------------------------------------
+
+@struct.dataclass
+class ProgressReward:
+    """The training reward "progress" (per frame; metres, m/s, reward units).
+
+    Evaluated after every frame, top to bottom, first match wins for the first three lines,
+    then the terms of line 4 are added (d, v, v_prev as in :mod:`crowdsim.reward`)::
+
+        1. collision                          -> r5 = -5.0 (terminal)
+        2. v > v2 (10 m/s)                    -> r3 = -0.25
+        3. otherwise  progress_per_m * metres advanced along the path  (everywhere, also
+                      near pedestrians: the published reading pays it only when d > d1,
+                      which in the crowded intersections is almost never)
+                    - time_cost               (standing still is not free)
+                    + goal_bonus when the path is completed (finishing pays)
+                    + the near/free term:
+           d > d1 (7 m)                       -> r2 * v / v2 (free driving)
+           d <= d3 (1 m) and v > 0            -> near_scale * r6 (r6 = -1.5)
+           d <= d4 (2 m), v < v_prev, v_prev > v1 and the previous frame did not slow
+                                              -> r4 = +0.25 once per slow-down (cannot be
+                                                 farmed by alternating throttle and brake)
+           d <= d4 and v > v1                 -> near_scale * r7 (r7 = -0.25)
+           otherwise                          -> 0
+    """
+
+    progress_per_m: float = 0.01  # the 101 m path is worth about 1
+    time_cost: float = 0.001  # per frame: 0.675 over a whole 45 s episode
+    goal_bonus: float = 1.0
+    near_scale: float = 1.0  # multiplies r6 and r7 (per-frame proximity penalties)
+
+
+def progress_reward(prev_speed, prev_slowing, speed, progress_m, d_left, d_right, collided,
+                    goal, rp, pr: ProgressReward):
+    """(reward f32[], slowing bool[]) of one frame under :class:`ProgressReward`.
+
+    prev_speed, speed m/s; prev_slowing bool: the previous frame slowed down; progress_m metres
+    advanced this frame; d_left, d_right m (capped at d2); rp: the env's ``RewardParams``.
+    """
+    d = jnp.minimum(d_left, d_right)
+    slowing = speed < prev_speed
+    near = jnp.where(
+        (d <= rp.d3) & (speed > 0.0), pr.near_scale * rp.r6,
+        jnp.where((d <= rp.d4) & slowing & (prev_speed > rp.v1) & ~prev_slowing, rp.r4,
+                  jnp.where((d <= rp.d4) & (speed > rp.v1), pr.near_scale * rp.r7, 0.0)))
+    near = jnp.where(d > rp.d1, rp.r2 * speed / rp.v2, near)
+    base = (pr.progress_per_m * progress_m - pr.time_cost
+            + jnp.where(goal, pr.goal_bonus, 0.0) + near)
+    reward = jnp.where(collided, rp.r5, jnp.where(speed > rp.v2, rp.r3, base))
+    return reward.astype(jnp.float32), slowing
+
+
+@struct.dataclass
+class TrainingState:
+    """The wrapped env's state: the env's own and whether its last frame slowed down."""
+
+    inner: Any  # crowdsim.env.EnvState
+    slowing: jax.Array  # bool[]
+
+
+class TrainingEnv:
+    """An intersection env seen by the learner: one decision every ``action_repeat`` frames.
+
+    The simulator still runs at its own 15 FPS; the chosen action is held for
+    ``action_repeat`` frames (fewer if the episode ends first) and the rewards of those frames
+    are summed. ``reward``: "env" (the env's reward, the published reading) or "progress"
+    (:class:`ProgressReward`). ``info`` is the env's, of the last frame played (the terminal
+    one when the episode ended). gymnax interface with auto-reset and
+    ``info["final_observation"]``; observations of the intermediate frames are never built.
+    """
+
+    def __init__(self, env, action_repeat: int = 1, reward: str = "progress",
+                 progress: ProgressReward | None = None, goal_bonus: float = 0.0,
+                 step_penalty: float = 0.0):
+        if not (isinstance(action_repeat, int) and action_repeat >= 1):
+            raise ValueError(f"action_repeat: must be a positive integer (got {action_repeat!r})")
+        if reward not in ("env", "progress"):
+            raise ValueError(f"reward: must be 'env' or 'progress' (got {reward!r})")
+        if not hasattr(env, "_transition"):
+            raise ValueError("env: TrainingEnv needs a crowdsim intersection env "
+                             f"(got {type(env).__name__})")
+        self._env = env
+        self.action_repeat = action_repeat
+        self.reward = reward
+        self.progress = ProgressReward() if progress is None else progress
+        self.goal_bonus = float(goal_bonus)
+        self.step_penalty = float(step_penalty)
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    @property
+    def default_params(self):
+        return self._env.default_params
+
+    @property
+    def num_actions(self) -> int:
+        return self._env.num_actions
+
+    def reset(self, key, params=None):
+        params = self.default_params if params is None else params
+        obs, inner = self._env.reset(key, params)
+        return obs, TrainingState(inner=inner, slowing=jnp.asarray(False))
+
+    def _frame(self, state: TrainingState, action, params):
+        """One frame: (state, reward, terminated, truncated, info)."""
+        from crowdsim.reward import bumper_distances
+
+        env = self._env
+        _, inner, r_env, term, trunc, info = env._transition(None, state.inner, action, params)
+        if self.reward == "env":
+            reward, slowing = r_env, inner.car.speed < state.inner.car.speed
+        else:
+            vp = params.sim.vehicle
+            d_left, d_right = bumper_distances(inner.car.pos, inner.car.yaw, inner.peds.pos,
+                                               inner.peds.active, vp.length_m, vp.width_m,
+                                               params.reward.d2)
+            reward, slowing = progress_reward(
+                state.inner.car.speed, state.slowing, inner.car.speed,
+                inner.car.progress_m - state.inner.car.progress_m, d_left, d_right,
+                info["collision"], info["goal"] & ~info["collision"], params.reward,
+                self.progress)
+        reward = (reward + jnp.where(info["goal"] & ~info["collision"], self.goal_bonus, 0.0)
+                  - self.step_penalty)
+        return TrainingState(inner=inner, slowing=slowing), reward, term, trunc, info
+
+    def step(self, key, state: TrainingState, action, params=None):
+        """``action_repeat`` frames with the same action, then auto-reset if the episode ended."""
+        params = self.default_params if params is None else params
+        state, reward, term, trunc, info = self._frame(state, action, params)
+        done = term | trunc
+        for _ in range(self.action_repeat - 1):
+            s2, r2, te2, tr2, in2 = self._frame(state, action, params)
+
+            def keep(new, old, done=done):
+                return jax.tree.map(lambda a, b: jnp.where(done, b, a), new, old)
+
+            state, info = keep(s2, state), keep(in2, info)
+            reward = reward + jnp.where(done, 0.0, r2)
+            term, trunc = keep(te2, term), keep(tr2, trunc)
+            done = term | trunc
+        final_obs = self._env.get_obs(state.inner, params)
+        obs_re, state_re = self.reset(key, params)
+        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_re, state)
+        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs_re, final_obs)
+        info = dict(info)
+        info["final_observation"] = final_obs
+        return obs, state, reward.astype(jnp.float32), term, trunc, info
+
+    def step_env(self, key, state, action, params=None):
+        """As :meth:`step` (used by evaluation only through its ``info``)."""
+        return self.step(key, state, action, params)

@@ -12,7 +12,7 @@ from train.dqn import double_dqn_targets, linear_schedule, make_train, td_loss
 
 TINY = dict(num_envs=4, total_steps=4000, chunk_steps=200, network="light", buffer_size=1000,
             learning_starts=100, batch_size=32, target_update_every=100, eps_decay_steps=2000,
-            optimizer="adam", learning_rate=1e-3, gamma=0.9)
+            optimizer="adam", learning_rate=1e-3, gamma=0.9, reward="env")
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +160,29 @@ def test_tiny_config_learns_the_toy_task(tiny):
 
 
 @pytest.mark.parametrize("field, value", [("num_envs", 0), ("gamma", 1.5), ("network", "big"),
-                                          ("chunk_steps", 201), ("tau", 0.0)])
+                                          ("chunk_steps", 201), ("tau", 0.0),
+                                          ("action_repeat", 0), ("reward", "other"),
+                                          ("explore_probs", "1,2"), ("explore_probs", "a,b,c,d"),
+                                          ("explore_probs", "0,0,0,0")])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})
+
+
+def test_explore_probs_bias_the_random_actions():
+    """With epsilon 1 the actions follow explore_probs (normalised); "" is uniform."""
+    from train.config import explore_probabilities
+
+    assert explore_probabilities("") is None
+    np.testing.assert_allclose(explore_probabilities("1,2,3,4"), [0.1, 0.2, 0.3, 0.4])
+    tr = make_train(TrainConfig(**{**TINY, "explore_probs": "0,0,1,3"}), MatchEnv())
+    obs, _ = jax.vmap(MatchEnv().reset)(jax.random.split(jax.random.key(0), 4000))
+    params = tr.network.init(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
+    a = np.asarray(tr.act(params, obs, jax.random.key(2), 1.0))
+    counts = np.bincount(a, minlength=4) / len(a)
+    assert counts[0] == 0 and counts[1] == 0 and abs(counts[3] - 0.75) < 0.03
+
+
+def test_progress_reward_needs_the_intersection_env():
+    with pytest.raises(ValueError, match="env"):
+        make_train(TrainConfig(**{**TINY, "reward": "progress"}), MatchEnv())

@@ -52,3 +52,37 @@ def test_trainer_and_evaluation_on_the_intersection(tmp_path, capsys, monkeypatc
             for k, v in res["intersection-3way"]["rule"].items()}  # NaN is written as null
     assert out["intersection-3way"]["rule"] == want
     assert "collision-free" in ev.table(res)
+
+
+def test_controller_action_repeat_meta_and_evaluation(tmp_path):
+    """action_repeat is read from the controller's JSON (1 when absent) and the evaluation holds
+    each decision for that many frames."""
+    import crowdsim
+    from train.networks import make_network
+    from train.shaping import TrainingEnv
+
+    env, params = crowdsim.make("intersection-3way")
+    obs, _ = env.reset(jax.random.key(0), params)
+    net_params = make_network("light", 4).init(jax.random.key(0), obs)
+    plain, rep = tmp_path / "plain.msgpack", tmp_path / "rep.msgpack"
+    save_controller(plain, "light", net_params, {"n_actions": 4})
+    save_controller(rep, "light", net_params, {"n_actions": 4, "action_repeat": 3})
+    assert load_controller(plain).action_repeat == 1
+    ctrl = load_controller(rep)
+    assert ctrl.action_repeat == 3
+    res = ev.evaluate_controller(ctrl, env, params, jax.random.key(5), episodes=2)
+    assert res.n_episodes == 2
+    # Same figures as stepping the action-repeat env by hand for its first episode.
+    wrapped = TrainingEnv(env, 3, reward="env")
+    key = jax.random.fold_in(jax.random.key(5), 0)
+    k_reset, k_loop = jax.random.split(key)
+    o, s = wrapped.reset(k_reset, params)
+    step = jax.jit(wrapped.step)
+    for k in jax.random.split(k_loop, 225):
+        _, k_step = jax.random.split(k)
+        o, s, _, _, _, info = step(k_step, s, ctrl.act(o), params)
+        if bool(info["done"]):
+            break
+    assert bool(info["done"])
+    assert int(info["episode_length"]) == int(res.episode_length[0])
+    assert bool(info["collision"]) == bool(res.collision[0])

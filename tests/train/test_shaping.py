@@ -51,3 +51,100 @@ def test_shape_params_scales_r1_and_r4_only():
     assert float(new.reward.r4) == 0.0 and np.isclose(float(new.reward.r1), 0.05)
     for f in ("r2", "r3", "r5", "r6", "r7", "d1", "v1"):
         assert getattr(new.reward, f) == getattr(params.reward, f)
+
+
+# --- the "progress" training reward and the decision interval --------------------------------
+
+def _rp():
+    from crowdsim.reward import RewardParams
+
+    return RewardParams()
+
+
+def test_progress_reward_hand_computed():
+    from train.shaping import ProgressReward, progress_reward
+
+    pr = ProgressReward(progress_per_m=0.01, time_cost=0.001, goal_bonus=1.0)
+    # columns: prev_speed, prev_slowing, speed, progress_m, d_left, d_right, collided, goal
+    rows = [
+        (3.0, False, 3.2, 0.2, 25.0, 25.0, False, False),  # free: 0.002 - 0.001 + 0.005*0.32
+        (3.0, False, 3.2, 0.2, 5.0, 6.0, False, False),  # near, not within d4: progress only
+        (1.0, False, 1.2, 0.1, 0.8, 3.0, False, False),  # within d3 and moving: r6
+        (3.0, False, 2.6, 0.2, 1.5, 3.0, False, False),  # first slowing frame within d4: r4
+        (3.0, True, 2.6, 0.2, 1.5, 3.0, False, False),  # still slowing: no r4, but v > v1: r7
+        (1.4, False, 1.2, 0.1, 1.5, 3.0, False, False),  # slowing from walking pace: 0
+        (3.0, False, 3.0, 0.2, 30.0, 30.0, False, True),  # goal: + 1
+        (3.0, False, 3.0, 0.0, 0.5, 0.5, True, False),  # collision: r5 only
+        (10.0, False, 10.4, 0.7, 25.0, 25.0, False, False),  # speeding: r3 only
+        (0.0, False, 0.0, 0.0, 1.5, 1.5, False, False),  # standing near someone: time cost
+    ]
+    cols = [np.asarray(c) for c in zip(*rows)]
+    r, slowing = progress_reward(*cols[:6], cols[6], cols[7], _rp(), pr)
+    want = [0.002 - 0.001 + 0.005 * 0.32, 0.002 - 0.001, 0.001 - 0.001 - 1.5,
+            0.002 - 0.001 + 0.25, 0.002 - 0.001 - 0.25, 0.001 - 0.001,
+            0.002 - 0.001 + 1.0 + 0.005 * 0.3, -5.0, -0.25, -0.001]
+    np.testing.assert_allclose(np.asarray(r), want, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(slowing),
+                                  [False, False, False, True, True, True, False, False, False,
+                                   False])
+
+
+def test_action_repeat_equals_k_env_steps():
+    """One decision with action_repeat 3 plays exactly 3 frames of the env (env reward)."""
+    import jax
+
+    import crowdsim
+    from train.shaping import TrainingEnv
+
+    env, params = crowdsim.make("intersection-3way")
+    wrapped = TrainingEnv(env, 3, reward="env")
+    key = jax.random.key(0)
+    _, inner = env.reset(key, params)
+    obs_w, state_w = wrapped.reset(key, params)
+    total = 0.0
+    for i, a in enumerate((3, 3, 3)):
+        obs, inner, r, term, trunc, _ = env.step(jax.random.key(i), inner, a, params)
+        total += float(r)
+    obs2, state2, r2, term2, trunc2, info = jax.jit(wrapped.step)(jax.random.key(7), state_w, 3,
+                                                                   params)
+    np.testing.assert_allclose(float(r2), total, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(obs2.grid), np.asarray(obs.grid))
+    for a, b in zip(jax.tree.leaves(state2.inner), jax.tree.leaves(inner)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)  # jit vs eager
+    assert int(state2.inner.time) == 3 and not bool(term2) and not bool(trunc2)
+    assert wrapped.num_actions == 4
+
+
+def test_action_repeat_stops_at_the_end_of_an_episode():
+    """An episode that ends inside a decision is not played on; the wrapper auto-resets."""
+    import jax
+
+    import crowdsim
+    from train.shaping import TrainingEnv
+
+    env, params = crowdsim.make("intersection-3way", episode_s=0.2)  # 3 frames at 15 FPS
+    wrapped = TrainingEnv(env, 2, reward="env")
+    _, st = wrapped.reset(jax.random.key(0), params)
+    step = jax.jit(wrapped.step)
+    _, st, _, term, trunc, info = step(jax.random.key(1), st, 3, params)
+    assert int(st.inner.time) == 2 and not bool(trunc)
+    _, st, _, term, trunc, info = step(jax.random.key(2), st, 3, params)
+    # Frame 3 truncates; frame 4 is not played: the info is of frame 3, the state is fresh.
+    assert bool(trunc) and not bool(term) and int(info["episode_length"]) == 3
+    assert int(st.inner.time) == 0
+    assert int(info["final_observation"].grid.shape[0]) == 3
+
+
+def test_training_env_rejects_bad_arguments():
+    import pytest
+
+    import crowdsim
+    from train.shaping import TrainingEnv
+
+    env, _ = crowdsim.make("intersection-3way")
+    with pytest.raises(ValueError, match="action_repeat"):
+        TrainingEnv(env, 0)
+    with pytest.raises(ValueError, match="reward"):
+        TrainingEnv(env, 2, reward="other")
+    with pytest.raises(ValueError, match="env"):
+        TrainingEnv(object(), 2)

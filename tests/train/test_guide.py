@@ -1,0 +1,42 @@
+"""The scripted exploration guide: brakes for someone ahead, creeps near people, else drives."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import crowdsim
+from train.guide import GuideParams, env_guide
+
+
+def _state_with_ped(offset_xy, speed_mps):
+    """The 3-way env at reset, the car at `speed_mps`, one pedestrian at `offset_xy` metres in
+    the car frame (x forward), everyone else switched off."""
+    env, params = crowdsim.make("intersection-3way")
+    _, st = env.reset(jax.random.key(0), params)
+    car = st.car.replace(speed=jnp.float32(speed_mps))
+    c, s = jnp.cos(car.yaw), jnp.sin(car.yaw)
+    x, y = offset_xy
+    world = car.pos + jnp.array([c * x - s * y, s * x + c * y])
+    peds = st.peds.replace(
+        pos=st.peds.pos.at[0].set(world), dest=st.peds.dest.at[0].set(world),
+        active=jnp.zeros_like(st.peds.active).at[0].set(True))
+    return st.replace(car=car, peds=peds), params
+
+
+def test_guide_actions():
+    g = GuideParams()
+    cases = [((4.0, 0.0), 3.0, 0),  # in the corridor, 4 m ahead at 3 m/s: brake
+             ((6.0, 0.0), 3.0, 1),  # 6 m ahead: beyond the stopping distance, creep speed
+             ((5.0, 4.0), 1.0, 3),  # near but beside the corridor, slow: accelerate to creep
+             ((5.0, 4.0), 3.5, 1),  # near, above the creep speed: decelerate
+             ((0.0, 40.0), 2.0, 3)]  # nobody within near_m: drive on
+    for offset, v, want in cases:
+        st, params = _state_with_ped(offset, v)
+        assert int(env_guide(st, params, g)) == want, (offset, v)
+
+
+def test_guide_runs_batched_in_the_trainer_config():
+    env, params = crowdsim.make("intersection-3way")
+    _, st = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 5), params)
+    a = np.asarray(jax.jit(jax.vmap(env_guide, (0, None)))(st, params))
+    assert a.shape == (5,) and ((a >= 0) & (a < 4)).all()
