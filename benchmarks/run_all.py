@@ -177,46 +177,65 @@ def _subprocess(cmd: list[str], timeout_s: float) -> dict:
             "returncode": rc, "wall_s": wall, "output_tail": out[-4000:]}
 
 
-def bench_train(args: list[str]) -> list[dict]:
-    out = ROOT / "benchmarks/results/run_all_train.json"
-    out.unlink(missing_ok=True)
-    cmd = [sys.executable, "benchmarks/bench_train.py", *args, "--out", str(out.relative_to(ROOT))]
-    run = _subprocess(cmd, timeout_s=1800)
-    doc = json.loads(out.read_text()) if out.exists() else {}
+def train_row(args: list[str], doc: dict, run: dict) -> dict:
+    """The trainer's table row from bench_train's JSON (either of its layouts)."""
     row = {"name": "trainer (bench_train)", "sizes": " ".join(args), "figures": doc,
            "run": run, "targets": [], "ratio": None}
     if run["returncode"] != 0 or not doc:
         row.update(figure=f"failed (exit {run['returncode']})", baseline="",
                    error=run["output_tail"][-1500:],
                    targets=[target(">= 10x the plain loop", None)])
-        return [row]
-    jit, plain = doc.get("jitted", {}), doc.get("plain", {})
+        return row
     nan = float("nan")
-    ratio = doc.get("ratio", {})
+    jit = doc.get("jitted", {})
+    plain = doc.get("plain_single_env", doc.get("plain", {}))
+    ratio = doc.get("ratio_vs_plain", doc.get("ratio", {}))
     ratio = ratio.get("env_steps_per_s") if isinstance(ratio, dict) else ratio
+    baseline = (f"plain Python loop, 1 env: {plain.get('env_steps_per_s', nan):.4g} "
+                "env steps/s")
+    vec = doc.get("plain_vectorised")
+    if vec:
+        r_vec = doc.get("ratio_vs_vectorised", {}).get("env_steps_per_s", nan)
+        baseline += (f" (plain loop over vmapped envs: {vec.get('env_steps_per_s', nan):.4g},"
+                     f" ratio {r_vec:.2g}x)")
     row.update(
         figure=f"{jit.get('env_steps_per_s', nan):.4g} env steps/s, "
                f"{jit.get('updates_per_s', nan):.3g} updates/s (jitted scan)",
-        baseline=f"plain Python loop of jitted calls: {plain.get('env_steps_per_s', nan):.4g} "
-                 "env steps/s",
+        baseline=baseline,
         ratio=ratio,
         targets=[target(">= 10x the plain loop", None if ratio is None else ratio >= 10)],
     )
-    return [row]
+    return row
+
+
+def bench_train(args: list[str]) -> list[dict]:
+    out = ROOT / "benchmarks/results/run_all_train.json"
+    out.unlink(missing_ok=True)
+    cmd = [sys.executable, "benchmarks/bench_train.py", *args, "--out", str(out.relative_to(ROOT))]
+    run = _subprocess(cmd, timeout_s=1800)
+    doc = json.loads(out.read_text()) if out.exists() else {}
+    return [train_row(args, doc, run)]
+
+
+def eval_row(args: list[str], run: dict) -> dict:
+    """The experiment's table row: wall time, and its own time per stage where it prints one."""
+    ok = run["returncode"] == 0
+    stages = [ln.split(":", 1)[1].strip() for ln in run["output_tail"].splitlines()
+              if ln.startswith("time per stage")]
+    figure = f"{run['wall_s']:.0f} s wall" if ok else f"failed (exit {run['returncode']})"
+    if ok and stages:
+        figure += f" (stages, s: {stages[-1]})"
+    return {
+        "name": "whole experiment (python -m eval)",
+        "sizes": " ".join(args) + " (147 traversals), compilation included",
+        "figure": figure, "baseline": "", "ratio": None, "run": run, "targets": [],
+        **({} if ok else {"error": run["output_tail"][-1500:]}),
+    }
 
 
 def bench_eval(args: list[str]) -> list[dict]:
-    out = "benchmarks/results/run_all_eval"
-    cmd = [sys.executable, "-m", "eval", *args, "--out", out]
-    run = _subprocess(cmd, timeout_s=3600)
-    ok = run["returncode"] == 0
-    return [{
-        "name": "whole experiment (python -m eval)",
-        "sizes": " ".join(args) + " (147 traversals), compilation included",
-        "figure": f"{run['wall_s']:.0f} s wall" if ok else f"failed (exit {run['returncode']})",
-        "baseline": "", "ratio": None, "run": run, "targets": [],
-        **({} if ok else {"error": run["output_tail"][-1500:]}),
-    }]
+    cmd = [sys.executable, "-m", "eval", *args, "--out", "benchmarks/results/run_all_eval"]
+    return [eval_row(args, _subprocess(cmd, timeout_s=3600))]
 
 
 BENCHES = {"sim": bench_sim, "env": bench_env, "bn": bench_bn, "train": bench_train,
