@@ -77,6 +77,7 @@ class TrainConfig:
     time_cost: float = 0.001  # "progress": cost per frame
     finish_bonus: float = 1.0  # "progress": paid when the path is completed
     near_penalty_scale: float = 1.0  # "progress": multiplies r6 and r7 (proximity, per frame)
+    collision_scale: float = 1.0  # "progress": multiplies r5 (collision)
     # Further training-side reward changes (train.shaping); 1.0 and 0.0 keep the env's reward.
     slowdown_reward_scale: float = 1.0  # multiplies r4 (+0.25 for slowing near a pedestrian)
     progress_reward_scale: float = 1.0  # multiplies r1 (per metre of progress, free driving)
@@ -176,6 +177,7 @@ def validate(c: TrainConfig) -> None:
         ("time_cost", finite(c.time_cost), "a finite number"),
         ("finish_bonus", finite(c.finish_bonus), "a finite number"),
         ("near_penalty_scale", finite(c.near_penalty_scale), "a finite number"),
+        ("collision_scale", finite(c.collision_scale), "a finite number"),
     ]
     checks.append(("explore_probs", _probs_ok(c.explore_probs),
                    "'' or four non-negative numbers 'p0,p1,p2,p3' with a positive sum"))

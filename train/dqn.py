@@ -205,7 +205,8 @@ def make_env(config: TrainConfig, env=None, env_params=None):
 
         env = TrainingEnv(env, config.action_repeat, config.reward,
                           ProgressReward(config.progress_per_m, config.time_cost,
-                                         config.finish_bonus, config.near_penalty_scale),
+                                         config.finish_bonus, config.near_penalty_scale,
+                                         config.collision_scale),
                           config.goal_bonus, config.step_penalty)
     elif (config.goal_bonus, config.step_penalty) != (0.0, 0.0):
         from train.shaping import ShapedEnv

@@ -7,12 +7,13 @@ driver's with probability p (otherwise uniformly random), so the replay holds cr
 the off-policy Double DQN target can learn from. The trained controller never sees what the
 guide sees: it acts on the grid and its speed only.
 
-The guide (measured alone on 100 evaluation episodes, 3-way / 4-way: about 60-70% / 80-85%
-success, 75-80% / 90% collision-free; see train/data/README.md): drive at ``fast`` m/s
-(capped by the route's advisory speed) while nobody is within ``near_m`` of the car, creep at
-``creep`` m/s otherwise, and brake fully when a pedestrian, now or ``predict_s`` later, is in
-the corridor ahead (car half width + ``margin_m``) closer than the stopping distance plus
-``gap_m``.
+The guide, with the defaults of :class:`GuideParams`, measured alone on the 250 evaluation
+episodes of ``python -m train.evaluate`` (it reads the true state, so it is no baseline for the
+grid-only controller): 3-way 83.2% collision-free / 60.8% success (22.4% time-outs), 4-way
+94.0% / 81.6%. It drives at ``fast`` m/s (capped by the route's advisory speed) while nobody
+is within ``near_m`` of the car, creeps at ``creep`` m/s otherwise, and brakes fully when a
+pedestrian, now or ``predict_s`` later, is in the corridor ahead (car half width +
+``margin_m``) closer than the stopping distance plus ``gap_m``.
 """
 
 from __future__ import annotations

@@ -80,7 +80,7 @@ class ProgressReward:
     Evaluated after every frame, top to bottom, first match wins for the first three lines,
     then the terms of line 4 are added (d, v, v_prev as in :mod:`crowdsim.reward`)::
 
-        1. collision                          -> r5 = -5.0 (terminal)
+        1. collision                          -> collision_scale * r5 (r5 = -5.0, terminal)
         2. v > v2 (10 m/s)                    -> r3 = -0.25
         3. otherwise  progress_per_m * metres advanced along the path  (everywhere, also
                       near pedestrians: the published reading pays it only when d > d1,
@@ -101,6 +101,7 @@ class ProgressReward:
     time_cost: float = 0.001  # per frame: 0.675 over a whole 45 s episode
     goal_bonus: float = 1.0
     near_scale: float = 1.0  # multiplies r6 and r7 (per-frame proximity penalties)
+    collision_scale: float = 1.0  # multiplies r5 (collision)
 
 
 def progress_reward(prev_speed, prev_slowing, speed, progress_m, d_left, d_right, collided,
@@ -119,7 +120,8 @@ def progress_reward(prev_speed, prev_slowing, speed, progress_m, d_left, d_right
     near = jnp.where(d > rp.d1, rp.r2 * speed / rp.v2, near)
     base = (pr.progress_per_m * progress_m - pr.time_cost
             + jnp.where(goal, pr.goal_bonus, 0.0) + near)
-    reward = jnp.where(collided, rp.r5, jnp.where(speed > rp.v2, rp.r3, base))
+    reward = jnp.where(collided, pr.collision_scale * rp.r5,
+                       jnp.where(speed > rp.v2, rp.r3, base))
     return reward.astype(jnp.float32), slowing
 
 

@@ -84,6 +84,13 @@ def test_progress_reward_hand_computed():
             0.002 - 0.001 + 0.25, 0.002 - 0.001 - 0.25, 0.001 - 0.001,
             0.002 - 0.001 + 1.0 + 0.005 * 0.3, -5.0, -0.25, -0.001]
     np.testing.assert_allclose(np.asarray(r), want, rtol=1e-5, atol=1e-7)
+    # The scales of the shipped recipe: proximity penalties x 0.1, collision x 4.
+    scaled = ProgressReward(progress_per_m=0.01, time_cost=0.001, goal_bonus=1.0,
+                            near_scale=0.1, collision_scale=4.0)
+    r2, _ = progress_reward(*cols[:6], cols[6], cols[7], _rp(), scaled)
+    want2 = list(want)
+    want2[2], want2[4], want2[7] = -0.15, 0.002 - 0.001 - 0.025, -20.0
+    np.testing.assert_allclose(np.asarray(r2), want2, rtol=1e-5, atol=1e-7)
     np.testing.assert_array_equal(np.asarray(slowing),
                                   [False, False, False, True, True, True, False, False, False,
                                    False])
