@@ -73,10 +73,11 @@ class TrainConfig:
     # reward, crowdsim.reward's reading of the published chart, which does not learn to cross).
     action_repeat: int = 1
     reward: str = "progress"
-    progress_per_m: float = 0.01  # "progress": reward per metre advanced along the path
-    time_cost: float = 0.001  # "progress": cost per frame
-    finish_bonus: float = 1.0  # "progress": paid when the path is completed
-    near_penalty_scale: float = 1.0  # "progress": multiplies r6 and r7 (proximity, per frame)
+    # (defaults: those of the shipped controller's run, train/data/README.md)
+    progress_per_m: float = 0.1  # "progress": reward per metre advanced along the path
+    time_cost: float = 0.002  # "progress": cost per frame
+    finish_bonus: float = 5.0  # "progress": paid when the path is completed
+    near_penalty_scale: float = 0.1  # "progress": multiplies r6 and r7 (proximity, per frame)
     collision_scale: float = 1.0  # "progress": multiplies r5 (collision)
     # Further training-side reward changes (train.shaping); 1.0 and 0.0 keep the env's reward.
     slowdown_reward_scale: float = 1.0  # multiplies r4 (+0.25 for slowing near a pedestrian)

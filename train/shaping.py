@@ -1,4 +1,11 @@
-"""Optional training-side changes to the env's reward (off by default: the published reward).
+"""Training-side changes to the env's reward, and the decision interval (action repeat).
+
+The default training reward is :class:`ProgressReward` ("progress", ``TrainConfig.reward``),
+played through :class:`TrainingEnv` (one decision every ``action_repeat`` frames); the env's
+own reward (the published reading of :mod:`crowdsim.reward`) is ``reward="env"``. Evaluation
+always uses the env's own success/collision figures, never a training reward. The history
+that led there (the first three runs below with the published reading plus knobs, then the
+"progress" reading and the exploration guide of :mod:`train.guide`) is in train/data/README.md.
 
 Why: under :mod:`crowdsim.reward`'s reading of the chart, r4 = +0.25 is paid at every step that
 slows down from above v1 = 1.5 m/s within d1 = 7 m of a pedestrian, while free driving earns
@@ -16,7 +23,8 @@ every approach to a pedestrian costs r6/r7, so the greedy policy braked for the 
 The third run (plus a step cost of 0.01) still stood still: with gamma 0.99 and truncation
 bootstrapped, standing forever is worth -1 while crossing the crowd costs as much in time plus
 the near-pedestrian penalties, and the progress reward (r1 = 0.005 per metre) is too small to
-matter. So r1 can be scaled too.
+matter. So r1 can be scaled too (it did not help: r1 is paid only with nobody within d1 = 7 m,
+which in the crowded intersections is almost never; hence the "progress" reading below).
 
 :func:`shape_params` scales r4 and r1 in the env params (``RewardParams`` fields);
 ``ShapedEnv(env, goal_bonus, step_penalty)`` has the env's gymnax interface and adds
@@ -97,10 +105,11 @@ class ProgressReward:
            otherwise                          -> 0
     """
 
-    progress_per_m: float = 0.01  # the 101 m path is worth about 1
-    time_cost: float = 0.001  # per frame: 0.675 over a whole 45 s episode
-    goal_bonus: float = 1.0
-    near_scale: float = 1.0  # multiplies r6 and r7 (per-frame proximity penalties)
+    # Defaults: the shipped controller's run (train/data/README.md).
+    progress_per_m: float = 0.1  # the 101 m path is worth about 10
+    time_cost: float = 0.002  # per frame: 1.35 over a whole 45 s episode
+    goal_bonus: float = 5.0
+    near_scale: float = 0.1  # multiplies r6 and r7 (per-frame proximity penalties)
     collision_scale: float = 1.0  # multiplies r5 (collision)
 
 

@@ -64,7 +64,8 @@ def _rp():
 def test_progress_reward_hand_computed():
     from train.shaping import ProgressReward, progress_reward
 
-    pr = ProgressReward(progress_per_m=0.01, time_cost=0.001, goal_bonus=1.0)
+    pr = ProgressReward(progress_per_m=0.01, time_cost=0.001, goal_bonus=1.0, near_scale=1.0,
+                        collision_scale=1.0)
     # columns: prev_speed, prev_slowing, speed, progress_m, d_left, d_right, collided, goal
     rows = [
         (3.0, False, 3.2, 0.2, 25.0, 25.0, False, False),  # free: 0.002 - 0.001 + 0.005*0.32
