@@ -272,6 +272,28 @@ def frame_step_with_action(carry: _Carry, action, route, world: World,
     )
 
 
+def play_second(carry: _Carry, route, world: World, driver: Driver, config: SimConfig) -> _Carry:
+    """`config.fps` frames; the driver decides every `frames_per_decision(driver)` frames and
+    its action is held in between."""
+    hold = frames_per_decision(driver, config)
+    if hold == 1:
+        def frame(c, _):
+            return frame_step(c, route, world, driver, config), None
+
+        carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
+        return carry
+
+    def decision(c, _):  # one decision, then `hold` frames with that action
+        action = driver(DriverInput(car=c.car, route=route, peds=c.peds))
+        c, _ = jax.lax.scan(
+            lambda c2, _: (frame_step_with_action(c2, action, route, world, config), None),
+            c, None, length=hold)
+        return c, None
+
+    carry, _ = jax.lax.scan(decision, carry, None, length=config.fps // hold)
+    return carry
+
+
 def compact(peds: ped_lib.Pedestrians, n_slots: int) -> ped_lib.Pedestrians:
     """Keep `n_slots` slots, active pedestrians first (none may be dropped: caller checks)."""
     order = jnp.argsort(~peds.active, stable=True)
@@ -322,21 +344,7 @@ def _lane_second(lane: _Lane, world: World, *, driver, config) -> _Lane:
     near = lane.near.at[lane.sec].set(jnp.sum(inside, dtype=jnp.int32), mode="drop")
     valid = lane.valid.at[lane.sec].set(True, mode="drop")
 
-    hold = frames_per_decision(driver, config)
-    if hold == 1:
-        def frame(c, _):
-            return frame_step(c, route, world, driver, config), None
-
-        carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
-    else:  # one decision, then `hold` frames with that action
-        def decision(c, _):
-            action = driver(DriverInput(car=c.car, route=route, peds=c.peds))
-            c, _ = jax.lax.scan(
-                lambda c2, _: (frame_step_with_action(c2, action, route, world, config), None),
-                c, None, length=hold)
-            return c, None
-
-        carry, _ = jax.lax.scan(decision, carry, None, length=config.fps // hold)
+    carry = play_second(carry, route, world, driver, config)
     new = lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
     live = lane.live
     return jax.tree.map(lambda old, nw: jnp.where(live, nw, old), lane, new)

@@ -44,8 +44,8 @@ from crowdsim import pedestrians as ped_lib
 from crowdsim.rollout import (
     SimConfig,
     build_world,
-    frame_step,
     horizon_seconds,
+    play_second,
     relevant_landmarks,
     start_carry,
 )
@@ -181,10 +181,7 @@ def _second(lane: _Lane, world, driver, config: SimConfig) -> _Lane:
     inside = carry.peds.active & (jnp.sum(d * d, axis=-1) <= config.near_radius_m**2)
     near = lane.near.at[lane.sec].set(jnp.sum(inside, dtype=jnp.int32), mode="drop")
     valid = lane.valid.at[lane.sec].set(True, mode="drop")
-    carry, _ = jax.lax.scan(
-        lambda c, _: (frame_step(c, route, world, driver, config), None), carry, None,
-        length=config.fps,
-    )
+    carry = play_second(carry, route, world, driver, config)
     return lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
 
 

@@ -45,6 +45,8 @@ class OnlineExperimentConfig:
     w1_dollars: float = 10_000_000.0
     chunk_size: int = 32  # driven runs per compiled batch
     out_dir: str = "results/online"
+    driver: str = "rule"  # who drives (the offline cube, the forward runs and the driven runs)
+    checkpoint: str | None = None  # controller weights for driver "dqn" (default: shipped)
     online: OnlineConfig = field(default_factory=OnlineConfig)
 
     def __post_init__(self):
@@ -80,6 +82,15 @@ class OnlineExperimentConfig:
         out = Path(self.out_dir)
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out: {str(out)!r} exists and is not a directory")
+        from eval.drivers import DRIVERS, resolve_checkpoint
+
+        if self.driver not in DRIVERS:
+            raise ConfigError(f"--driver: unknown driver {self.driver!r}; expected one of "
+                              f"{list(DRIVERS)}")
+        try:
+            resolve_checkpoint(self.checkpoint)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -128,8 +139,11 @@ def run_online_experiment(cfg: OnlineExperimentConfig, progress=None) -> dict:
     t_idx = [TIMES.index(t) for t in cfg.times]
 
     grid = crowdsim.traversal_grid(town, days=cfg.days, times=cfg.times)
+    from eval.drivers import make_driver
+
+    driver = make_driver(cfg.driver, cfg.checkpoint)
     sim = crowdsim.simulate_traversals(jax.random.fold_in(key, 0), town, grid, cfg.offline_runs,
-                                       demand=demand,
+                                       demand=demand, driver=driver,
                                        progress=lambda d, t: say("offline cube", d, t))
     night, weekday = traversal_states(grid)
     w = draw_weather(jax.random.fold_in(key, 1), len(grid), cfg.offline_runs, cfg.weather,
@@ -180,7 +194,7 @@ def run_online_experiment(cfg: OnlineExperimentConfig, progress=None) -> dict:
             if p not in fns:
                 dp = decision_point(town, town.path_names[p], cfg.online)
                 fns[p] = dp, make_online_sim(town, demand, dp, capacity=capacity,
-                                             online=cfg.online, loss=loss)
+                                             online=cfg.online, loss=loss, driver=driver)
             dp, fn = fns[p]
             idx = todo[s][path_of[todo[s]] == p]
             for lo in range(0, len(idx), size):
@@ -320,6 +334,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--w1", type=float, default=d.w1_dollars, help="dollars per pedestrian")
     ap.add_argument("--chunk-size", type=int, default=d.chunk_size)
     ap.add_argument("--out", type=Path, default=Path(d.out_dir), help="output folder")
+    ap.add_argument("--driver", default=d.driver, help="rule (default) or dqn")
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="controller.msgpack (or its folder) for --driver dqn")
     return ap
 
 
@@ -334,6 +351,7 @@ def config_from_args(argv=None) -> OnlineExperimentConfig:
         runs=a.runs, seed=a.seed, days=days, times=times, weather=a.weather,
         offline_runs=a.offline_runs, event_landmark=a.event_landmark, event_count=a.event_count,
         event_prob=a.event_prob, w1_dollars=a.w1, chunk_size=a.chunk_size, out_dir=str(a.out),
+        driver=a.driver, checkpoint=None if a.checkpoint is None else str(a.checkpoint),
         online=online,
     )
 

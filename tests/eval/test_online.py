@@ -144,6 +144,8 @@ def test_online_config_names_the_bad_option(kwargs, option):
     (["--chunk-size", "0"], "--chunk-size"),
     (["--w1", "0"], "--w1"),
     (["--day", "Mon", "mon"], "--day"),
+    (["--driver", "human"], "--driver"),
+    (["--driver", "dqn", "--checkpoint", "/no/such.msgpack"], "--checkpoint"),
 ])
 def test_cli_rejects_bad_options(argv, option):
     with pytest.raises(ConfigError, match=option):
