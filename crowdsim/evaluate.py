@@ -141,16 +141,18 @@ def _dtypes(env, params):
 
 
 def evaluate(env, params: EnvParams, policy: Policy, key, n_episodes: int = 250,
-             chunk_size: int = 1024) -> EvalResult:
+             chunk_size: int = 1024, n_steps: int | None = None) -> EvalResult:
     """Run `n_episodes` episodes of `policy` side by side (in chunks) and collect outcomes.
 
     Episode i starts from ``fold_in(key, i)``, so results do not depend on the chunk size.
+    `n_steps`: calls of ``env.step`` per episode (default ``params.max_steps_in_episode``; an
+    env wrapper that plays several frames per step needs fewer).
     """
     if not isinstance(n_episodes, (int, np.integer)) or n_episodes < 1:
         raise ValueError(f"n_episodes: must be a positive integer (got {n_episodes!r})")
     if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ValueError(f"chunk_size: must be a positive integer (got {chunk_size!r})")
-    n_steps = int(params.max_steps_in_episode)
+    n_steps = int(params.max_steps_in_episode) if n_steps is None else int(n_steps)
     run = jax.jit(lambda keys, p: _run(env, p, policy, keys, n_steps))
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes, dtype=jnp.uint32))
     size = min(chunk_size, n_episodes)

@@ -332,10 +332,11 @@ def _init_lane(key, path_i, day_i, time_i, world: World, *, n_slots, n_seconds) 
     )
 
 
-def _lane_second(lane: _Lane, world: World, *, driver, config) -> _Lane:
+def advance_second(lane, world: World, driver: Driver, config: SimConfig):
     """Sample the pedestrians near the car at second `lane.sec`, then simulate `fps` frames.
 
-    A lane that has arrived, or reached the horizon, is left exactly as it is.
+    `lane`: any struct with the fields of :class:`_Lane` (carry, path_i, sec, near, valid);
+    returned with those advanced by one second, whether or not it is still live.
     """
     carry = lane.carry
     route = jax.tree.map(lambda x: x[lane.path_i], world.routes)
@@ -343,9 +344,14 @@ def _lane_second(lane: _Lane, world: World, *, driver, config) -> _Lane:
     inside = carry.peds.active & (jnp.sum(d * d, axis=-1) <= config.near_radius_m**2)
     near = lane.near.at[lane.sec].set(jnp.sum(inside, dtype=jnp.int32), mode="drop")
     valid = lane.valid.at[lane.sec].set(True, mode="drop")
-
     carry = play_second(carry, route, world, driver, config)
-    new = lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
+    return lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
+
+
+def _lane_second(lane: _Lane, world: World, *, driver, config) -> _Lane:
+    """:func:`advance_second`, except that a lane that has arrived, or reached the horizon, is
+    left exactly as it is."""
+    new = advance_second(lane, world, driver, config)
     live = lane.live
     return jax.tree.map(lambda old, nw: jnp.where(live, nw, old), lane, new)
 

@@ -32,7 +32,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, default=Path(d.out_dir), help="output folder")
     ap.add_argument("--bootstrap", type=int, default=d.bootstrap, help="bootstrap resamples")
     ap.add_argument("--chunk-size", type=int, default=d.chunk_size)
-    ap.add_argument("--driver", default=d.driver, choices=None,
+    ap.add_argument("--driver", default=d.driver,
                     help="who drives the chosen traversals: rule or dqn (default: dqn, the "
                          "shipped trained controller); the other driver is compared on the "
                          "same runs")
@@ -97,31 +97,20 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    from tqdm import tqdm
-
     from crowdsim.atomic import enable_compilation_cache
     from crowdsim.render import save_town_png
     from eval.experiment import run_experiment
     from eval.figures import accuracy_vs_runs_figure, normalized_risk_figure
+    from eval.progress import StageBars
     from eval.report import write_outputs, write_report
 
     enable_compilation_cache()
-    bars: dict = {}
-
-    def progress(stage, done, total):
-        bar = bars.get(stage)
-        if bar is None:
-            for other in bars.values():
-                other.close()
-            unit = "resample" if stage == "bootstrap" else "run"
-            bar = bars[stage] = tqdm(total=total, desc=stage, unit=unit, leave=False)
-        bar.update(done - bar.n)
+    progress = StageBars(units={"bootstrap": "resample"})
 
     print(f"riskaware experiment: {config.runs} runs x 147 traversals, seed {config.seed}, "
           f"weather {config.weather} -> {config.out}/")
     result = run_experiment(config, progress=progress)
-    for bar in bars.values():
-        bar.close()
+    progress.close()
     t0 = time.perf_counter()
     out = config.out
     write_outputs(result, out)

@@ -37,7 +37,6 @@ class DqnDriver:
     controller: object  # train.controller.Controller
     obs_config: ObsConfig
     footprint: np.ndarray  # bool[rows, cols], the ego's cells of layer 0
-    name: str = "dqn"
 
     @property
     def frames_per_decision(self) -> int:

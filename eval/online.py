@@ -43,9 +43,9 @@ from flax import struct
 from crowdsim import pedestrians as ped_lib
 from crowdsim.rollout import (
     SimConfig,
+    advance_second,
     build_world,
     horizon_seconds,
-    play_second,
     relevant_landmarks,
     start_carry,
 )
@@ -175,14 +175,7 @@ class _Lane:
 
 def _second(lane: _Lane, world, driver, config: SimConfig) -> _Lane:
     """Sample the pedestrians near the car, then simulate one second of frames."""
-    carry = lane.carry
-    route = jax.tree.map(lambda x: x[lane.path_i], world.routes)
-    d = carry.peds.pos - carry.car.pos
-    inside = carry.peds.active & (jnp.sum(d * d, axis=-1) <= config.near_radius_m**2)
-    near = lane.near.at[lane.sec].set(jnp.sum(inside, dtype=jnp.int32), mode="drop")
-    valid = lane.valid.at[lane.sec].set(True, mode="drop")
-    carry = play_second(carry, route, world, driver, config)
-    return lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
+    return advance_second(lane, world, driver, config)
 
 
 def _drive(lane: _Lane, world, driver, config, stop_m=math.inf) -> _Lane:

@@ -370,28 +370,18 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    from tqdm import tqdm
-
     from crowdsim.atomic import enable_compilation_cache, write_text
+    from eval.progress import StageBars
 
     enable_compilation_cache()
-    bars: dict = {}
-
-    def progress(stage, done, total):
-        bar = bars.get(stage)
-        if bar is None:
-            for other in bars.values():
-                other.close()
-            bar = bars[stage] = tqdm(total=total, desc=stage, unit="run", leave=False)
-        bar.update(done - bar.n)
+    progress = StageBars()
 
     n_cells = len(cfg.days) * len(cfg.times)
     print(f"online re-planning: {cfg.runs} runs x {n_cells} (day, time) cells, "
           f"{cfg.online.forward_runs} forward runs per continuation, seed {cfg.seed} -> "
           f"{cfg.out_dir}/")
     result = run_online_experiment(cfg, progress=progress)
-    for bar in bars.values():
-        bar.close()
+    progress.close()
     result["timings_s"]["total"] = time.perf_counter() - t_start
     table = markdown_table(result)
     out = Path(cfg.out_dir)

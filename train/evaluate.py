@@ -80,30 +80,10 @@ def evaluate_controller(ctrl, env, params, key, episodes: int = 250, chunk_size:
     # the last frame played. ceil(max_steps / k) decisions cover every first episode.
     wrapped = TrainingEnv(env, k, reward="env")
     n_decisions = -(-int(params.max_steps_in_episode) // k)
-    return _evaluate_steps(wrapped, params, ctrl.policy(), key, episodes, chunk_size,
-                           n_decisions)
+    from crowdsim.evaluate import evaluate
 
-
-def _evaluate_steps(env, params, policy, key, n_episodes, chunk_size, n_steps):
-    """:func:`crowdsim.evaluate.evaluate` with `n_steps` calls of the policy per episode (the
-    same episode keys: episode i starts from ``fold_in(key, i)``)."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from crowdsim.evaluate import OUTCOMES, EvalResult, _run
-
-    run = jax.jit(lambda keys, p: _run(env, p, policy, keys, n_steps))
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes, dtype=jnp.uint32))
-    size = min(chunk_size, n_episodes)
-    parts = []
-    for lo in range(0, n_episodes, size):
-        chunk = keys[lo: lo + size]
-        n = chunk.shape[0]
-        if n < size:
-            chunk = jnp.concatenate([chunk, jnp.repeat(chunk[:1], size - n, axis=0)])
-        out = run(chunk, params)
-        parts.append({k: np.asarray(v)[:n] for k, v in out.items()})
-    return EvalResult(**{k: np.concatenate([p[k] for p in parts]) for k in OUTCOMES})
+    return evaluate(wrapped, params, ctrl.policy(), key, episodes, chunk_size,
+                    n_steps=n_decisions)
 
 
 def evaluate_all(controller=None, episodes: int = 250, seed: int = EVAL_SEED,

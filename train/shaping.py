@@ -49,20 +49,26 @@ def shape_params(env_params, slowdown_scale: float = 1.0, progress_scale: float 
                                                 r1=rp.r1 * progress_scale))
 
 
-class ShapedEnv:
+class _EnvWrapper:
+    """Forwards everything it does not define to the wrapped env (``self._env``)."""
+
+    def __getattr__(self, name):
+        if name == "_env":  # not set yet (e.g. while unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self._env, name)
+
+    @property
+    def default_params(self):
+        return self._env.default_params
+
+
+class ShapedEnv(_EnvWrapper):
     """The env with its reward changed as described in the module docstring."""
 
     def __init__(self, env, goal_bonus: float = 0.0, step_penalty: float = 0.0):
         self._env = env
         self.goal_bonus = float(goal_bonus)
         self.step_penalty = float(step_penalty)
-
-    def __getattr__(self, name):
-        return getattr(self._env, name)
-
-    @property
-    def default_params(self):
-        return self._env.default_params
 
     def reset(self, key, params=None):
         return self._env.reset(key, params)
@@ -142,7 +148,7 @@ class TrainingState:
     slowing: jax.Array  # bool[]
 
 
-class TrainingEnv:
+class TrainingEnv(_EnvWrapper):
     """An intersection env seen by the learner: one decision every ``action_repeat`` frames.
 
     The simulator still runs at its own 15 FPS; the chosen action is held for
@@ -169,13 +175,6 @@ class TrainingEnv:
         self.progress = ProgressReward() if progress is None else progress
         self.goal_bonus = float(goal_bonus)
         self.step_penalty = float(step_penalty)
-
-    def __getattr__(self, name):
-        return getattr(self._env, name)
-
-    @property
-    def default_params(self):
-        return self._env.default_params
 
     @property
     def num_actions(self) -> int:
