@@ -378,20 +378,26 @@ class IntersectionEnv(Environment):
 
 
 def _keep_off_the_car(old, moved, car, params: EnvParams):
-    """Pedestrians whose move would take them next to the car body stay and turn away.
+    """Pedestrians never step towards the car body once within ``avoid_margin_m`` of it.
+
+    A pedestrian whose move would bring its edge closer to the car body (the car where it is
+    after this frame) than ``avoid_margin_m``, and closer than it already was, stays where it
+    is and turns to its next destination. Moves that keep or widen the gap are free, so one
+    the car came up to can walk away, but nobody walks into a standing car, from any side
+    (an earlier rule only stopped pedestrians entering a box around the car, so one the car
+    had stopped beside walked on into its side). The car can still drive into somebody.
 
     Returns (pedestrians, blocked bool[P]).
     """
     vp = params.sim.vehicle
-    reach = ped_lib.RADIUS_M + params.avoid_margin_m
-    half_l, half_w = 0.5 * vp.length_m + reach, 0.5 * vp.width_m + reach
+    half_l, half_w = 0.5 * vp.length_m, 0.5 * vp.width_m
 
-    def near(pos):
+    def gap(pos):  # f32[P] m: pedestrian edge to the car body
         local = to_local(pos, car.pos, car.yaw)
-        return (jnp.abs(local[:, 0]) <= half_l) & (jnp.abs(local[:, 1]) <= half_w)
+        return box_disc_distance(local, half_l, half_w) - ped_lib.RADIUS_M
 
-    # Already that close (the car came to them): they walk on, and the car must not go on.
-    blocked = near(moved.pos) & ~near(old.pos) & old.active
+    g_old, g_new = gap(old.pos), gap(moved.pos)
+    blocked = (g_new < params.avoid_margin_m) & (g_new < g_old) & old.active
     leg = moved.leg + blocked.astype(jnp.uint32)
     turn = params.points[
         moved.group, ped_lib.destination_index(moved.seed, leg, params.n_points[moved.group])

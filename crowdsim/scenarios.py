@@ -24,9 +24,13 @@ exit it leaves the scene, so the crowd thins out unless renewed. At reset 5 to 3
 their arrival step), so 50 slots cover the 45 s episode.
 
 They do not yield to the car: they walk in front of it whatever its speed. They only never walk
-into its body (:attr:`EnvParams.avoid_car`): without that, a car that stops for them gets walked
-into, and with the rule-based driver over 90 % of collisions happened with the car standing
-still, which no driver can avoid; the paper's DDQN reached 100 % collision-free episodes.
+into its body (:attr:`EnvParams.avoid_car`): once within ``avoid_margin_m`` of it they never step
+closer. Without that, a car that stops for them gets walked into, and with the rule-based driver
+over 90 % of collisions happened with the car standing still, which no driver can avoid; the
+paper's DDQN reached 100 % collision-free episodes. (Until session 3 the rule only kept them
+from entering a box around the car, so one the car had stopped beside walked on into its side:
+with it the privileged guide of train/guide.py had 83 % collision-free episodes, with the present
+rule 97-100 %.)
 """
 
 from __future__ import annotations
@@ -110,8 +114,8 @@ class EnvParams:
     sim: SimConfig = struct.field(pytree_node=False, default_factory=SimConfig)
     obs: ObsConfig = struct.field(pytree_node=False, default_factory=ObsConfig)
     # Pedestrians never walk into the car (they do walk in front of it): one whose next move
-    # would bring its centre within RADIUS + avoid_margin_m of the car body stays where it is
-    # and turns to its next destination. The car can still drive into them.
+    # would bring its edge within avoid_margin_m of the car body, and closer than it was,
+    # stays where it is and turns to its next destination. The car can still drive into them.
     avoid_car: bool = struct.field(pytree_node=False, default=True)
     avoid_margin_m: float = struct.field(pytree_node=False, default=0.2)
 

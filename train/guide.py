@@ -9,11 +9,15 @@ guide sees: it acts on the grid and its speed only.
 
 The guide, with the defaults of :class:`GuideParams`, measured alone on the 250 evaluation
 episodes of ``python -m train.evaluate`` (it reads the true state, so it is no baseline for the
-grid-only controller): 3-way 83.2% collision-free / 60.8% success (22.4% time-outs), 4-way
-94.0% / 81.6%. It drives at ``fast`` m/s (capped by the route's advisory speed) while nobody
-is within ``near_m`` of the car, creeps at ``creep`` m/s otherwise, and brakes fully when a
-pedestrian, now or ``predict_s`` later, is in the corridor ahead (car half width +
-``margin_m``) closer than the stopping distance plus ``gap_m``.
+grid-only controller): 3-way 97.2% collision-free / 84.0% success (13.2% time-outs), 4-way
+97.2% / 90.8% (6.4%). It drives at ``fast`` m/s (capped by the route's advisory speed) while
+nobody ahead is within ``near_m`` of the car, creeps at ``creep`` m/s otherwise, and brakes
+fully when a pedestrian, now or ``predict_s`` later, is in the corridor ahead closer than the
+stopping distance plus ``gap_m``. The corridor follows the route (it bends with the turn), car
+half width + ``margin_m`` either side. Tried on the same episodes (3-way | 4-way, collision-free
+/ success): creep 3, predict 1.0 s, straight corridor: 100.0/72.4 | 99.6/85.2; margin 0.3 m:
+collision-free falls to 80-90%; arrival-time prediction (in the corridor when the car gets
+there): no better than this.
 """
 
 from __future__ import annotations
@@ -22,38 +26,63 @@ import jax.numpy as jnp
 from flax import struct
 
 from crowdsim import pedestrians as ped_lib
-from crowdsim.geometry import to_local
+from crowdsim.vehicle import ROUTE_SPACING_M
 
 
 @struct.dataclass
 class GuideParams:
     """Creeping driver parameters (m/s, metres, seconds)."""
 
-    creep: float = 3.0
+    creep: float = 4.0
     fast: float = 8.0
-    near_m: float = 10.0
+    near_m: float = 6.0
     margin_m: float = 0.5
-    predict_s: float = 1.0
+    predict_s: float = 0.5
     gap_m: float = 1.0
     lookahead_m: float = 12.0
+
+
+def _along_route(points, route, seg, n_ahead: int):
+    """Where points lie relative to the route ahead of segment `seg`.
+
+    points: f32[P, 2] m; route: Route; n_ahead: segments looked at. Returns (arc f32[P]: route
+    arc length (m) of each point's projection onto the nearest of those segments, lateral
+    f32[P]: its distance (m) from the route there).
+    """
+    idx = jnp.minimum(seg + jnp.arange(n_ahead), route.n - 2)  # i32[L]
+    a = route.xy[idx]  # f32[L, 2]
+    ab = route.xy[idx + 1] - a
+    rel = points[:, None, :] - a[None]  # f32[P, L, 2]
+    t = jnp.clip(jnp.sum(rel * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-9), 0.0, 1.0)
+    off = rel - t[..., None] * ab
+    d2 = jnp.sum(off * off, -1)  # f32[P, L]
+    best = jnp.argmin(d2, axis=1)
+    rows = jnp.arange(points.shape[0])
+    arc = (idx[best].astype(jnp.float32) + t[rows, best]) * route.spacing_m
+    return arc, jnp.sqrt(d2[rows, best])
 
 
 def guide_action(car, peds, route, vehicle, g: GuideParams | None = None):
     """i32[]: the creeping driver's action (0 full brake, 1 decelerate, 2, 3 accelerate).
 
-    car: crowdsim Vehicle; peds: Pedestrians (P slots); route: Route; vehicle: VehicleParams;
-    g: default :class:`GuideParams`.
+    The corridor is the car's own path (the route ahead, so it bends with the turn), half as
+    wide as the car plus ``margin_m``. car: crowdsim Vehicle; peds: Pedestrians (P slots);
+    route: Route; vehicle: VehicleParams; g: default :class:`GuideParams`.
     """
     g = GuideParams() if g is None else g
-    now = to_local(peds.pos, car.pos, car.yaw)
-    later = to_local(peds.pos + g.predict_s * ped_lib.velocity(peds), car.pos, car.yaw)
+    n_ahead = int(g.lookahead_m / float(ROUTE_SPACING_M)) + 4
+    later_pos = peds.pos + g.predict_s * ped_lib.velocity(peds)
+    arc_now, lat_now = _along_route(peds.pos, route, car.seg, n_ahead)
+    _, lat_later = _along_route(later_pos, route, car.seg, n_ahead)
     half_w = 0.5 * vehicle.width_m + g.margin_m
     front = 0.5 * vehicle.length_m + ped_lib.RADIUS_M
-    ahead = peds.active & (now[:, 0] > -0.5) & (now[:, 0] < g.lookahead_m)
-    in_way = ahead & ((jnp.abs(now[:, 1]) < half_w) | (jnp.abs(later[:, 1]) < half_w))
-    gap = jnp.min(jnp.where(in_way, now[:, 0] - front, jnp.inf), initial=jnp.inf)
-    dist = jnp.sqrt(jnp.sum(now * now, axis=-1))
-    near = jnp.any(peds.active & (dist < g.near_m))
+    ahead_m = arc_now - car.progress_m  # along the path from the car's centre
+    ahead = peds.active & (ahead_m > -0.5) & (ahead_m < g.lookahead_m)
+    in_way = ahead & ((lat_now < half_w) | (lat_later < half_w))
+    gap = jnp.min(jnp.where(in_way, ahead_m - front, jnp.inf), initial=jnp.inf)
+    rel = peds.pos - car.pos
+    behind = jnp.sum(rel * jnp.stack([jnp.cos(car.yaw), jnp.sin(car.yaw)]), -1) < -front
+    near = jnp.any(peds.active & ~behind & (jnp.sum(rel * rel, -1) < g.near_m**2))
     v = car.speed
     stopping = g.gap_m + v * v / (2.0 * 4.0) + v / 15.0
     target = jnp.minimum(jnp.where(near, g.creep, g.fast), route.advisory_speed[car.seg])

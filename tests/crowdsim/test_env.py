@@ -11,6 +11,7 @@ import crowdsim
 from crowdsim import evaluate as ev
 from crowdsim import vehicle as veh
 from crowdsim.env import EnvState
+from crowdsim.geometry import to_local
 
 ENV, PARAMS = crowdsim.make("intersection-3way")
 SHORT = PARAMS.replace(max_steps_in_episode=jnp.int32(40))
@@ -210,6 +211,33 @@ def test_pedestrians_never_walk_into_a_standing_car_and_leave_at_exits():
     left = np.asarray(s.present) & ~np.asarray(st.present)
     assert left.any() and not np.asarray(st.peds.active)[left].any()
     assert np.asarray(st.peds.active)[30:50].any()
+
+
+def _beside_the_car(dest_local_xy):
+    """A standing car, one pedestrian 0.1 m from its left side (inside the 0.2 m avoidance
+    margin) walking towards an ego-frame destination."""
+    _, s = RESET(jax.random.key(3), PARAMS)
+    half_w = 0.5 * PARAMS.sim.vehicle.width_m
+    st = _with_pedestrian(s, (0.0, half_w + 0.3 + 0.1))
+    c, sn = jnp.cos(st.car.yaw), jnp.sin(st.car.yaw)
+    x, y = dest_local_xy
+    dest = st.car.pos + jnp.array([c * x - sn * y, sn * x + c * y])
+    return st.replace(peds=st.peds.replace(dest=st.peds.dest.at[0].set(dest),
+                                           speed=st.peds.speed.at[0].set(1.2)))
+
+
+def test_a_pedestrian_beside_a_standing_car_never_steps_towards_it():
+    # Its destination lies through the car: it must not come any closer (an earlier rule let a
+    # pedestrian already inside the margin walk on into the car's side).
+    st, (_, te, _, info) = _drive(_beside_the_car((0.0, -5.0)), lambda x: jnp.int32(0), 90)
+    assert not np.asarray(info["collision"]).any()
+    assert float(np.asarray(info["min_distance_m"]).min()) >= 0.1 - 1e-4
+
+
+def test_a_pedestrian_beside_a_standing_car_may_walk_away():
+    st, (_, _, _, info) = _drive(_beside_the_car((0.0, 5.0)), lambda x: jnp.int32(0), 15)
+    local = to_local(st.peds.pos[0], st.car.pos, st.car.yaw)
+    assert float(local[1]) > 1.0 + 0.3 + 0.1 + 0.5  # walked about 1 m further left
 
 
 def test_jitted_step_traces_once():

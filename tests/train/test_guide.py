@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import crowdsim
+from crowdsim.geometry import to_local
 from train.guide import GuideParams, env_guide
 
 
@@ -24,15 +25,33 @@ def _state_with_ped(offset_xy, speed_mps):
 
 
 def test_guide_actions():
-    g = GuideParams()
+    g = GuideParams()  # creep 4 m/s within near_m = 6 m, corridor half width 1.0 + 0.5 m
     cases = [((4.0, 0.0), 3.0, 0),  # in the corridor, 4 m ahead at 3 m/s: brake
-             ((6.0, 0.0), 3.0, 1),  # 6 m ahead: beyond the stopping distance, creep speed
-             ((5.0, 4.0), 1.0, 3),  # near but beside the corridor, slow: accelerate to creep
-             ((5.0, 4.0), 3.5, 1),  # near, above the creep speed: decelerate
+             ((5.5, 0.0), 3.5, 2),  # 5.5 m ahead: beyond the stopping distance, near: creep
+             ((4.0, 3.0), 1.0, 3),  # near but beside the corridor, slow: accelerate to creep
+             ((4.0, 3.0), 4.5, 1),  # near, above the creep speed: decelerate
+             ((-4.0, 0.0), 6.0, 3),  # behind the car: no reason to creep, drive on
              ((0.0, 40.0), 2.0, 3)]  # nobody within near_m: drive on
     for offset, v, want in cases:
         st, params = _state_with_ped(offset, v)
         assert int(env_guide(st, params, g)) == want, (offset, v)
+
+
+def test_guide_corridor_bends_with_the_turn():
+    # The car at the start of the left turn, going straight; a pedestrian on the path 5 m on
+    # (2.2 m to the left of the straight line ahead, out of a straight corridor): brake.
+    st, params = _state_with_ped((0.0, 40.0), 4.0)
+    xy = np.asarray(params.route.xy[: int(params.route.n)])
+    heading = np.arctan2(*np.diff(xy, axis=0)[:, ::-1].T)
+    start = int(np.argmax(np.abs(heading - heading[0]) > np.deg2rad(1.0))) - 1
+    car = st.car.replace(pos=params.route.xy[start], seg=jnp.int32(start),
+                         progress_m=jnp.float32(start * float(params.route.spacing_m)))
+    on_path = params.route.xy[start + 5]
+    lateral = float(np.asarray(to_local(on_path, car.pos, car.yaw))[1])
+    assert lateral > 1.5  # outside a straight corridor of half width 1.5 m
+    peds = st.peds.replace(pos=st.peds.pos.at[0].set(on_path),
+                           dest=st.peds.dest.at[0].set(on_path))
+    assert int(env_guide(st.replace(car=car, peds=peds), params)) == 0
 
 
 def test_guide_runs_batched_in_the_trainer_config():
