@@ -8,6 +8,8 @@ writes into ``out_dir`` (each file atomically):
   and collision fractions of the episodes that ended in the chunk, mean loss, epsilon, ...);
 - ``learning_curve.png`` mean episode return and success fraction against env steps;
 - ``checkpoints/`` orbax checkpoints of the whole state every ``checkpoint_every_chunks``;
+- ``snapshots/iterNNNNNNNN_seedS.msgpack`` / ``.json`` each seed's online network at each of
+  those checkpoints, as controllers (``python -m train.select`` picks one by validation);
 - ``controller.msgpack`` / ``.json`` the final online network of seed 0 (or ``export_seed``).
 
 With ``resume=True`` the run continues from the latest checkpoint (the config must match) and
@@ -138,7 +140,11 @@ def run(config: TrainConfig, out_dir: str | Path, resume: bool = False, env=None
             done_here += 1
             if ckpt is not None and ((chunk + 1) % config.checkpoint_every_chunks == 0
                                      or chunk + 1 == config.num_chunks):
-                ckpt.save(int(np.asarray(state.iteration)[0]), state)
+                iteration = int(np.asarray(state.iteration)[0])
+                ckpt.save(iteration, state)
+                for s in range(config.num_seeds):
+                    _export(trainer, config, state, s, command,
+                            out / "snapshots" / f"iter{iteration:08d}_seed{s}.msgpack")
             if progress is not None:
                 progress(_seed_mean(new))
     finally:
@@ -146,20 +152,29 @@ def run(config: TrainConfig, out_dir: str | Path, resume: bool = False, env=None
             ckpt.close()
     finished = int(np.asarray(state.iteration)[0]) >= config.total_iterations
     if finished:
-        params = jax.tree.map(lambda x: x[export_seed], state.learner.params)
-        obs0 = jax.tree.map(lambda x: x[export_seed, 0], state.obs)
-        save_controller(out / "controller.msgpack", config.network, params, {
-            "n_actions": int(trainer.network.n_actions),
-            "grid_shape": list(np.shape(obs0.grid)),
-            "config": config.to_dict(),
-            "command": command,
-            "seed_index": export_seed,
-            "action_repeat": int(config.action_repeat),
-        })
+        _export(trainer, config, state, export_seed, command, out / "controller.msgpack")
     if make_figure and records:
         plot_learning_curve(records, out / "learning_curve.png",
                             f"Double DQN / PER on {config.scenario} ({config.network} network)")
     return state, records
+
+
+def _export(trainer, config: TrainConfig, state: TrainState, seed: int, command: str,
+            path: Path) -> None:
+    """Write seed `seed`'s online network of the (seed-batched) `state` as a controller."""
+    params = jax.tree.map(lambda x: x[seed], state.learner.params)
+    obs0 = jax.tree.map(lambda x: x[seed, 0], state.obs)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_controller(path, config.network, params, {
+        "n_actions": int(trainer.network.n_actions),
+        "grid_shape": list(np.shape(obs0.grid)),
+        "config": config.to_dict(),
+        "command": command,
+        "seed_index": seed,
+        "iteration": int(np.asarray(state.iteration)[seed]),
+        "env_steps": int(np.asarray(state.iteration)[seed]) * config.num_envs,
+        "action_repeat": int(config.action_repeat),
+    })
 
 
 _CACHE: dict = {}

@@ -46,6 +46,13 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
     obs, _ = jax.vmap(ENV.reset)(jax.random.split(jax.random.key(0), 8))
     q = ctrl.network.apply(p0, obs)
     np.testing.assert_array_equal(np.asarray(ctrl.act(obs)), np.argmax(np.asarray(q), -1))
+    # Every checkpoint also left each seed's online network as a controller (snapshots).
+    snaps = sorted(p.name for p in (tmp_path / "cut" / "snapshots").glob("*.msgpack"))
+    its = [cfg.iterations_per_chunk * c for c in (1, 2, 3)]
+    assert snaps == [f"iter{i:08d}_seed{s}.msgpack" for i in its for s in (0, 1)]
+    last = load_controller(tmp_path / "cut" / "snapshots" / snaps[-1])
+    chex.assert_trees_all_equal(last.params, jax.tree.map(lambda x: x[1], p))
+    assert last.meta["env_steps"] == 3 * cfg.chunk_steps and last.meta["seed_index"] == 1
     # Resuming with another config is refused, naming the field.
     with pytest.raises(ValueError, match="gamma"):
         run(TrainConfig(**{**CFG, "gamma": 0.5}), tmp_path / "cut", env=ENV, resume=True)

@@ -1,0 +1,73 @@
+"""Choosing a run's controller by validation episodes (train.select)."""
+
+import json
+
+import chex
+import jax
+import pytest
+
+import crowdsim
+from train import evaluate as ev
+from train import select as sel
+from train.controller import load_controller, save_controller
+from train.networks import make_network
+
+
+def _fake_run(tmp_path, n):
+    """A run folder with `n` snapshots of differently initialised light networks."""
+    env, params = crowdsim.make("intersection-3way")
+    obs, _ = env.reset(jax.random.key(0), params)
+    net = make_network("light", 4)
+    for i in range(n):
+        save_controller(tmp_path / "snapshots" / f"iter{1000 * (i + 1):08d}_seed0.msgpack",
+                        "light", net.init(jax.random.key(i), obs),
+                        {"n_actions": 4, "action_repeat": 3, "env_steps": 8000 * (i + 1),
+                         "seed_index": 0})
+    return tmp_path
+
+
+def test_score_by_hand():
+    assert sel.score({"success": 0.9, "collision_free": 0.98}, 3.0) == pytest.approx(0.84)
+    assert sel.score({"success": 0.5, "collision_free": 1.0}, 3.0) == pytest.approx(0.5)
+
+
+def test_select_keeps_the_best_validation_score(tmp_path, monkeypatch):
+    run = _fake_run(tmp_path, 3)
+    # Stand-in figures per snapshot (the evaluation itself is tested in test_integration):
+    # the second snapshot has the best score although the third has the most successes.
+    figs = iter([{"success": 0.6, "collision_free": 0.99, "timeout": 0.39},
+                 {"success": 0.8, "collision_free": 0.99, "timeout": 0.19},
+                 {"success": 0.9, "collision_free": 0.90, "timeout": 0.0}])
+    seeds = []
+
+    def fake_eval(ctrl, env, params, key, episodes):
+        seeds.append(int(jax.random.key_data(key)[-1]))
+        return next(figs)
+
+    monkeypatch.setattr(ev, "evaluate_controller", fake_eval)
+    monkeypatch.setattr(ev, "figures", lambda f: dict(f))
+    out = sel.select(run, episodes=7, export=tmp_path / "exp.msgpack", progress=False)
+    assert out["best"] == "iter00002000_seed0.msgpack"
+    assert [r["env_steps"] for r in out["rows"]] == [8000, 16000, 24000]
+    assert [round(r["score"], 3) for r in out["rows"]] == [0.57, 0.77, 0.6]
+    # validation episodes come from their own seed, never the test episodes' one
+    assert seeds == [sel.VALIDATION_SEED] * 3 and sel.VALIDATION_SEED != ev.EVAL_SEED
+    best = load_controller(run / "snapshots" / out["best"])
+    for path in (run / "selected.msgpack", tmp_path / "exp.msgpack"):
+        chex.assert_trees_all_equal(load_controller(path).params, best.params)
+    assert json.loads((run / "selection.json").read_text())["best"] == out["best"]
+    assert "<- selected" in sel.table(out)
+
+
+def test_select_on_real_validation_episodes(tmp_path):
+    out = sel.select(_fake_run(tmp_path, 1), episodes=2, progress=False)
+    row = out["rows"][0]
+    assert row["episodes"] == 2 and 0.0 <= row["success"] <= row["collision_free"] <= 1.0
+
+
+def test_select_errors_name_the_problem(tmp_path):
+    with pytest.raises(FileNotFoundError, match="snapshots"):
+        sel.select(tmp_path)
+    with pytest.raises(ValueError, match="episodes"):
+        sel.select(_fake_run(tmp_path, 1), episodes=0)
+    assert sel.main([str(tmp_path / "nothing")]) == 2

@@ -1,0 +1,130 @@
+"""Pick the controller of a training run by validation, not by the test episodes.
+
+A run writes every seed's online network at every checkpoint to ``RUN/snapshots/`` (see
+:mod:`train.run`). This evaluates each snapshot on ``episodes`` validation episodes of the
+training scenario (3-way), from ``VALIDATION_SEED``, a root that neither training
+(``key(config.seed)``, small integers) nor the Table V test episodes
+(:data:`train.evaluate.EVAL_SEED`) use, so choosing among snapshots never looks at the test
+episodes and the unseen 4-way intersection stays unseen. Each snapshot is scored
+
+    score = success - collision_weight * (1 - collision_free)
+
+(a collision counts ``collision_weight`` times as much as a time-out; default 3). The best is
+copied to ``RUN/selected.msgpack`` (and ``--export PATH``); every snapshot's figures go to
+``RUN/selection.json``.
+
+Command line::
+
+    python -m train.select RUN [--episodes 200] [--collision-weight 3] [--export PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import jax
+
+from crowdsim.atomic import atomic_path, write_text
+
+VALIDATION_SEED = 2_000_029
+SCENARIO = "intersection-3way"
+
+
+def score(fig: dict, collision_weight: float) -> float:
+    """Validation score of a snapshot's figures (fractions): higher is better."""
+    return fig["success"] - collision_weight * (1.0 - fig["collision_free"])
+
+
+def snapshots(run_dir: str | Path) -> list[Path]:
+    """The run's snapshot controllers, oldest first."""
+    found = sorted((Path(run_dir) / "snapshots").glob("iter*_seed*.msgpack"))
+    if not found:
+        raise FileNotFoundError(f"run: no snapshots in {Path(run_dir) / 'snapshots'} (train "
+                                f"with --checkpoint-every-chunks > 0)")
+    return found
+
+
+def _copy_controller(src: Path, dst: Path) -> None:
+    for s, d in ((src, dst), (src.with_suffix(".json"), dst.with_suffix(".json"))):
+        d.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(d) as tmp:
+            shutil.copyfile(s, tmp)
+
+
+def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3.0,
+           export: str | Path | None = None, progress: bool = True) -> dict:
+    """Evaluate every snapshot of `run_dir` on the validation episodes; keep the best.
+
+    Returns ``{"best": path, "rows": [{"snapshot", "score", figures...}, ...]}`` (also written
+    to ``RUN/selection.json``).
+    """
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes: must be a positive integer (got {episodes!r})")
+    if not collision_weight >= 0:
+        raise ValueError(f"collision_weight: must be >= 0 (got {collision_weight!r})")
+    import crowdsim
+    from train.controller import load_controller
+    from train.evaluate import evaluate_controller, figures
+
+    paths = snapshots(run_dir)
+    env, params = crowdsim.make(SCENARIO)
+    rows = []
+    from tqdm import tqdm
+
+    for path in tqdm(paths, desc="select", unit="snapshot", disable=not progress):
+        ctrl = load_controller(path)
+        fig = figures(evaluate_controller(ctrl, env, params, jax.random.key(VALIDATION_SEED),
+                                          episodes))
+        rows.append({"snapshot": path.name, "env_steps": ctrl.meta.get("env_steps"),
+                     "seed_index": ctrl.meta.get("seed_index"),
+                     "score": score(fig, collision_weight), **fig})
+    best = max(rows, key=lambda r: r["score"])
+    best_path = Path(run_dir) / "snapshots" / best["snapshot"]
+    _copy_controller(best_path, Path(run_dir) / "selected.msgpack")
+    if export is not None:
+        _copy_controller(best_path, Path(export))
+    out = {"scenario": SCENARIO, "validation_seed": VALIDATION_SEED, "episodes": episodes,
+           "collision_weight": collision_weight, "best": best["snapshot"], "rows": rows}
+    write_text(Path(run_dir) / "selection.json", json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def table(result: dict) -> str:
+    lines = [f"validation: {result['episodes']} episodes of {result['scenario']} from seed "
+             f"{result['validation_seed']}; score = success - {result['collision_weight']} x "
+             f"collision rate",
+             f"  {'snapshot':28s}{'env steps':>10s}{'coll.-free':>11s}{'success':>9s}"
+             f"{'time-out':>9s}{'score':>8s}"]
+    for r in result["rows"]:
+        mark = "  <- selected" if r["snapshot"] == result["best"] else ""
+        lines.append(f"  {r['snapshot']:28s}{r['env_steps'] or 0:>10d}"
+                     f"{100 * r['collision_free']:>10.1f}%{100 * r['success']:>8.1f}%"
+                     f"{100 * r['timeout']:>8.1f}%{r['score']:>8.3f}{mark}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m train.select", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", help="a training run folder (python -m train --out RUN)")
+    ap.add_argument("--episodes", type=int, default=200, help="validation episodes")
+    ap.add_argument("--collision-weight", type=float, default=3.0)
+    ap.add_argument("--export", help="also copy the selected controller to this .msgpack path")
+    args = ap.parse_args(argv)
+    try:
+        result = select(args.run, args.episodes, args.collision_weight, args.export)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(table(result))
+    if args.export:
+        print(f"selected controller exported to {args.export}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
