@@ -9,15 +9,17 @@ guide sees: it acts on the grid and its speed only.
 
 The guide, with the defaults of :class:`GuideParams`, measured alone on the 250 evaluation
 episodes of ``python -m train.evaluate`` (it reads the true state, so it is no baseline for the
-grid-only controller): 3-way 97.2% collision-free / 84.0% success (13.2% time-outs), 4-way
-97.2% / 90.8% (6.4%). It drives at ``fast`` m/s (capped by the route's advisory speed) while
+grid-only controller): 3-way 99.6% collision-free / 81.6% success (18.0% time-outs), 4-way
+98.8% / 90.0% (8.8%). It drives at ``fast`` m/s (capped by the route's advisory speed) while
 nobody ahead is within ``near_m`` of the car, creeps at ``creep`` m/s otherwise, and brakes
 fully when a pedestrian, now or ``predict_s`` later, is in the corridor ahead closer than the
 stopping distance plus ``gap_m``. The corridor follows the route (it bends with the turn), car
-half width + ``margin_m`` either side. Tried on the same episodes (3-way | 4-way, collision-free
-/ success): creep 3, predict 1.0 s, straight corridor: 100.0/72.4 | 99.6/85.2; margin 0.3 m:
-collision-free falls to 80-90%; arrival-time prediction (in the corridor when the car gets
-there): no better than this.
+half width + ``margin_m`` either side, and just in front of the bumper (``close_m``) also runs
+straight along the car's heading (coming out of the turn the car points outside the route).
+Tried on the same episodes (3-way | 4-way, collision-free / success): creep 3, predict 1.0 s,
+straight corridor only: 100.0/72.4 | 99.6/85.2; route corridor only (close_m = 0): 97.6/82.8 |
+98.0/91.6; close_m 2 or 3: 100.0/80.8-80.0 | 98.8/88.0; margin 0.3 m: collision-free falls to
+80-90%; arrival-time prediction (in the corridor when the car gets there): no better.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from crowdsim import pedestrians as ped_lib
+from crowdsim.geometry import to_local
 from crowdsim.vehicle import ROUTE_SPACING_M
 
 
@@ -40,6 +43,7 @@ class GuideParams:
     predict_s: float = 0.5
     gap_m: float = 1.0
     lookahead_m: float = 12.0
+    close_m: float = 1.0  # straight corridor this far ahead of the bumper, as well
 
 
 def _along_route(points, route, seg, n_ahead: int):
@@ -80,6 +84,13 @@ def guide_action(car, peds, route, vehicle, g: GuideParams | None = None):
     ahead = peds.active & (ahead_m > -0.5) & (ahead_m < g.lookahead_m)
     in_way = ahead & ((lat_now < half_w) | (lat_later < half_w))
     gap = jnp.min(jnp.where(in_way, ahead_m - front, jnp.inf), initial=jnp.inf)
+    # Close in front of the bumper the car's own heading matters too: coming out of the turn
+    # it points outside the route, and its front corner sweeps there.
+    now, later = to_local(peds.pos, car.pos, car.yaw), to_local(later_pos, car.pos, car.yaw)
+    close = peds.active & (now[:, 0] > -0.5) & (now[:, 0] < front + g.close_m)
+    in_front = close & ((jnp.abs(now[:, 1]) < half_w) | (jnp.abs(later[:, 1]) < half_w))
+    gap = jnp.minimum(gap, jnp.min(jnp.where(in_front, now[:, 0] - front, jnp.inf),
+                                   initial=jnp.inf))
     rel = peds.pos - car.pos
     behind = jnp.sum(rel * jnp.stack([jnp.cos(car.yaw), jnp.sin(car.yaw)]), -1) < -front
     near = jnp.any(peds.active & ~behind & (jnp.sum(rel * rel, -1) < g.near_m**2))
