@@ -69,15 +69,16 @@ def _along_route(points, route, seg, n_ahead: int):
 def guide_action(car, peds, route, vehicle, g: GuideParams | None = None):
     """i32[]: the creeping driver's action (0 full brake, 1 decelerate, 2, 3 accelerate).
 
-    The corridor is the car's own path (the route ahead, so it bends with the turn), half as
-    wide as the car plus ``margin_m``. car: crowdsim Vehicle; peds: Pedestrians (P slots);
+    The corridor is the car's own path (the route ahead, so it bends with the turn), car half
+    width + ``margin_m`` either side. car: crowdsim Vehicle; peds: Pedestrians (P slots);
     route: Route; vehicle: VehicleParams; g: default :class:`GuideParams`.
     """
     g = GuideParams() if g is None else g
     n_ahead = int(g.lookahead_m / float(ROUTE_SPACING_M)) + 4
     later_pos = peds.pos + g.predict_s * ped_lib.velocity(peds)
-    arc_now, lat_now = _along_route(peds.pos, route, car.seg, n_ahead)
-    _, lat_later = _along_route(later_pos, route, car.seg, n_ahead)
+    n = peds.pos.shape[0]  # one projection for the positions now and predict_s later
+    arc, lat = _along_route(jnp.concatenate([peds.pos, later_pos]), route, car.seg, n_ahead)
+    arc_now, lat_now, lat_later = arc[:n], lat[:n], lat[n:]
     half_w = 0.5 * vehicle.width_m + g.margin_m
     front = 0.5 * vehicle.length_m + ped_lib.RADIUS_M
     ahead_m = arc_now - car.progress_m  # along the path from the car's centre
@@ -91,9 +92,8 @@ def guide_action(car, peds, route, vehicle, g: GuideParams | None = None):
     in_front = close & ((jnp.abs(now[:, 1]) < half_w) | (jnp.abs(later[:, 1]) < half_w))
     gap = jnp.minimum(gap, jnp.min(jnp.where(in_front, now[:, 0] - front, jnp.inf),
                                    initial=jnp.inf))
-    rel = peds.pos - car.pos
-    behind = jnp.sum(rel * jnp.stack([jnp.cos(car.yaw), jnp.sin(car.yaw)]), -1) < -front
-    near = jnp.any(peds.active & ~behind & (jnp.sum(rel * rel, -1) < g.near_m**2))
+    behind = now[:, 0] < -front
+    near = jnp.any(peds.active & ~behind & (jnp.sum(now * now, -1) < g.near_m**2))
     v = car.speed
     stopping = g.gap_m + v * v / (2.0 * 4.0) + v / 15.0
     target = jnp.minimum(jnp.where(near, g.creep, g.fast), route.advisory_speed[car.seg])
