@@ -66,6 +66,13 @@ class TrainConfig:
     # Probability that an exploratory action is the scripted creeping driver's (train.guide,
     # privileged: it reads the true car and pedestrians) rather than a random one; 0: none.
     guide_prob: float = 0.0
+    # Large-margin imitation of the guide (train.dqn.margin_loss, DQfD's J_E, on the guide's
+    # action labelled on every stored state, the learner's own included, as in DAgger): its
+    # weight against the TD loss (0: none), the margin (Q units), and the env steps over which
+    # the weight decays linearly to 0 (0: it stays) so that the TD loss can improve on the guide.
+    imitation_weight: float = 0.0
+    imitation_margin: float = 0.8
+    imitation_decay_steps: int = 0
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). With
     # action_repeat k > 1 one decision (one transition, one "env step" below) spans k frames of
     # the 15 FPS simulator. reward: "progress" (train.shaping.ProgressReward: progress pays
@@ -148,7 +155,8 @@ def validate(c: TrainConfig) -> None:
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat"):
         checks.append((name, _positive_int(getattr(c, name)), "a positive integer"))
-    for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed"):
+    for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed",
+                 "imitation_decay_steps"):
         v = getattr(c, name)
         checks.append((name, isinstance(v, int) and not isinstance(v, bool) and v >= 0,
                        "a non-negative integer"))
@@ -170,6 +178,8 @@ def validate(c: TrainConfig) -> None:
         ("eps_start", finite(c.eps_start) and 0 <= c.eps_start <= 1, "in [0, 1]"),
         ("eps_end", finite(c.eps_end) and 0 <= c.eps_end <= 1, "in [0, 1]"),
         ("guide_prob", finite(c.guide_prob) and 0 <= c.guide_prob <= 1, "in [0, 1]"),
+        ("imitation_weight", finite(c.imitation_weight) and c.imitation_weight >= 0, ">= 0"),
+        ("imitation_margin", finite(c.imitation_margin) and c.imitation_margin >= 0, ">= 0"),
         ("slowdown_reward_scale", finite(c.slowdown_reward_scale), "a finite number"),
         ("progress_reward_scale", finite(c.progress_reward_scale), "a finite number"),
         ("goal_bonus", finite(c.goal_bonus), "a finite number"),

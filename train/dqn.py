@@ -41,6 +41,9 @@ class Transition:
     reward: jax.Array  # f32[]
     next_obs: Any  # observation after the step (the terminal one if the episode ended)
     terminated: jax.Array  # bool[]: no bootstrap (collision / goal); truncation bootstraps
+    # i32[]: the privileged guide's action in `obs`'s state (train.guide), -1 where no guide ran;
+    # the large-margin imitation loss (TrainConfig.imitation_weight) pulls the greedy action to it
+    guide_action: jax.Array
 
 
 @struct.dataclass
@@ -104,6 +107,22 @@ def td_loss(q_taken, targets, weights, kind: str = "huber"):
     return jnp.mean(weights * per), td
 
 
+def margin_loss(q, expert, margin):
+    """f32[B]: the large-margin imitation loss of DQfD (Hester et al. 2018),
+    ``max_a [Q(s, a) + margin * (a != a_E)] - Q(s, a_E)``, zero where ``expert < 0`` (no label).
+
+    q f32[B, A]; expert i32[B] (the labelled action a_E, or -1); margin f32 (Q units). It is zero
+    exactly when a_E is greedy by at least `margin`, so it cannot push Q(s, a_E) above the rest
+    by more than that: the TD loss still sets the values.
+    """
+    has = expert >= 0
+    a_e = jnp.where(has, expert, 0)
+    other = jnp.arange(q.shape[-1])[None, :] != a_e[:, None]
+    q_e = jnp.take_along_axis(q, a_e[:, None], axis=-1)[:, 0]
+    per = jnp.max(q + margin * other.astype(q.dtype), axis=-1) - q_e
+    return jnp.where(has, per, 0.0)
+
+
 def linear_schedule(start, end, steps, t):
     """f32[]: start -> end linearly over `steps` (then end); `t` in the same units."""
     if steps == 0:
@@ -139,7 +158,8 @@ class Trainer(NamedTuple):
     init: Callable  # key -> TrainState
     run_chunk: Callable  # TrainState -> (TrainState, ChunkMetrics)
     train: Callable  # key -> (TrainState, ChunkMetrics[num_chunks])
-    update: Callable  # (Learner, ReplayState, key, beta) -> (Learner, ReplayState, metrics)
+    # (Learner, ReplayState, key, beta, imitation=0.0) -> (Learner, ReplayState, metrics)
+    update: Callable
     act: Callable  # (params, obs[B], key, epsilon) -> i32[B]
     network: Any  # the flax module
     replay: PrioritizedReplay
@@ -148,10 +168,12 @@ class Trainer(NamedTuple):
 def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedReplay):
     """One prioritized Double DQN update on a sampled batch, and the target sync it calls for.
 
-    ``update(learner, replay_state, key, beta) -> (learner, replay_state, (loss f32[], q f32[]))``.
+    ``update(learner, replay_state, key, beta, imitation=0.0) -> (learner, replay_state,
+    (loss f32[], q f32[]))``; `imitation` f32[] weighs :func:`margin_loss` on the guide's labels
+    (batch mean, not importance-weighted: it is a supervised term, not a biased TD estimate).
     """
 
-    def loss_fn(params, target_params, batch, weights):
+    def loss_fn(params, target_params, batch, weights, imitation):
         q = network.apply(params, batch.obs)
         q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
         q_next_online = network.apply(params, batch.next_obs)
@@ -159,13 +181,17 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
         targets = double_dqn_targets(jax.lax.stop_gradient(q_next_online), q_next_target,
                                      batch.reward, batch.terminated, config.gamma, config.double)
         loss, td = td_loss(q_taken, targets, weights, config.loss)
+        if config.imitation_weight > 0:
+            imitate = margin_loss(q, batch.guide_action, config.imitation_margin)
+            loss = loss + imitation * jnp.mean(imitate)
         return loss, (td, jnp.mean(q_taken))
 
-    def update(learner: Learner, rstate: ReplayState, key, beta):
+    def update(learner: Learner, rstate: ReplayState, key, beta, imitation=0.0):
         sample = replay.sample(rstate, key, config.batch_size, beta)
         weights = sample.weights if config.prioritized else jnp.ones_like(sample.weights)
         (loss, (td, q_mean)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            learner.params, learner.target_params, sample.items, weights
+            learner.params, learner.target_params, sample.items, weights,
+            jnp.asarray(imitation, jnp.float32),
         )
         upd, opt_state = optimizer.update(grads, learner.opt_state, learner.params)
         params = optax.apply_updates(learner.params, upd)
@@ -234,7 +260,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     total_iters = config.total_iterations
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-    if config.guide_prob > 0:
+    use_guide = config.guide_prob > 0 or config.imitation_weight > 0
+    if use_guide:
         from train.guide import env_guide
 
         v_guide = jax.vmap(env_guide, in_axes=(0, None))
@@ -269,7 +296,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         example = Transition(obs=_store(one_obs, store_dtype), action=jnp.zeros((), jnp.int32),
                              reward=jnp.zeros((), jnp.float32),
                              next_obs=_store(one_obs, store_dtype),
-                             terminated=jnp.zeros((), bool))
+                             terminated=jnp.zeros((), bool),
+                             guide_action=jnp.zeros((), jnp.int32))
         learner = Learner(params=params, target_params=params,
                           opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32))
         return TrainState(learner=learner, replay=replay.init(example), env_state=env_state,
@@ -282,15 +310,20 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         epsilon = linear_schedule(config.eps_start, config.eps_end, config.eps_decay_steps,
                                   env_steps)
         beta = linear_schedule(config.beta_start, config.beta_end, total_iters, state.iteration)
-        guide = v_guide(state.env_state, env_params) if config.guide_prob > 0 else None
-        action = act(state.learner.params, state.obs, k_act, epsilon, guide)
+        imitation = linear_schedule(config.imitation_weight, 0.0, config.imitation_decay_steps,
+                                    env_steps) if config.imitation_decay_steps else \
+            jnp.float32(config.imitation_weight)
+        guide = v_guide(state.env_state, env_params) if use_guide else None
+        action = act(state.learner.params, state.obs, k_act, epsilon,
+                     guide if config.guide_prob > 0 else None)
         obs, env_state, reward, terminated, truncated, info = v_step(
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
         )
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),
-                           terminated=terminated)
+                           terminated=terminated,
+                           guide_action=guide if use_guide else jnp.full(n_envs, -1, jnp.int32))
         rstate = replay.add(state.replay, trans)
         done = terminated | truncated
         ep_ret = state.episode_return + reward
@@ -306,7 +339,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         def one(c, k):
             lrn, nodes, maxp = c
             rs = rstate.replace(nodes=nodes, max_priority=maxp)
-            lrn, rs, (loss, q) = update(lrn, rs, k, beta)
+            lrn, rs, (loss, q) = update(lrn, rs, k, beta, imitation)
             return (lrn, rs.nodes, rs.max_priority), (loss, q)
 
         (learner, nodes, maxp), (loss, q) = jax.lax.scan(

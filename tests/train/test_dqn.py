@@ -8,7 +8,7 @@ import pytest
 
 from tests.train.toy_env import MatchEnv
 from train.config import TrainConfig
-from train.dqn import double_dqn_targets, linear_schedule, make_train, td_loss
+from train.dqn import double_dqn_targets, linear_schedule, make_train, margin_loss, td_loss
 
 TINY = dict(num_envs=4, total_steps=4000, chunk_steps=200, network="light", buffer_size=1000,
             learning_starts=100, batch_size=32, target_update_every=100, eps_decay_steps=2000,
@@ -60,6 +60,42 @@ def test_td_loss_weights_and_huber():
     # The target is a constant: no gradient flows into it.
     g = jax.grad(lambda t: td_loss(q, t, w)[0])(targets)
     np.testing.assert_array_equal(np.asarray(g), 0.0)
+
+
+def test_margin_loss_hand_computed():
+    q = jnp.array([[1.0, 2.0, 0.5, 0.0],   # label 1 greedy by 1.5 >= margin: 0
+                   [1.0, 1.2, 0.0, 0.0],   # label 1 greedy by only 0.2: 1.0 + 0.8 - 1.2
+                   [3.0, 0.0, 0.0, 1.0],   # label 3, action 0 higher: 3.0 + 0.8 - 1.0
+                   [9.0, 0.0, 0.0, 0.0]])  # no label (-1): 0
+    got = np.asarray(margin_loss(q, jnp.array([1, 1, 3, -1]), 0.8))
+    np.testing.assert_allclose(got, [0.0, 0.6, 2.8, 0.0], rtol=1e-6)
+    # The gradient raises the label's value and lowers the best other action's, nothing else.
+    g = np.asarray(jax.grad(lambda x: margin_loss(x, jnp.array([1, 1, 3, -1]), 0.8).sum())(q))
+    np.testing.assert_allclose(g, [[0, 0, 0, 0], [1, -1, 0, 0], [1, 0, 0, -1], [0, 0, 0, 0]])
+
+
+def test_imitation_loss_pulls_the_greedy_action_to_the_labels(tiny):
+    """Label every stored state with an action the TD loss says is wrong (a non-rewarded one):
+    with a strong imitation weight the greedy action follows the labels; with none it does not
+    (the labels are stored either way)."""
+    _, _, state = tiny
+    s = state.replay.storage
+    target = jnp.argmax(s.obs.grid[:, 0, 0, :].astype(jnp.float32), axis=-1)
+    labels = ((target + 1) % 4).astype(jnp.int32)
+    replay = state.replay.replace(storage=s.replace(guide_action=labels))
+    n = int(state.replay.size)
+    agree = {}
+    for weight in (0.0, 10.0):
+        tr = make_train(TrainConfig(**{**TINY, "imitation_weight": max(weight, 1e-9)}),
+                        MatchEnv())
+        upd = jax.jit(tr.update)
+        learner, rs = state.learner, replay
+        for i in range(300):
+            learner, rs, _ = upd(learner, rs, jax.random.key(100 + i), 0.5, weight)
+        obs = jax.tree.map(lambda x: x[:n].astype(jnp.float32), s.obs)
+        greedy = np.asarray(tr.act(learner.params, obs, jax.random.key(0), 0.0))
+        agree[weight] = float(np.mean(greedy == np.asarray(labels[:n])))
+    assert agree[0.0] < 0.1 and agree[10.0] > 0.9, agree
 
 
 def test_linear_schedule():
@@ -163,7 +199,10 @@ def test_tiny_config_learns_the_toy_task(tiny):
                                           ("chunk_steps", 201), ("tau", 0.0),
                                           ("action_repeat", 0), ("reward", "other"),
                                           ("explore_probs", "1,2"), ("explore_probs", "a,b,c,d"),
-                                          ("explore_probs", "0,0,0,0")])
+                                          ("explore_probs", "0,0,0,0"),
+                                          ("imitation_weight", -1.0),
+                                          ("imitation_margin", float("nan")),
+                                          ("imitation_decay_steps", -5)])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})

@@ -59,3 +59,24 @@ def test_guide_runs_batched_in_the_trainer_config():
     _, st = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 5), params)
     a = np.asarray(jax.jit(jax.vmap(env_guide, (0, None)))(st, params))
     assert a.shape == (5,) and ((a >= 0) & (a < 4)).all()
+
+
+def test_trainer_stores_the_guides_labels_only_when_asked():
+    """With imitation on, each stored transition carries the guide's action in its pre-step
+    state (even when it did not act: guide_prob 0); with neither guide nor imitation, -1."""
+    from train.config import TrainConfig
+    from train.dqn import make_env, make_train
+
+    base = dict(num_envs=3, total_steps=3, chunk_steps=3, network="light", buffer_size=16,
+                learning_starts=16, batch_size=4, action_repeat=3, eps_start=0.0, eps_end=0.0)
+    for weight, want_labels in ((1.0, True), (0.0, False)):
+        tr = make_train(TrainConfig(**base, imitation_weight=weight))
+        state = tr.init(jax.random.key(3))
+        env, params = make_env(TrainConfig(**base))
+        expect = np.asarray(jax.vmap(env_guide, (0, None))(state.env_state, params))
+        after, _ = jax.jit(tr.run_chunk)(state)
+        stored = np.asarray(after.replay.storage.guide_action[:3])
+        if want_labels:
+            np.testing.assert_array_equal(stored, expect)
+        else:
+            np.testing.assert_array_equal(stored, -1)
