@@ -73,6 +73,7 @@ class TrainConfig:
     imitation_weight: float = 0.0
     imitation_margin: float = 0.8
     imitation_decay_steps: int = 0
+    imitation_brake_weight: float = 1.0  # multiplies the loss where the guide brakes fully
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). With
     # action_repeat k > 1 one decision (one transition, one "env step" below) spans k frames of
     # the 15 FPS simulator. reward: "progress" (train.shaping.ProgressReward: progress pays
@@ -180,6 +181,8 @@ def validate(c: TrainConfig) -> None:
         ("guide_prob", finite(c.guide_prob) and 0 <= c.guide_prob <= 1, "in [0, 1]"),
         ("imitation_weight", finite(c.imitation_weight) and c.imitation_weight >= 0, ">= 0"),
         ("imitation_margin", finite(c.imitation_margin) and c.imitation_margin >= 0, ">= 0"),
+        ("imitation_brake_weight",
+         finite(c.imitation_brake_weight) and c.imitation_brake_weight >= 0, ">= 0"),
         ("slowdown_reward_scale", finite(c.slowdown_reward_scale), "a finite number"),
         ("progress_reward_scale", finite(c.progress_reward_scale), "a finite number"),
         ("goal_bonus", finite(c.goal_bonus), "a finite number"),

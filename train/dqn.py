@@ -123,6 +123,16 @@ def margin_loss(q, expert, margin):
     return jnp.where(has, per, 0.0)
 
 
+def label_weights(expert, brake_weight):
+    """f32[B]: `brake_weight` where the label is the full brake (action 0), else 1.
+
+    Missing the guide's full brake is what collides (traced on a trained controller: the guide
+    brakes and the learner decelerates or keeps going for 1-3 decisions), so those labels may
+    weigh more than the others in the imitation loss.
+    """
+    return jnp.where(expert == 0, jnp.float32(brake_weight), jnp.float32(1.0))
+
+
 def linear_schedule(start, end, steps, t):
     """f32[]: start -> end linearly over `steps` (then end); `t` in the same units."""
     if steps == 0:
@@ -183,6 +193,7 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
         loss, td = td_loss(q_taken, targets, weights, config.loss)
         if config.imitation_weight > 0:
             imitate = margin_loss(q, batch.guide_action, config.imitation_margin)
+            imitate = imitate * label_weights(batch.guide_action, config.imitation_brake_weight)
             loss = loss + imitation * jnp.mean(imitate)
         return loss, (td, jnp.mean(q_taken))
 

@@ -8,7 +8,14 @@ import pytest
 
 from tests.train.toy_env import MatchEnv
 from train.config import TrainConfig
-from train.dqn import double_dqn_targets, linear_schedule, make_train, margin_loss, td_loss
+from train.dqn import (
+    double_dqn_targets,
+    label_weights,
+    linear_schedule,
+    make_train,
+    margin_loss,
+    td_loss,
+)
 
 TINY = dict(num_envs=4, total_steps=4000, chunk_steps=200, network="light", buffer_size=1000,
             learning_starts=100, batch_size=32, target_update_every=100, eps_decay_steps=2000,
@@ -72,6 +79,11 @@ def test_margin_loss_hand_computed():
     # The gradient raises the label's value and lowers the best other action's, nothing else.
     g = np.asarray(jax.grad(lambda x: margin_loss(x, jnp.array([1, 1, 3, -1]), 0.8).sum())(q))
     np.testing.assert_allclose(g, [[0, 0, 0, 0], [1, -1, 0, 0], [1, 0, 0, -1], [0, 0, 0, 0]])
+
+
+def test_brake_labels_weigh_more():
+    got = np.asarray(label_weights(jnp.array([0, 1, 2, 3, -1, 0]), 4.0))
+    np.testing.assert_array_equal(got, [4.0, 1.0, 1.0, 1.0, 1.0, 4.0])
 
 
 def test_imitation_loss_pulls_the_greedy_action_to_the_labels(tiny):
@@ -202,7 +214,8 @@ def test_tiny_config_learns_the_toy_task(tiny):
                                           ("explore_probs", "0,0,0,0"),
                                           ("imitation_weight", -1.0),
                                           ("imitation_margin", float("nan")),
-                                          ("imitation_decay_steps", -5)])
+                                          ("imitation_decay_steps", -5),
+                                          ("imitation_brake_weight", -2.0)])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})
