@@ -32,6 +32,7 @@ class TrainConfig:
     network: str = "paper"  # "paper" or "light" (train.networks)
     optimizer: str = "rmsprop"  # "rmsprop" or "adam"
     learning_rate: float = 2.5e-4
+    learning_rate_end: float = 0.0  # > 0: linear decay to this over the run; 0: constant
     rmsprop_decay: float = 0.9
     optimizer_eps: float = 1e-7
     max_grad_norm: float = 10.0  # global-norm clipping; 0: none
@@ -167,6 +168,8 @@ def validate(c: TrainConfig) -> None:
 
     checks += [
         ("learning_rate", finite(c.learning_rate) and c.learning_rate > 0, "> 0"),
+        ("learning_rate_end", finite(c.learning_rate_end) and c.learning_rate_end >= 0,
+         ">= 0 (0: constant)"),
         ("rmsprop_decay", finite(c.rmsprop_decay) and 0 <= c.rmsprop_decay < 1, "in [0, 1)"),
         ("optimizer_eps", finite(c.optimizer_eps) and c.optimizer_eps > 0, "> 0"),
         ("max_grad_norm", finite(c.max_grad_norm) and c.max_grad_norm >= 0, ">= 0"),

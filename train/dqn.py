@@ -142,12 +142,19 @@ def linear_schedule(start, end, steps, t):
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """The optax optimiser of `config` (RMSprop 2.5e-4 by default), with gradient clipping."""
+    """The optax optimiser of `config` (RMSprop 2.5e-4 by default), with gradient clipping.
+
+    With ``learning_rate_end > 0`` the rate falls linearly from ``learning_rate`` to it over the
+    run's updates (``total_iterations * updates_per_iteration``), then stays.
+    """
+    lr = config.learning_rate
+    if config.learning_rate_end > 0:
+        lr = optax.linear_schedule(config.learning_rate, config.learning_rate_end,
+                                   config.total_iterations * config.updates_per_iteration)
     if config.optimizer == "rmsprop":
-        opt = optax.rmsprop(config.learning_rate, decay=config.rmsprop_decay,
-                            eps=config.optimizer_eps)
+        opt = optax.rmsprop(lr, decay=config.rmsprop_decay, eps=config.optimizer_eps)
     else:
-        opt = optax.adam(config.learning_rate, eps=config.optimizer_eps)
+        opt = optax.adam(lr, eps=config.optimizer_eps)
     if config.max_grad_norm > 0:
         opt = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), opt)
     return opt

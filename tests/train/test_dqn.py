@@ -238,3 +238,23 @@ def test_explore_probs_bias_the_random_actions():
 def test_progress_reward_needs_the_intersection_env():
     with pytest.raises(ValueError, match="env"):
         make_train(TrainConfig(**{**TINY, "reward": "progress"}), MatchEnv())
+
+
+def test_learning_rate_decays_linearly_over_the_run():
+    """With Adam and a constant gradient each step moves a weight by exactly the rate (bias-
+    corrected moments), so the step sizes at the first, middle and last updates show the
+    schedule."""
+    cfg = TrainConfig(**{**TINY, "learning_rate_end": 1e-4})
+    from train.dqn import make_optimizer
+
+    opt = make_optimizer(cfg)
+    params = {"w": jnp.zeros(3)}
+    state = opt.init(params)
+    total = cfg.total_iterations * cfg.updates_per_iteration
+    steps = []
+    for _ in range(total + 2):
+        upd, state = opt.update({"w": jnp.ones(3)}, state, params)
+        steps.append(float(-upd["w"][0]))
+    np.testing.assert_allclose(steps[0], 1e-3, rtol=1e-3)
+    np.testing.assert_allclose(steps[total // 2], 0.5 * (1e-3 + 1e-4), rtol=1e-2)
+    np.testing.assert_allclose(steps[-1], 1e-4, rtol=1e-3)
