@@ -4,8 +4,10 @@ Why: uniformly random throttles brake on average, and a biased random driver dri
 crowd, so neither shows the learner a crossing; Q-learning then settles on standing still
 (see train/data/README.md). With ``TrainConfig.guide_prob = p`` an exploratory action is this
 driver's with probability p (otherwise uniformly random), so the replay holds crossings that
-the off-policy Double DQN target can learn from. The trained controller never sees what the
-guide sees: it acts on the grid and its speed only.
+the off-policy Double DQN target can learn from. With ``TrainConfig.imitation_weight > 0`` its
+action in every stored state is also kept as a label for a large-margin imitation loss
+(:func:`train.dqn.margin_loss`). The trained controller never sees what the guide sees: it acts
+on the grid and its speed only.
 
 The guide, with the defaults of :class:`GuideParams`, measured alone on the 250 evaluation
 episodes of ``python -m train.evaluate`` (it reads the true state, so it is no baseline for the
