@@ -71,6 +71,10 @@ class TrainConfig:
     # action labelled on every stored state, the learner's own included, as in DAgger): its
     # weight against the TD loss (0: none), the margin (Q units), and the env steps over which
     # the weight decays linearly to 0 (0: it stays) so that the TD loss can improve on the guide.
+    # The guide's braking (train.guide.GuideParams): metres kept beyond the stopping distance,
+    # and how far ahead (s) it predicts the pedestrians' positions.
+    guide_gap_m: float = 1.0
+    guide_predict_s: float = 0.5
     imitation_weight: float = 0.0
     imitation_margin: float = 0.8
     imitation_decay_steps: int = 0
@@ -182,6 +186,8 @@ def validate(c: TrainConfig) -> None:
         ("eps_start", finite(c.eps_start) and 0 <= c.eps_start <= 1, "in [0, 1]"),
         ("eps_end", finite(c.eps_end) and 0 <= c.eps_end <= 1, "in [0, 1]"),
         ("guide_prob", finite(c.guide_prob) and 0 <= c.guide_prob <= 1, "in [0, 1]"),
+        ("guide_gap_m", finite(c.guide_gap_m) and c.guide_gap_m >= 0, ">= 0"),
+        ("guide_predict_s", finite(c.guide_predict_s) and c.guide_predict_s >= 0, ">= 0"),
         ("imitation_weight", finite(c.imitation_weight) and c.imitation_weight >= 0, ">= 0"),
         ("imitation_margin", finite(c.imitation_margin) and c.imitation_margin >= 0, ">= 0"),
         ("imitation_brake_weight",

@@ -259,6 +259,13 @@ def make_env(config: TrainConfig, env=None, env_params=None):
     return env, env_params
 
 
+def guide_params(config: TrainConfig):
+    """The :class:`train.guide.GuideParams` of `config` (its ``guide_*`` fields)."""
+    from train.guide import GuideParams
+
+    return GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s)
+
+
 def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     """The jitted-able trainer of `config` on `env` (default: ``crowdsim.make(config.scenario)``).
 
@@ -282,7 +289,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     if use_guide:
         from train.guide import env_guide
 
-        v_guide = jax.vmap(env_guide, in_axes=(0, None))
+        g_params = guide_params(config)
+        v_guide = jax.vmap(lambda st, p: env_guide(st, p, g_params), in_axes=(0, None))
 
     probs = explore_probabilities(config.explore_probs)
     if probs is not None and len(probs) != env.num_actions:

@@ -65,15 +65,18 @@ def test_trainer_stores_the_guides_labels_only_when_asked():
     """With imitation on, each stored transition carries the guide's action in its pre-step
     state (even when it did not act: guide_prob 0); with neither guide nor imitation, -1."""
     from train.config import TrainConfig
-    from train.dqn import make_env, make_train
+    from train.dqn import guide_params, make_env, make_train
 
     base = dict(num_envs=3, total_steps=3, chunk_steps=3, network="light", buffer_size=16,
-                learning_starts=16, batch_size=4, action_repeat=3, eps_start=0.0, eps_end=0.0)
+                learning_starts=16, batch_size=4, action_repeat=3, eps_start=0.0, eps_end=0.0,
+                guide_gap_m=2.5, guide_predict_s=0.75)
+    g = guide_params(TrainConfig(**base))
+    assert (g.gap_m, g.predict_s, g.creep) == (2.5, 0.75, GuideParams().creep)
     for weight, want_labels in ((1.0, True), (0.0, False)):
         tr = make_train(TrainConfig(**base, imitation_weight=weight))
         state = tr.init(jax.random.key(3))
         env, params = make_env(TrainConfig(**base))
-        expect = np.asarray(jax.vmap(env_guide, (0, None))(state.env_state, params))
+        expect = np.asarray(jax.vmap(env_guide, (0, None, None))(state.env_state, params, g))
         after, _ = jax.jit(tr.run_chunk)(state)
         stored = np.asarray(after.replay.storage.guide_action[:3])
         if want_labels:
