@@ -67,14 +67,14 @@ class TrainConfig:
     # Probability that an exploratory action is the scripted creeping driver's (train.guide,
     # privileged: it reads the true car and pedestrians) rather than a random one; 0: none.
     guide_prob: float = 0.0
-    # Large-margin imitation of the guide (train.dqn.margin_loss, DQfD's J_E, on the guide's
-    # action labelled on every stored state, the learner's own included, as in DAgger): its
-    # weight against the TD loss (0: none), the margin (Q units), and the env steps over which
-    # the weight decays linearly to 0 (0: it stays) so that the TD loss can improve on the guide.
     # The guide's braking (train.guide.GuideParams): metres kept beyond the stopping distance,
     # and how far ahead (s) it predicts the pedestrians' positions.
     guide_gap_m: float = 1.0
     guide_predict_s: float = 0.5
+    # Large-margin imitation of the guide (train.dqn.margin_loss, DQfD's J_E, on the guide's
+    # action labelled on every stored state, the learner's own included, as in DAgger): its
+    # weight against the TD loss (0: none), the margin (Q units), and the env steps over which
+    # the weight decays linearly to 0 (0: it stays) so that the TD loss can improve on the guide.
     imitation_weight: float = 0.0
     imitation_margin: float = 0.8
     imitation_decay_steps: int = 0

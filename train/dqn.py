@@ -175,7 +175,7 @@ class Trainer(NamedTuple):
     init: Callable  # key -> TrainState
     run_chunk: Callable  # TrainState -> (TrainState, ChunkMetrics)
     train: Callable  # key -> (TrainState, ChunkMetrics[num_chunks])
-    # (Learner, ReplayState, key, beta, imitation=0.0) -> (Learner, ReplayState, metrics)
+    # (Learner, ReplayState, key, beta, imitation=None) -> (Learner, ReplayState, metrics)
     update: Callable
     act: Callable  # (params, obs[B], key, epsilon) -> i32[B]
     network: Any  # the flax module
@@ -185,9 +185,10 @@ class Trainer(NamedTuple):
 def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedReplay):
     """One prioritized Double DQN update on a sampled batch, and the target sync it calls for.
 
-    ``update(learner, replay_state, key, beta, imitation=0.0) -> (learner, replay_state,
-    (loss f32[], q f32[]))``; `imitation` f32[] weighs :func:`margin_loss` on the guide's labels
-    (batch mean, not importance-weighted: it is a supervised term, not a biased TD estimate).
+    ``update(learner, replay_state, key, beta, imitation=None) -> (learner, replay_state,
+    (loss f32[], q f32[]))``; `imitation` f32[] (None: ``config.imitation_weight``; the trainer
+    passes its decayed weight) weighs :func:`margin_loss` on the guide's labels (batch mean, not
+    importance-weighted: it is a supervised term, not a biased TD estimate).
     """
 
     def loss_fn(params, target_params, batch, weights, imitation):
@@ -204,7 +205,9 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
             loss = loss + imitation * jnp.mean(imitate)
         return loss, (td, jnp.mean(q_taken))
 
-    def update(learner: Learner, rstate: ReplayState, key, beta, imitation=0.0):
+    def update(learner: Learner, rstate: ReplayState, key, beta, imitation=None):
+        if imitation is None:
+            imitation = config.imitation_weight
         sample = replay.sample(rstate, key, config.batch_size, beta)
         weights = sample.weights if config.prioritized else jnp.ones_like(sample.weights)
         (loss, (td, q_mean)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
