@@ -339,9 +339,11 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         epsilon = linear_schedule(config.eps_start, config.eps_end, config.eps_decay_steps,
                                   env_steps)
         beta = linear_schedule(config.beta_start, config.beta_end, total_iters, state.iteration)
-        imitation = linear_schedule(config.imitation_weight, 0.0, config.imitation_decay_steps,
-                                    env_steps) if config.imitation_decay_steps else \
-            jnp.float32(config.imitation_weight)
+        if config.imitation_decay_steps:  # (linear_schedule over 0 steps gives its end, 0)
+            imitation = linear_schedule(config.imitation_weight, 0.0,
+                                        config.imitation_decay_steps, env_steps)
+        else:
+            imitation = jnp.float32(config.imitation_weight)
         guide = v_guide(state.env_state, env_params) if use_guide else None
         action = act(state.learner.params, state.obs, k_act, epsilon,
                      guide if config.guide_prob > 0 else None)
