@@ -67,6 +67,16 @@ class TrainConfig:
     # Probability that an exploratory action is the scripted creeping driver's (train.guide,
     # privileged: it reads the true car and pedestrians) rather than a random one; 0: none.
     guide_prob: float = 0.0
+    # Which guide: "creep" (train.guide, reads positions and velocities) or "lookahead"
+    # (train.lookahead: plays the deterministic env forward, then takes the fastest action
+    # after which a full brake still keeps clear). For "lookahead" (train.lookahead's
+    # LookaheadParams): decisions an action is held before its roll-out brakes, metres plus
+    # seconds of speed kept from anybody ahead while moving, and the roll-out model.
+    guide_kind: str = "creep"
+    guide_commit: int = 2
+    guide_margin_m: float = 0.5
+    guide_margin_s: float = 0.3
+    guide_model: str = "both"
     # The guide's braking (train.guide.GuideParams): metres kept beyond the stopping distance,
     # and how far ahead (s) it predicts the pedestrians' positions.
     guide_gap_m: float = 1.0
@@ -157,9 +167,12 @@ def validate(c: TrainConfig) -> None:
         ("loss", c.loss in ("huber", "mse"), "'huber' or 'mse'"),
         ("obs_dtype", c.obs_dtype in ("float16", "float32"), "'float16' or 'float32'"),
         ("reward", c.reward in ("progress", "env"), "'progress' or 'env'"),
+        ("guide_kind", c.guide_kind in ("creep", "lookahead"), "'creep' or 'lookahead'"),
+        ("guide_model", c.guide_model in ("exact", "both"), "'exact' or 'both'"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
-                 "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat"):
+                 "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",
+                 "guide_commit"):
         checks.append((name, _positive_int(getattr(c, name)), "a positive integer"))
     for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed",
                  "imitation_decay_steps"):
@@ -188,6 +201,8 @@ def validate(c: TrainConfig) -> None:
         ("guide_prob", finite(c.guide_prob) and 0 <= c.guide_prob <= 1, "in [0, 1]"),
         ("guide_gap_m", finite(c.guide_gap_m) and c.guide_gap_m >= 0, ">= 0"),
         ("guide_predict_s", finite(c.guide_predict_s) and c.guide_predict_s >= 0, ">= 0"),
+        ("guide_margin_m", finite(c.guide_margin_m) and c.guide_margin_m >= 0, ">= 0"),
+        ("guide_margin_s", finite(c.guide_margin_s) and c.guide_margin_s >= 0, ">= 0"),
         ("imitation_weight", finite(c.imitation_weight) and c.imitation_weight >= 0, ">= 0"),
         ("imitation_margin", finite(c.imitation_margin) and c.imitation_margin >= 0, ">= 0"),
         ("imitation_brake_weight",

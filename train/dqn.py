@@ -269,6 +269,32 @@ def guide_params(config: TrainConfig):
     return GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s)
 
 
+def lookahead_params(config: TrainConfig):
+    """The :class:`train.lookahead.LookaheadParams` of `config`."""
+    from train.lookahead import LookaheadParams
+
+    return LookaheadParams(commit=config.guide_commit, action_repeat=config.action_repeat,
+                           margin_m=config.guide_margin_m, margin_s=config.guide_margin_s,
+                           model=config.guide_model)
+
+
+def make_guide(config: TrainConfig, env):
+    """``guide(env_state, env_params) -> i32[]``: the privileged guide of ``config.guide_kind``
+    for one env state of `env` (the learner's env of :func:`make_env`)."""
+    if config.guide_kind == "lookahead":
+        from train.lookahead import lookahead_action
+
+        if not hasattr(env, "_transition"):
+            raise ValueError("guide_kind: 'lookahead' needs a crowdsim intersection env "
+                             f"(got {type(env).__name__})")
+        lp = lookahead_params(config)
+        return lambda st, p: lookahead_action(env, st, p, lp)
+    from train.guide import env_guide
+
+    g_params = guide_params(config)
+    return lambda st, p: env_guide(st, p, g_params)
+
+
 def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     """The jitted-able trainer of `config` on `env` (default: ``crowdsim.make(config.scenario)``).
 
@@ -290,10 +316,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     use_guide = config.guide_prob > 0 or config.imitation_weight > 0
     if use_guide:
-        from train.guide import env_guide
-
-        g_params = guide_params(config)
-        v_guide = jax.vmap(lambda st, p: env_guide(st, p, g_params), in_axes=(0, None))
+        v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
 
     probs = explore_probabilities(config.explore_probs)
     if probs is not None and len(probs) != env.num_actions:

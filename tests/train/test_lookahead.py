@@ -1,0 +1,142 @@
+"""The look-ahead guide: exact roll-outs of the env, the fastest clear action, never a collision."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import crowdsim
+from train.lookahead import LookaheadParams, clearance, horizon_frames, lookahead_action
+
+ENV, PARAMS = crowdsim.make("intersection-3way")
+LP = LookaheadParams()  # commit 2 decisions of 3 frames; 0.5 m + 0.3 s x speed above 2 m/s
+
+
+def _standing_ped_ahead(gap_m, speed_mps):
+    """The 3-way env at reset, the car at `speed_mps` on its straight approach, one pedestrian
+    standing (speed 0, its destination elsewhere so that it never arrives and leaves) on its
+    lane `gap_m` metres in front of the bumper; nobody else."""
+    _, st = ENV.reset(jax.random.key(0), PARAMS)
+    vp = PARAMS.sim.vehicle
+    car = st.car.replace(speed=jnp.float32(speed_mps))
+    ahead = 0.5 * vp.length_m + 0.3 + gap_m  # centre to centre (pedestrian radius 0.3 m)
+    world = car.pos + ahead * jnp.array([jnp.cos(car.yaw), jnp.sin(car.yaw)])
+    only = jnp.zeros_like(st.peds.active).at[0].set(True)
+    peds = st.peds.replace(pos=st.peds.pos.at[0].set(world),
+                           dest=st.peds.dest.at[0].set(world + 5.0),
+                           speed=st.peds.speed.at[0].set(0.0), active=only)
+    return st.replace(car=car, peds=peds, present=only)
+
+
+def _box_gap(local, half_l, half_w):
+    """NumPy: distance (m) of points f[P, 2] in the car frame to the car's rectangle."""
+    d = np.maximum(np.abs(local) - np.array([half_l, half_w]), 0.0)
+    return np.hypot(d[:, 0], d[:, 1])
+
+
+def _reference_slack(state, action, naive, keep_margin):
+    """One roll-out played one env.step_env at a time, slack computed in NumPy: the exact
+    roll-out (naive False) or the one without the keep-off rule, counting frames in which the
+    car moves (naive True); the clearance ahead kept or not (contact only)."""
+    vp = PARAMS.sim.vehicle
+    params = PARAMS.replace(avoid_car=False) if naive else PARAMS
+    n = horizon_frames(LP, vp, PARAMS.sim.fps)
+    step = jax.jit(ENV.step_env)
+    worst, st = np.inf, state
+    for t in range(n):
+        a = action if t < LP.commit * LP.action_repeat else 0
+        _, st, _, _, _, info = step(jax.random.key(0), st, jnp.int32(a), params)
+        c, s = float(np.cos(st.car.yaw)), float(np.sin(st.car.yaw))
+        d = np.asarray(st.peds.pos, np.float64) - np.asarray(st.car.pos, np.float64)
+        local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+        gap = _box_gap(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - 0.3
+        v = float(st.car.speed)
+        margin = LP.margin_m + LP.margin_s * v if (keep_margin and v > LP.margin_above_mps) else 0.0
+        slack = gap - np.where(local[:, 0] > 0.0, margin, 0.0)
+        active = np.asarray(st.peds.active)
+        if active.any() and (v > 0.05 or not naive):
+            worst = min(worst, float(slack[active].min()))
+        if bool(info["goal"]):
+            break
+    return worst
+
+
+@pytest.mark.parametrize("model", ["both", "exact"])
+@pytest.mark.parametrize("action", [0, 3])
+def test_clearance_matches_a_frame_by_frame_reference(action, model):
+    lp = LP.replace(model=model)
+    _, st = ENV.reset(jax.random.key(11), PARAMS)
+    st = st.replace(car=st.car.replace(speed=jnp.float32(6.0)))
+    # Run 40 frames of full throttle first so that pedestrians are about, then compare.
+    for _ in range(40):
+        _, st, *_ = jax.jit(ENV.step_env)(jax.random.key(0), st, jnp.int32(3), PARAMS)
+    exact, naive = jax.jit(clearance, static_argnums=(0, 4))(ENV, st, PARAMS, action, lp)
+    # "both": contact in the exact roll-out, the clearance in the naive one; "exact": the
+    # clearance in the exact roll-out, no naive one (inf).
+    want_exact = _reference_slack(st, action, naive=False, keep_margin=model == "exact")
+    want_naive = _reference_slack(st, action, True, True) if model == "both" else np.inf
+    assert np.isfinite(want_exact)
+    np.testing.assert_allclose(float(exact), want_exact, atol=2e-4)
+    np.testing.assert_allclose(float(naive), want_naive, atol=2e-4)
+
+
+@pytest.mark.parametrize("gap_m, speed, want", [
+    (25.0, 5.0, 3),  # far ahead: full throttle stops in time with room to spare
+    (12.0, 8.0, 2),  # +0.2 stops 3.1 m short; at 8 m/s the cruise speed allows no more
+    (9.0, 8.0, 1),  # +0.2 would stop 0.1 m short, inside the clearance; -0.4 leaves 1.9 m
+    (7.0, 8.0, 0),  # -0.4 would need 7.1 m: only braking (5.3 m) stops short
+    (3.0, 8.0, 0),  # nothing stops in time: equal contact, the first (braking) is taken
+])
+def test_actions_for_a_pedestrian_standing_in_the_lane(gap_m, speed, want):
+    # By hand (brake 6 m/s^2, accel 3 m/s^2 x throttle, 0.4 s committed) at 8 m/s: braking
+    # needs 8^2/12 = 5.3 m, -0.4 first 3.0 + 7.04^2/12 = 7.1 m, +0.2 first 3.25 + 8.24^2/12
+    # = 8.9 m; the clearance 0.5 m + 0.3 s x speed applies while faster than 2 m/s.
+    st = _standing_ped_ahead(gap_m, speed)
+    assert int(lookahead_action(ENV, st, PARAMS, LP)) == want
+
+
+def test_guide_driving_alone_never_collides_and_mostly_arrives():
+    from crowdsim.evaluate import evaluate
+    from train.shaping import TrainingEnv
+
+    def policy(key, obs, state, params):
+        return lookahead_action(ENV, state, params, LP)
+
+    n_decisions = -(-int(PARAMS.max_steps_in_episode) // LP.action_repeat)
+    res = evaluate(TrainingEnv(ENV, LP.action_repeat, reward="env"), PARAMS, policy,
+                   jax.random.key(123), 24, 24, n_steps=n_decisions)
+    assert not res.collision.any()
+    assert res.goal.mean() >= 0.75
+
+
+def test_config_reaches_the_guide_and_the_trainer_stores_its_labels():
+    from train.config import TrainConfig
+    from train.dqn import lookahead_params, make_env, make_guide, make_train
+
+    cfg = TrainConfig(num_envs=3, total_steps=3, chunk_steps=3, network="light",
+                      buffer_size=16, learning_starts=16, batch_size=4, action_repeat=3,
+                      eps_start=0.0, eps_end=0.0, guide_kind="lookahead", guide_commit=3,
+                      guide_margin_m=1.5, guide_margin_s=0.2, guide_model="exact",
+                      imitation_weight=1.0)
+    lp = lookahead_params(cfg)
+    assert (lp.commit, lp.action_repeat, lp.margin_m, lp.margin_s, lp.model, lp.fast) == (
+        3, 3, 1.5, 0.2, "exact", LP.fast)
+    tr = make_train(cfg)
+    state = tr.init(jax.random.key(3))
+    env, params = make_env(cfg)
+    expect = np.asarray(jax.vmap(make_guide(cfg, env), (0, None))(state.env_state, params))
+    after, _ = jax.jit(tr.run_chunk)(state)
+    np.testing.assert_array_equal(np.asarray(after.replay.storage.guide_action[:3]), expect)
+
+
+def test_lookahead_needs_a_crowdsim_env_and_valid_fields():
+    from tests.train.toy_env import MatchEnv
+    from train.config import TrainConfig
+    from train.dqn import make_guide
+
+    with pytest.raises(ValueError, match="guide_kind"):
+        make_guide(TrainConfig(guide_kind="lookahead"), MatchEnv())
+    for field, bad in (("guide_kind", "psychic"), ("guide_commit", 0), ("guide_margin_m", -1.0),
+                       ("guide_margin_s", float("nan")), ("guide_model", "oracle")):
+        with pytest.raises(ValueError, match=f"{field}: must be .*{bad!r}"):
+            TrainConfig(**{field: bad})
