@@ -76,6 +76,7 @@ class TrainConfig:
     guide_commit: int = 2
     guide_margin_m: float = 0.5
     guide_margin_s: float = 0.3
+    guide_margin_above_mps: float = 2.0  # the clearance applies above this speed (m/s)
     guide_model: str = "both"
     # The guide's braking (train.guide.GuideParams): metres kept beyond the stopping distance,
     # and how far ahead (s) it predicts the pedestrians' positions.
@@ -203,6 +204,8 @@ def validate(c: TrainConfig) -> None:
         ("guide_predict_s", finite(c.guide_predict_s) and c.guide_predict_s >= 0, ">= 0"),
         ("guide_margin_m", finite(c.guide_margin_m) and c.guide_margin_m >= 0, ">= 0"),
         ("guide_margin_s", finite(c.guide_margin_s) and c.guide_margin_s >= 0, ">= 0"),
+        ("guide_margin_above_mps",
+         finite(c.guide_margin_above_mps) and c.guide_margin_above_mps >= 0, ">= 0"),
         ("imitation_weight", finite(c.imitation_weight) and c.imitation_weight >= 0, ">= 0"),
         ("imitation_margin", finite(c.imitation_margin) and c.imitation_margin >= 0, ">= 0"),
         ("imitation_brake_weight",

@@ -9,13 +9,17 @@ episodes and the unseen 4-way intersection stays unseen. Each snapshot is scored
 
     score = success - collision_weight * (1 - collision_free)
 
-(a collision counts ``collision_weight`` times as much as a time-out; default 3). The best is
-copied to ``RUN/selected.msgpack`` (and ``--export PATH``); every snapshot's figures go to
-``RUN/selection.json``.
+(a collision counts ``collision_weight`` times as much as a time-out; default 3). With
+``--rescore-top K`` the K best are evaluated again on ``--rescore-episodes`` (default 1000)
+validation episodes (the first ``episodes`` of them are the same ones) and the best of those
+scores wins: the best of many snapshots on 200 episodes overstates itself by 10-15 points of
+score (train/data/README.md). The winner is copied to ``RUN/selected.msgpack`` (and
+``--export PATH``); every snapshot's figures go to ``RUN/selection.json``.
 
 Command line::
 
     python -m train.select RUN [--episodes 200] [--collision-weight 3] [--export PATH]
+                               [--rescore-top K] [--rescore-episodes 1000]
 """
 
 from __future__ import annotations
@@ -56,14 +60,20 @@ def _copy_controller(src: Path, dst: Path) -> None:
 
 
 def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3.0,
-           export: str | Path | None = None, progress: bool = True) -> dict:
+           export: str | Path | None = None, progress: bool = True, rescore_top: int = 0,
+           rescore_episodes: int = 1000) -> dict:
     """Evaluate every snapshot of `run_dir` on the validation episodes; keep the best.
 
-    Returns ``{"best": path, "rows": [{"snapshot", "score", figures...}, ...]}`` (also written
-    to ``RUN/selection.json``).
+    With ``rescore_top = K > 0`` the K best are evaluated again on ``rescore_episodes``
+    episodes and the best of those is kept. Returns ``{"best": path, "rows": [{"snapshot",
+    "score", figures..., and for re-scored rows "rescore": {"score", figures...}}, ...]}``
+    (also written to ``RUN/selection.json``).
     """
-    if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes: must be a positive integer (got {episodes!r})")
+    for name, v in (("episodes", episodes), ("rescore_episodes", rescore_episodes)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name}: must be a positive integer (got {v!r})")
+    if not isinstance(rescore_top, int) or isinstance(rescore_top, bool) or rescore_top < 0:
+        raise ValueError(f"rescore_top: must be a non-negative integer (got {rescore_top!r})")
     if not collision_weight >= 0:
         raise ValueError(f"collision_weight: must be >= 0 (got {collision_weight!r})")
     import crowdsim
@@ -72,23 +82,33 @@ def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3
 
     paths = snapshots(run_dir)
     env, params = crowdsim.make(SCENARIO)
-    rows = []
     from tqdm import tqdm
 
-    for path in tqdm(paths, desc="select", unit="snapshot", disable=not progress):
+    def validate(path, n):
         ctrl = load_controller(path)
-        fig = figures(evaluate_controller(ctrl, env, params, jax.random.key(VALIDATION_SEED),
-                                          episodes))
+        fig = figures(evaluate_controller(ctrl, env, params, jax.random.key(VALIDATION_SEED), n))
+        return ctrl, {"score": score(fig, collision_weight), **fig}
+
+    rows = []
+    for path in tqdm(paths, desc="select", unit="snapshot", disable=not progress):
+        ctrl, fig = validate(path, episodes)
         rows.append({"snapshot": path.name, "env_steps": ctrl.meta.get("env_steps"),
-                     "seed_index": ctrl.meta.get("seed_index"),
-                     "score": score(fig, collision_weight), **fig})
+                     "seed_index": ctrl.meta.get("seed_index"), **fig})
     best = max(rows, key=lambda r: r["score"])
+    if rescore_top:
+        top = sorted(rows, key=lambda r: r["score"], reverse=True)[:rescore_top]
+        for r in tqdm(top, desc="re-score", unit="snapshot", disable=not progress):
+            r["rescore"] = validate(Path(run_dir) / "snapshots" / r["snapshot"],
+                                    rescore_episodes)[1]
+        best = max(top, key=lambda r: r["rescore"]["score"])
     best_path = Path(run_dir) / "snapshots" / best["snapshot"]
     _copy_controller(best_path, Path(run_dir) / "selected.msgpack")
     if export is not None:
         _copy_controller(best_path, Path(export))
     out = {"scenario": SCENARIO, "validation_seed": VALIDATION_SEED, "episodes": episodes,
-           "collision_weight": collision_weight, "best": best["snapshot"], "rows": rows}
+           "collision_weight": collision_weight, "rescore_top": rescore_top,
+           "rescore_episodes": rescore_episodes if rescore_top else None,
+           "best": best["snapshot"], "rows": rows}
     write_text(Path(run_dir) / "selection.json", json.dumps(out, indent=2) + "\n")
     return out
 
@@ -101,10 +121,16 @@ def table(result: dict) -> str:
              f"{'time-out':>9s}{'score':>8s}"]
     for r in result["rows"]:
         mark = "  <- selected" if r["snapshot"] == result["best"] else ""
-        lines.append(f"  {r['snapshot']:28s}{r['env_steps'] or 0:>10d}"
-                     f"{100 * r['collision_free']:>10.1f}%{100 * r['success']:>8.1f}%"
-                     f"{100 * r['timeout']:>8.1f}%{r['score']:>8.3f}{mark}")
+        lines.append(f"  {r['snapshot']:28s}{r['env_steps'] or 0:>10d}{_figs(r)}{mark}")
+        if "rescore" in r:
+            lines.append(f"  {'  re-scored':28s}{result['rescore_episodes']:>8d} ep"
+                         f"{_figs(r['rescore'])}")
     return "\n".join(lines)
+
+
+def _figs(r: dict) -> str:
+    return (f"{100 * r['collision_free']:>10.1f}%{100 * r['success']:>8.1f}%"
+            f"{100 * r['timeout']:>8.1f}%{r['score']:>8.3f}")
 
 
 def main(argv=None) -> int:
@@ -114,9 +140,13 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=200, help="validation episodes")
     ap.add_argument("--collision-weight", type=float, default=3.0)
     ap.add_argument("--export", help="also copy the selected controller to this .msgpack path")
+    ap.add_argument("--rescore-top", type=int, default=0,
+                    help="re-evaluate the K best on --rescore-episodes episodes (0: no)")
+    ap.add_argument("--rescore-episodes", type=int, default=1000)
     args = ap.parse_args(argv)
     try:
-        result = select(args.run, args.episodes, args.collision_weight, args.export)
+        result = select(args.run, args.episodes, args.collision_weight, args.export,
+                        rescore_top=args.rescore_top, rescore_episodes=args.rescore_episodes)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

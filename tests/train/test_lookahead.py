@@ -116,11 +116,11 @@ def test_config_reaches_the_guide_and_the_trainer_stores_its_labels():
     cfg = TrainConfig(num_envs=3, total_steps=3, chunk_steps=3, network="light",
                       buffer_size=16, learning_starts=16, batch_size=4, action_repeat=3,
                       eps_start=0.0, eps_end=0.0, guide_kind="lookahead", guide_commit=3,
-                      guide_margin_m=1.5, guide_margin_s=0.2, guide_model="exact",
-                      imitation_weight=1.0)
+                      guide_margin_m=1.5, guide_margin_s=0.2, guide_margin_above_mps=0.5,
+                      guide_model="exact", imitation_weight=1.0)
     lp = lookahead_params(cfg)
-    assert (lp.commit, lp.action_repeat, lp.margin_m, lp.margin_s, lp.model, lp.fast) == (
-        3, 3, 1.5, 0.2, "exact", LP.fast)
+    assert (lp.commit, lp.action_repeat, lp.margin_m, lp.margin_s, lp.margin_above_mps,
+            lp.model, lp.fast) == (3, 3, 1.5, 0.2, 0.5, "exact", LP.fast)
     tr = make_train(cfg)
     state = tr.init(jax.random.key(3))
     env, params = make_env(cfg)
@@ -137,6 +137,7 @@ def test_lookahead_needs_a_crowdsim_env_and_valid_fields():
     with pytest.raises(ValueError, match="guide_kind"):
         make_guide(TrainConfig(guide_kind="lookahead"), MatchEnv())
     for field, bad in (("guide_kind", "psychic"), ("guide_commit", 0), ("guide_margin_m", -1.0),
-                       ("guide_margin_s", float("nan")), ("guide_model", "oracle")):
+                       ("guide_margin_s", float("nan")), ("guide_model", "oracle"),
+                       ("guide_margin_above_mps", -0.5)):
         with pytest.raises(ValueError, match=f"{field}: must be .*{bad!r}"):
             TrainConfig(**{field: bad})

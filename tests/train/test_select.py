@@ -59,6 +59,31 @@ def test_select_keeps_the_best_validation_score(tmp_path, monkeypatch):
     assert "<- selected" in sel.table(out)
 
 
+def test_rescoring_the_top_k_on_more_episodes_decides(tmp_path, monkeypatch):
+    run = _fake_run(tmp_path, 3)
+    # First pass (5 episodes): snapshot 3 best, then 2, then 1. On 50 episodes snapshot 2
+    # is better than snapshot 3; snapshot 1 is not re-scored (top 2 only).
+    first = {1: (0.6, 1.0), 2: (0.8, 1.0), 3: (0.9, 1.0)}
+    more = {2: (0.75, 0.99), 3: (0.7, 0.97)}
+    calls = []
+
+    def fake_eval(ctrl, env, params, key, episodes):
+        i = ctrl.meta["env_steps"] // 8000
+        calls.append((i, episodes))
+        success, cf = (first if episodes == 5 else more)[i]
+        return {"success": success, "collision_free": cf, "timeout": 1 - success}
+
+    monkeypatch.setattr(ev, "evaluate_controller", fake_eval)
+    monkeypatch.setattr(ev, "figures", lambda f: dict(f))
+    out = sel.select(run, episodes=5, progress=False, rescore_top=2, rescore_episodes=50)
+    assert calls == [(1, 5), (2, 5), (3, 5), (3, 50), (2, 50)]
+    assert out["best"] == "iter00002000_seed0.msgpack"
+    assert round(out["rows"][1]["rescore"]["score"], 3) == 0.72  # 0.75 - 3 x 0.01
+    assert "rescore" not in out["rows"][0] and "re-scored" in sel.table(out)
+    with pytest.raises(ValueError, match="rescore_top"):
+        sel.select(run, rescore_top=-1)
+
+
 def test_select_on_real_validation_episodes(tmp_path):
     out = sel.select(_fake_run(tmp_path, 1), episodes=2, progress=False)
     row = out["rows"][0]
