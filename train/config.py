@@ -77,6 +77,7 @@ class TrainConfig:
     guide_margin_m: float = 0.5
     guide_margin_s: float = 0.3
     guide_margin_above_mps: float = 2.0  # the clearance applies above this speed (m/s)
+    guide_creep_mps: float = 0.0  # > 0: no faster than this with somebody near (0: no cap)
     guide_model: str = "both"
     # The guide's braking (train.guide.GuideParams): metres kept beyond the stopping distance,
     # and how far ahead (s) it predicts the pedestrians' positions.
@@ -206,6 +207,7 @@ def validate(c: TrainConfig) -> None:
         ("guide_margin_s", finite(c.guide_margin_s) and c.guide_margin_s >= 0, ">= 0"),
         ("guide_margin_above_mps",
          finite(c.guide_margin_above_mps) and c.guide_margin_above_mps >= 0, ">= 0"),
+        ("guide_creep_mps", finite(c.guide_creep_mps) and c.guide_creep_mps >= 0, ">= 0"),
         ("imitation_weight", finite(c.imitation_weight) and c.imitation_weight >= 0, ">= 0"),
         ("imitation_margin", finite(c.imitation_margin) and c.imitation_margin >= 0, ">= 0"),
         ("imitation_brake_weight",

@@ -62,6 +62,10 @@ class LookaheadParams:
     margin_m: float = 0.5  # clearance kept ahead of the car's centre while it moves ...
     margin_s: float = 0.3  # ... plus this many seconds of its speed ...
     margin_above_mps: float = 2.0  # ... once it is faster than this (slower: contact only)
+    # > 0: cruise no faster than this (m/s) while anybody not behind the car is within
+    # near_m of its centre, as the creeping guide does; 0: no such cap.
+    creep: float = 0.0
+    near_m: float = 6.0
     # "exact": the env's own roll-out (pedestrians never walk into the car), clearance kept
     # as above; "both": clear of contact in the exact roll-out and, with the clearance, in a
     # naive one in which pedestrians walk on as if the car were not there (the keep-off rule
@@ -138,6 +142,11 @@ def lookahead_action(env, state, params, lp: LookaheadParams | None = None):
     exact, naive = jax.vmap(lambda a: clearance(env, inner, params, a, lp))(acts)
     v = inner.car.speed
     target = jnp.minimum(lp.fast, params.route.advisory_speed[inner.car.seg])
+    if lp.creep > 0:
+        local = to_local(inner.peds.pos, inner.car.pos, inner.car.yaw)
+        behind = local[:, 0] < -0.5 * params.sim.vehicle.length_m
+        near = jnp.any(inner.peds.active & ~behind & (jnp.sum(local * local, -1) < lp.near_m**2))
+        target = jnp.where(near, jnp.minimum(target, lp.creep), target)
     cruise = jnp.where(v < target - 0.5, 3, jnp.where(v < target, 2, 1))
     allowed = (exact > 0.0) & (naive > 0.0) & (acts <= cruise)
     best = jnp.max(jnp.where(allowed, acts, -1))

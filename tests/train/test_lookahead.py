@@ -95,6 +95,22 @@ def test_actions_for_a_pedestrian_standing_in_the_lane(gap_m, speed, want):
     assert int(lookahead_action(ENV, st, PARAMS, LP)) == want
 
 
+def test_creep_caps_the_cruise_speed_near_people():
+    # A pedestrian standing 5.4 m from the car's centre (5 m to its left, 2 m ahead): beyond
+    # the clearance (3.7 m from the body), so without the cap the car at 5 m/s keeps full
+    # throttle; within near_m = 6 m, so with creep 4 m/s it slows.
+    st = _standing_ped_ahead(0.0, 5.0)
+    vp = PARAMS.sim.vehicle
+    c, s = jnp.cos(st.car.yaw), jnp.sin(st.car.yaw)
+    beside = st.car.pos + jnp.array([2.0 * c - 5.0 * s, 2.0 * s + 5.0 * c])
+    st = st.replace(peds=st.peds.replace(pos=st.peds.pos.at[0].set(beside),
+                                         dest=st.peds.dest.at[0].set(beside + 5.0)))
+    assert 5.0 - vp.width_m / 2 - 0.3 > LP.margin_m + LP.margin_s * 6.2  # clear
+    assert int(lookahead_action(ENV, st, PARAMS, LP)) == 3
+    assert int(lookahead_action(ENV, st, PARAMS, LP.replace(creep=4.0))) == 1
+    assert int(lookahead_action(ENV, st, PARAMS, LP.replace(creep=5.2))) == 2  # within 0.5
+
+
 def test_guide_driving_alone_never_collides_and_mostly_arrives():
     from crowdsim.evaluate import evaluate
     from train.shaping import TrainingEnv
@@ -117,10 +133,10 @@ def test_config_reaches_the_guide_and_the_trainer_stores_its_labels():
                       buffer_size=16, learning_starts=16, batch_size=4, action_repeat=3,
                       eps_start=0.0, eps_end=0.0, guide_kind="lookahead", guide_commit=3,
                       guide_margin_m=1.5, guide_margin_s=0.2, guide_margin_above_mps=0.5,
-                      guide_model="exact", imitation_weight=1.0)
+                      guide_creep_mps=3.0, guide_model="exact", imitation_weight=1.0)
     lp = lookahead_params(cfg)
     assert (lp.commit, lp.action_repeat, lp.margin_m, lp.margin_s, lp.margin_above_mps,
-            lp.model, lp.fast) == (3, 3, 1.5, 0.2, 0.5, "exact", LP.fast)
+            lp.creep, lp.model, lp.fast) == (3, 3, 1.5, 0.2, 0.5, 3.0, "exact", LP.fast)
     tr = make_train(cfg)
     state = tr.init(jax.random.key(3))
     env, params = make_env(cfg)
@@ -138,6 +154,6 @@ def test_lookahead_needs_a_crowdsim_env_and_valid_fields():
         make_guide(TrainConfig(guide_kind="lookahead"), MatchEnv())
     for field, bad in (("guide_kind", "psychic"), ("guide_commit", 0), ("guide_margin_m", -1.0),
                        ("guide_margin_s", float("nan")), ("guide_model", "oracle"),
-                       ("guide_margin_above_mps", -0.5)):
+                       ("guide_margin_above_mps", -0.5), ("guide_creep_mps", -4.0)):
         with pytest.raises(ValueError, match=f"{field}: must be .*{bad!r}"):
             TrainConfig(**{field: bad})
