@@ -25,11 +25,19 @@ success, 3-way | 4-way:
 
 - "exact", clearance 0.5 m + 0.1 s x speed: 100.0 / 96.0 | 100.0 / 100.0. It leans on the
   keep-off rule (a pedestrian stops rather than walk into the car's side), so it drives
-  through gaps that close as it passes; a learner trained to imitate it (s5a, 160k decisions)
+  through gaps that close as it passes; a learner trained to imitate it (s5a, 200k decisions)
   had 30.5% collision-free validation episodes.
 - "both", 0.5 m + 0.3 s x speed (the defaults): 100.0 / 93.6 | 100.0 / 98.0, mean crossing
   time 29.06 s | 25.81 s (the paper's DDQN/PER: 30.08 s | 27.86 s); 0.2 s: 100.0 / 94.4 |
   100.0 / 98.8. The naive roll-out alone (no exact check) has 98.8% collision-free episodes.
+
+What a grid-only learner makes of these teachers (train/data/README.md, session 5): the
+"exact" and the default "both" settings, which pass walking pedestrians with centimetres to
+spare below 2 m/s, gave learners with 30-35% collision-free validation episodes; "both" with
+0.2 m at every speed (``margin_above_mps = 0``, teacher 100.0 / 78.8 | 100.0 / 90.8) and
+``creep = 4`` (100.0 / 78.0 | 100.0 / 90.0) gave the best learner by validation (97.6% / 78.8%
+on 1000 episodes; session 4's shipped one: 96.1% / 78.8%), not shipped because it collides
+five times as often in the town, whose pedestrians yield.
 
 With ``commit = 2`` a chosen action is clear even when the brake comes one decision late,
 the learner's typical error (train/data/README.md). Since a standing car is never walked into
