@@ -68,6 +68,18 @@ def _along_route(points, route, seg, n_ahead: int):
     return arc, jnp.sqrt(d2[rows, best])
 
 
+def anyone_near(local, active, behind_m: float, near_m):
+    """bool[]: an active pedestrian not further behind than `behind_m` (car frame, x forward)
+    lies within `near_m` of the car's centre. local: f32[P, 2] m in the car frame."""
+    behind = local[:, 0] < -behind_m
+    return jnp.any(active & ~behind & (jnp.sum(local * local, -1) < near_m**2))
+
+
+def cruise_action(speed, target):
+    """i32[]: the throttle that holds `target` m/s: 3 well below, 2 just below, 1 at or above."""
+    return jnp.where(speed < target - 0.5, 3, jnp.where(speed < target, 2, 1))
+
+
 def guide_action(car, peds, route, vehicle, g: GuideParams | None = None):
     """i32[]: the creeping driver's action (0 full brake, 1 decelerate, 2, 3 accelerate).
 
@@ -94,13 +106,11 @@ def guide_action(car, peds, route, vehicle, g: GuideParams | None = None):
     in_front = close & ((jnp.abs(now[:, 1]) < half_w) | (jnp.abs(later[:, 1]) < half_w))
     gap = jnp.minimum(gap, jnp.min(jnp.where(in_front, now[:, 0] - front, jnp.inf),
                                    initial=jnp.inf))
-    behind = now[:, 0] < -front
-    near = jnp.any(peds.active & ~behind & (jnp.sum(now * now, -1) < g.near_m**2))
+    near = anyone_near(now, peds.active, front, g.near_m)
     v = car.speed
     stopping = g.gap_m + v * v / (2.0 * 4.0) + v / 15.0
     target = jnp.minimum(jnp.where(near, g.creep, g.fast), route.advisory_speed[car.seg])
-    cruise = jnp.where(v < target - 0.5, 3, jnp.where(v < target, 2, 1))
-    return jnp.where(gap < stopping, 0, cruise).astype(jnp.int32)
+    return jnp.where(gap < stopping, 0, cruise_action(v, target)).astype(jnp.int32)
 
 
 def env_guide(env_state, env_params, g: GuideParams | None = None):

@@ -55,6 +55,7 @@ from flax import struct
 
 from crowdsim import pedestrians as ped_lib
 from crowdsim.geometry import box_disc_distance, to_local
+from train.guide import anyone_near, cruise_action
 
 N_ACTIONS = 4
 FULL_BRAKE = 0
@@ -71,7 +72,7 @@ class LookaheadParams:
     margin_s: float = 0.3  # ... plus this many seconds of its speed ...
     margin_above_mps: float = 2.0  # ... once it is faster than this (slower: contact only)
     # > 0: cruise no faster than this (m/s) while anybody not behind the car is within
-    # near_m of its centre, as the creeping guide does; 0: no such cap.
+    # near_m of its centre, as the creeping guide does (train.guide.anyone_near); 0: no cap.
     creep: float = 0.0
     near_m: float = 6.0
     # "exact": the env's own roll-out (pedestrians never walk into the car), clearance kept
@@ -152,10 +153,9 @@ def lookahead_action(env, state, params, lp: LookaheadParams | None = None):
     target = jnp.minimum(lp.fast, params.route.advisory_speed[inner.car.seg])
     if lp.creep > 0:
         local = to_local(inner.peds.pos, inner.car.pos, inner.car.yaw)
-        behind = local[:, 0] < -0.5 * params.sim.vehicle.length_m
-        near = jnp.any(inner.peds.active & ~behind & (jnp.sum(local * local, -1) < lp.near_m**2))
+        rear = 0.5 * params.sim.vehicle.length_m + ped_lib.RADIUS_M
+        near = anyone_near(local, inner.peds.active, rear, lp.near_m)
         target = jnp.where(near, jnp.minimum(target, lp.creep), target)
-    cruise = jnp.where(v < target - 0.5, 3, jnp.where(v < target, 2, 1))
-    allowed = (exact > 0.0) & (naive > 0.0) & (acts <= cruise)
+    allowed = (exact > 0.0) & (naive > 0.0) & (acts <= cruise_action(v, target))
     best = jnp.max(jnp.where(allowed, acts, -1))
     return jnp.where(best >= 0, best, jnp.argmax(exact)).astype(jnp.int32)
