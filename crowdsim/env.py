@@ -234,6 +234,7 @@ class IntersectionEnv(Environment):
         low = np.zeros(shape, np.float32)
         high = np.ones(shape, np.float32)
         high[1], low[2], high[2] = rel, -180.0, 180.0
+        low[3:], high[3:] = -0.5, 0.5  # the sub-cell offsets, when the grid has them
         return ObservationSpace(
             grid=Box(low, high, shape, jnp.float32), speed=Box(0.0, vp.max_speed, (), jnp.float32)
         )

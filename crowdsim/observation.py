@@ -19,6 +19,15 @@ front-left corner. Layers:
 2. the pedestrian's heading (its walking direction) relative to the ego heading (degrees, in
    (-180, 180]), else 0.
 
+With ``ObsConfig(subcell=True)`` (not the paper's; off by default) two more layers say where in
+its cell the pedestrian's centre lies, so that a learner can tell 0.05 m from 0.45 m of room:
+
+3. along: (x - the cell centre's x) / cell_m, in (-0.5, 0.5], positive ahead, else 0;
+4. across: (y - the cell centre's y) / cell_m, in (-0.5, 0.5], positive to the left, else 0.
+
+(The cell centre of row ``r`` is at ``x = ahead_m - (r + 0.5) * cell_m``, of column ``c`` at
+``y = width_m / 2 - (c + 0.5) * cell_m``; centre + offset x cell_m gives the position back.)
+
 A pedestrian is marked in the one cell holding its centre (a pedestrian is about one cell wide).
 When several pedestrians share a cell the one in the lowest slot gives layers 1 and 2, so the
 grid is a deterministic function of the state. Everything is vectorised over pedestrians: two
@@ -37,8 +46,8 @@ from flax import struct
 from crowdsim import pedestrians as ped_lib
 from crowdsim.geometry import to_local
 
-N_LAYERS = 3
-OCCUPANCY, REL_SPEED, REL_HEADING = 0, 1, 2
+N_LAYERS = 3  # the paper's layers; ObsConfig.n_layers is 5 with sub-cell offsets
+OCCUPANCY, REL_SPEED, REL_HEADING, OFFSET_ALONG, OFFSET_ACROSS = 0, 1, 2, 3, 4
 
 
 @dataclass(frozen=True)
@@ -49,8 +58,11 @@ class ObsConfig:
     width_m: float = 15.0  # ROI extent across it
     cell_m: float = 0.5
     ahead_m: float = 16.0  # of the ROI length, how much lies ahead of the ego's centre
+    subcell: bool = False  # True: layers 3 and 4, the centre's offset within its cell
 
     def __post_init__(self):
+        if not isinstance(self.subcell, bool):
+            raise ValueError(f"ObsConfig.subcell: must be True or False (got {self.subcell!r})")
         checks = {
             "cell_m": self.cell_m > 0,
             "length_m": self.length_m > 0 and _whole(self.length_m / self.cell_m),
@@ -73,9 +85,14 @@ class ObsConfig:
         return round(self.width_m / self.cell_m)
 
     @property
+    def n_layers(self) -> int:
+        """3 (the paper's layers), or 5 with the sub-cell offsets."""
+        return N_LAYERS + 2 * self.subcell
+
+    @property
     def shape(self) -> tuple[int, int, int]:
-        """(3, rows, columns) of the grid."""
-        return (N_LAYERS, self.n_rows, self.n_cols)
+        """(layers, rows, columns) of the grid: (3, 40, 30) by default."""
+        return (self.n_layers, self.n_rows, self.n_cols)
 
     @property
     def ego_cell(self) -> tuple[int, int]:
@@ -91,7 +108,7 @@ def _whole(x: float) -> bool:
 class Observation:
     """What the controller sees each step (vmapped: a leading batch axis on both fields)."""
 
-    grid: jax.Array  # f32[3, 40, 30]: [layer, row, column], see the module docstring
+    grid: jax.Array  # f32[3 or 5, 40, 30]: [layer, row, column], see the module docstring
     speed: jax.Array  # f32[], m/s: the ego speed, the network's second input
 
 
@@ -166,15 +183,21 @@ def ego_grid(
     fwd = c * ped_dir[:, 0] + s * ped_dir[:, 1]
     left = -s * ped_dir[:, 0] + c * ped_dir[:, 1]
     rel_heading = jnp.float32(180.0 / np.pi) * atan2(left, fwd)
-    values = jnp.stack([jnp.ones_like(rel_speed), rel_speed, rel_heading])  # [3, P]
+    layers = [jnp.ones_like(rel_speed), rel_speed, rel_heading]
+    if config.subcell:
+        cm = config.cell_m
+        layers.append((local[:, 0] - (config.ahead_m - (row + 0.5) * cm)) / cm)
+        layers.append((local[:, 1] - (0.5 * config.width_m - (col + 0.5) * cm)) / cm)
+    values = jnp.stack(layers)  # [layers, P]
     # The ego footprint is the background of layer 0; a pedestrian's cell is overwritten with
     # its values. Only winners write, at most one per cell, so the "set" is deterministic.
-    base = np.zeros((N_LAYERS, n_cells), np.float32)
+    base = np.zeros((config.n_layers, n_cells), np.float32)
     base[OCCUPANCY] = footprint.reshape(-1)
     target = jnp.where(wins, flat, n_cells)
     grid = jnp.asarray(base).at[:, target].set(values, mode="drop")
     return Observation(
-        grid=grid.reshape(N_LAYERS, n_rows, n_cols), speed=jnp.asarray(car_speed, jnp.float32)
+        grid=grid.reshape(config.n_layers, n_rows, n_cols),
+        speed=jnp.asarray(car_speed, jnp.float32),
     )
 
 

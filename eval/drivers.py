@@ -67,12 +67,13 @@ def resolve_checkpoint(checkpoint: str | Path | None) -> Path | None:
 
 def make_dqn_driver(checkpoint=None, config: SimConfig | None = None,
                     obs_config: ObsConfig | None = None) -> DqnDriver:
-    """The DQN driver of the controller at `checkpoint` (default: the shipped one)."""
+    """The DQN driver of the controller at `checkpoint` (default: the shipped one), on the
+    grid it was trained on unless `obs_config` says otherwise."""
     from train.controller import load_controller
 
     config = config or SimConfig()
-    obs_config = obs_config or ObsConfig()
     controller = load_controller(resolve_checkpoint(checkpoint))
+    obs_config = obs_config or controller.obs_config
     footprint = footprint_mask(obs_config, config.vehicle.length_m, config.vehicle.width_m)
     return DqnDriver(controller=controller, obs_config=obs_config, footprint=footprint)
 

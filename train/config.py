@@ -24,6 +24,9 @@ class TrainConfig:
     # Environment
     scenario: str = "intersection-3way"
     num_envs: int = 8  # vectorized envs stepped together
+    # True: the grid has two more layers, each pedestrian's offset within its 0.5 m cell
+    # (crowdsim.observation.ObsConfig.subcell; not the paper's 3-layer grid).
+    obs_subcell: bool = False
     # Length of the run and how the host sees it
     total_steps: int = 300_000  # env transitions (the paper: 450 episodes, about 200k-300k)
     chunk_steps: int = 10_000  # transitions per jitted chunk (progress, metrics, checkpoints)
@@ -172,6 +175,7 @@ def validate(c: TrainConfig) -> None:
         ("reward", c.reward in ("progress", "env"), "'progress' or 'env'"),
         ("guide_kind", c.guide_kind in ("creep", "lookahead"), "'creep' or 'lookahead'"),
         ("guide_model", c.guide_model in ("exact", "both"), "'exact' or 'both'"),
+        ("obs_subcell", isinstance(c.obs_subcell, bool), "True or False"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",

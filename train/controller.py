@@ -44,8 +44,21 @@ class Controller:
         """Frames (of the 15 FPS simulator) each decision is held for; 1 when not recorded."""
         return int(self.meta.get("action_repeat", 1))
 
+    @property
+    def obs_config(self):
+        """The :class:`crowdsim.observation.ObsConfig` of the grid it was trained on (the
+        paper's 3 layers, or 5 with the sub-cell offsets, as its ``grid_shape`` records)."""
+        from crowdsim.observation import N_LAYERS, ObsConfig
+
+        layers = int(self.meta.get("grid_shape", (N_LAYERS,))[0])
+        if layers not in (N_LAYERS, N_LAYERS + 2):
+            raise ValueError(f"controller: grid_shape {self.meta.get('grid_shape')!r} has "
+                             f"{layers} layers; expected {N_LAYERS} or {N_LAYERS + 2}")
+        return ObsConfig(subcell=layers == N_LAYERS + 2)
+
     def q_values(self, obs) -> jax.Array:
-        """f32[..., 4]: Q-values (obs: ``grid f32[..., 3, 40, 30]``, ``speed f32[...]`` m/s)."""
+        """f32[..., 4]: Q-values (obs: ``grid f32[..., L, 40, 30]`` with L = ``obs_config``'s
+        layers, ``speed f32[...]`` m/s)."""
         return self.network.apply(self.params, obs)
 
     def act(self, obs) -> jax.Array:

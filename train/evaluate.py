@@ -68,8 +68,11 @@ def figures(result) -> dict[str, float]:
 
 def evaluate_controller(ctrl, env, params, key, episodes: int = 250, chunk_size: int = 256):
     """:class:`crowdsim.evaluate.EvalResult` of a controller, each decision held for
-    ``ctrl.action_repeat`` frames; the outcomes are the env's own (never a shaped reward)."""
+    ``ctrl.action_repeat`` frames, on the grid it was trained on (``ctrl.obs_config``); the
+    outcomes are the env's own (never a shaped reward)."""
     from crowdsim.evaluate import evaluate
+
+    params = params.replace(obs=ctrl.obs_config)
 
     k = ctrl.action_repeat
     if k == 1:

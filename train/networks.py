@@ -1,9 +1,10 @@
 """Q-networks on the ego-centric grid and the ego speed (Flax linen).
 
-Both take an :class:`crowdsim.Observation`-like pytree ``obs`` with ``obs.grid f32[..., 3, H, W]``
-(layers: occupancy 0/1, relative speed m/s, relative heading degrees) and ``obs.speed f32[...]``
-(m/s), and return Q-values ``f32[..., n_actions]``. Inputs are scaled to about unit range first
-(speeds / 10 m/s, headings / 180 degrees); the grid may be stored as float16.
+Both take an :class:`crowdsim.Observation`-like pytree ``obs`` with ``obs.grid f32[..., L, H, W]``
+(layers: occupancy 0/1, relative speed m/s, relative heading degrees, and with L = 5 the
+sub-cell offsets in cells, see :mod:`crowdsim.observation`) and ``obs.speed f32[...]`` (m/s), and
+return Q-values ``f32[..., n_actions]``. Inputs are scaled to about unit range first (speeds /
+10 m/s, headings / 180 degrees, offsets as they are); the grid may be stored as float16.
 
 - :class:`PaperQNetwork` the published controller: 3 x [conv 64 3x3 stride 1, ReLU,
   average pool 5x5 stride 3], flatten, concat ego speed, FC 512-256-64 (ReLU), 4 outputs. The
@@ -66,11 +67,13 @@ def avg_pool(x, k: int, stride: int):
 
 
 def _inputs(obs):
-    """(grid f32[B, H, W, 3] scaled, speed f32[B, 1] scaled) with leading dims flattened."""
+    """(grid f32[B, H, W, L] scaled, speed f32[B, 1] scaled) with leading dims flattened."""
     grid = jnp.asarray(obs.grid).astype(jnp.float32)
     lead = grid.shape[:-3]
     grid = grid.reshape((-1,) + grid.shape[-3:])
-    scale = jnp.array([1.0, 1.0 / SPEED_SCALE_MPS, 1.0 / HEADING_SCALE_DEG], jnp.float32)
+    extra = grid.shape[1] - 3  # the sub-cell offsets (cells, already within +-0.5)
+    scale = jnp.array([1.0, 1.0 / SPEED_SCALE_MPS, 1.0 / HEADING_SCALE_DEG] + [1.0] * extra,
+                      jnp.float32)
     grid = jnp.transpose(grid * scale[:, None, None], (0, 2, 3, 1))
     speed = jnp.asarray(obs.speed, jnp.float32).reshape(-1, 1) / SPEED_SCALE_MPS
     return grid, speed, lead

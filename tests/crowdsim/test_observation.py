@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from crowdsim import pedestrians as P
 from crowdsim.observation import ObsConfig, atan2, ego_grid, footprint_mask, observe
@@ -176,3 +178,58 @@ def test_observe_reads_walking_direction_from_the_state():
     # Waiting: no velocity, but it faces its destination (-90 degrees). Cell (23, 14).
     assert g[0, 23, 14] == 1.0 and g[1, 23, 14] == 0.0
     assert g[2, 23, 14] == pytest.approx(-90.0, abs=1e-4)
+
+
+SUB = ObsConfig(subcell=True)
+
+
+def _subcell_grid(local, yaw=0.4, origin=(1.0, 2.0)):
+    n = len(local)
+    obs = ego_grid(
+        jnp.asarray(origin, jnp.float32), jnp.float32(yaw), jnp.float32(3.0),
+        jnp.asarray(_world(local, yaw, origin), jnp.float32), jnp.zeros((n, 2), jnp.float32),
+        jnp.zeros((n, 2), jnp.float32), jnp.ones(n, bool), SUB, FOOT,
+    )
+    return np.asarray(obs.grid)
+
+
+def test_subcell_layers_by_hand():
+    # (5.8, -0.2) lies in cell (20, 15): x in (5.5, 6], centre 5.75; y in (-0.5, 0], centre
+    # -0.25. Offsets in cells: +0.1 along, +0.1 across. (1.0, 3.4): cell (30, 8), centres
+    # (0.75, 3.25): +0.5 along (the cell's front edge), +0.3 across.
+    g = _subcell_grid([[5.8, -0.2], [1.0, 3.4]])
+    assert SUB.shape == (5, 40, 30) and g.shape == (5, 40, 30) and CFG.shape == (3, 40, 30)
+    assert g[3, 20, 15] == pytest.approx(0.1, abs=1e-4)
+    assert g[4, 20, 15] == pytest.approx(0.1, abs=1e-4)
+    assert g[3, 30, 8] == pytest.approx(0.5, abs=1e-4)
+    assert g[4, 30, 8] == pytest.approx(0.3, abs=1e-4)
+    # Only the pedestrians' cells carry offsets; the first three layers are the paper's grid.
+    assert np.count_nonzero(g[3:]) == 4
+    np.testing.assert_array_equal(g[:3], _grid([[5.8, -0.2], [1.0, 3.4]], 0.4, 3.0,
+                                               origin=(1.0, 2.0))[0])
+
+
+_CELLS = st.tuples(st.integers(0, 39), st.integers(0, 29), st.floats(0.02, 0.98),
+                   st.floats(0.02, 0.98))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(_CELLS, min_size=1, max_size=6, unique_by=lambda p: (p[0], p[1])),
+       st.floats(-np.pi, np.pi))
+def test_subcell_offsets_give_the_position_back(cells, yaw):
+    """A pedestrian a fraction (fr, fc) into cell (r, c) from its far/left edges has offsets
+    (0.5 - fr, 0.5 - fc), so cell centre + offset x cell_m is its ego-frame position."""
+    points = [(16.0 - (r + fr) * 0.5, 7.5 - (c + fc) * 0.5) for r, c, fr, fc in cells]
+    g = _subcell_grid(points, yaw)
+    for (r, c, fr, fc), (x, y) in zip(cells, points):
+        assert g[0, r, c] == 1.0
+        assert g[3, r, c] == pytest.approx(0.5 - fr, abs=1e-3)
+        assert g[4, r, c] == pytest.approx(0.5 - fc, abs=1e-3)
+        assert 16.0 - (r + 0.5) * 0.5 + 0.5 * g[3, r, c] == pytest.approx(x, abs=1e-3)
+        assert 7.5 - (c + 0.5) * 0.5 + 0.5 * g[4, r, c] == pytest.approx(y, abs=1e-3)
+    assert np.count_nonzero(g[0] * (1 - FOOT) + np.any(g[3:] != 0, axis=0)) <= len(cells)
+
+
+def test_subcell_must_be_a_bool():
+    with pytest.raises(ValueError, match="subcell"):
+        ObsConfig(subcell=1)

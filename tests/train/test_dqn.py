@@ -215,7 +215,8 @@ def test_tiny_config_learns_the_toy_task(tiny):
                                           ("imitation_weight", -1.0),
                                           ("imitation_margin", float("nan")),
                                           ("imitation_decay_steps", -5),
-                                          ("imitation_brake_weight", -2.0)])
+                                          ("imitation_brake_weight", -2.0),
+                                          ("obs_subcell", 1)])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})

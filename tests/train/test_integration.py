@@ -5,6 +5,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import crowdsim
 from train import evaluate as ev
@@ -86,3 +87,27 @@ def test_controller_action_repeat_meta_and_evaluation(tmp_path):
     assert bool(info["done"])
     assert int(info["episode_length"]) == int(res.episode_length[0])
     assert bool(info["collision"]) == bool(res.collision[0])
+
+
+def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
+    """obs_subcell trains on the 5-layer grid; the exported controller knows it, and the
+    intersection evaluation and the town driver build that grid for it (the 3-layer one
+    otherwise)."""
+    from crowdsim.observation import ObsConfig
+    from eval.drivers import make_dqn_driver
+    from train.run import run
+
+    cfg = TrainConfig(network="light", num_envs=2, total_steps=32, chunk_steps=32,
+                      buffer_size=32, learning_starts=16, batch_size=8, obs_subcell=True)
+    state, _ = run(cfg, tmp_path / "run", make_figure=False)
+    assert state.replay.storage.obs.grid.shape[-3:] == (5, 40, 30)
+    ctrl = load_controller(tmp_path / "run" / "controller.msgpack")
+    assert ctrl.meta["grid_shape"] == [5, 40, 30] and ctrl.obs_config == ObsConfig(subcell=True)
+    env, params = crowdsim.make("intersection-3way")  # the default, 3-layer params
+    assert params.obs.n_layers == 3
+    res = ev.evaluate_controller(ctrl, env, params, jax.random.key(0), episodes=2)
+    assert res.n_episodes == 2
+    assert make_dqn_driver(tmp_path / "run").obs_config == ObsConfig(subcell=True)
+    assert make_dqn_driver().obs_config == ObsConfig()  # the shipped controller: 3 layers
+    with pytest.raises(ValueError, match="grid_shape"):
+        _ = Controller("light", ctrl.params, {"grid_shape": [4, 40, 30]}).obs_config
