@@ -74,8 +74,9 @@ class TrainConfig:
     # (train.lookahead: plays the deterministic env forward, then takes the fastest action
     # after which a full brake still keeps clear). For "lookahead" (train.lookahead's
     # LookaheadParams): decisions an action is held before its roll-out brakes, metres plus
-    # seconds of speed kept from anybody ahead while moving, and the roll-out model. The best
-    # learner of session 5 used margin_above_mps 0, margin_m 0.2, creep 4 (train/data/README.md).
+    # seconds of speed kept from anybody ahead while moving, and the roll-out model. Learnable
+    # teachers keep a clearance at every speed (margin_above_mps 0) with creep 4; session 6's
+    # learners on the sub-cell grid used margin_m 0.1-0.2, margin_s 0-0.3 (train/data/README.md).
     guide_kind: str = "creep"
     guide_commit: int = 2
     guide_margin_m: float = 0.5
