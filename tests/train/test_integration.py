@@ -108,6 +108,7 @@ def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
     res = ev.evaluate_controller(ctrl, env, params, jax.random.key(0), episodes=2)
     assert res.n_episodes == 2
     assert make_dqn_driver(tmp_path / "run").obs_config == ObsConfig(subcell=True)
-    assert make_dqn_driver().obs_config == ObsConfig()  # the shipped controller: 3 layers
+    shipped = load_controller()  # the town driver builds the grid the shipped one records
+    assert make_dqn_driver().obs_config.shape == tuple(shipped.meta["grid_shape"])
     with pytest.raises(ValueError, match="grid_shape"):
         _ = Controller("light", ctrl.params, {"grid_shape": [4, 40, 30]}).obs_config
