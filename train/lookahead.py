@@ -37,7 +37,12 @@ spare below 2 m/s, gave learners with 30-35% collision-free validation episodes;
 0.2 m at every speed (``margin_above_mps = 0``, teacher 100.0 / 78.8 | 100.0 / 90.8) and
 ``creep = 4`` (100.0 / 78.0 | 100.0 / 90.0) gave the best learner by validation (97.6% / 78.8%
 on 1000 episodes; session 4's shipped one: 96.1% / 78.8%), not shipped because it collides
-five times as often in the town, whose pedestrians yield.
+five times as often in the town, whose pedestrians yield. Session 6: on the grid with
+sub-cell offsets (``ObsConfig(subcell=True)``) the learner of "both" with 0.1 m + 0.3 s x speed
+at every speed and ``creep = 4`` (teacher alone on 200 validation episodes: 100.0 / 84.5)
+reached 99.2% / 84.4% on 1000 validation episodes and is the shipped controller; teachers
+without the speed term (0.2 m + 0 s: 100.0 / 95.0 alone) gave learners at 80-88%
+collision-free.
 
 With ``commit = 2`` a chosen action is clear even when the brake comes one decision late,
 the learner's typical error (train/data/README.md). Since a standing car is never walked into
