@@ -3,7 +3,8 @@
 Both are ``crowdsim`` drivers, plain ``DriverInput -> i32[]`` action functions that the Monte
 Carlo engine calls once per frame and per run (it vmaps them over runs). The DQN driver sees the
 town exactly as the controller saw its intersections: the ego-centric 40 x 30 grid of
-:mod:`crowdsim.observation` (occupancy, relative speed, relative heading of the pedestrians)
+:mod:`crowdsim.observation` (occupancy, relative speed, relative heading of the pedestrians,
+and their sub-cell offsets for a controller trained with them, as its ``grid_shape`` says)
 and the ego speed, and picks one of the same four throttle actions; steering still follows the
 path's waypoints (pure pursuit). It knows nothing of the town's turns or speed advice.
 
