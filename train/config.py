@@ -82,6 +82,8 @@ class TrainConfig:
     guide_margin_m: float = 0.5
     guide_margin_s: float = 0.3
     guide_margin_above_mps: float = 2.0  # the clearance applies above this speed (m/s)
+    # the speed term only for pedestrians within this many metres of the car's sides (inf: all)
+    guide_corridor_m: float = math.inf
     guide_creep_mps: float = 0.0  # > 0: no faster than this with somebody near (0: no cap)
     guide_model: str = "both"
     # The guide's braking (train.guide.GuideParams): metres kept beyond the stopping distance,
@@ -211,6 +213,8 @@ def validate(c: TrainConfig) -> None:
         ("guide_predict_s", finite(c.guide_predict_s) and c.guide_predict_s >= 0, ">= 0"),
         ("guide_margin_m", finite(c.guide_margin_m) and c.guide_margin_m >= 0, ">= 0"),
         ("guide_margin_s", finite(c.guide_margin_s) and c.guide_margin_s >= 0, ">= 0"),
+        ("guide_corridor_m", not math.isnan(c.guide_corridor_m) and c.guide_corridor_m >= 0,
+         ">= 0 (inf: everybody)"),
         ("guide_margin_above_mps",
          finite(c.guide_margin_above_mps) and c.guide_margin_above_mps >= 0, ">= 0"),
         ("guide_creep_mps", finite(c.guide_creep_mps) and c.guide_creep_mps >= 0, ">= 0"),

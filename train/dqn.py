@@ -278,6 +278,7 @@ def lookahead_params(config: TrainConfig):
     return LookaheadParams(commit=config.guide_commit, action_repeat=config.action_repeat,
                            margin_m=config.guide_margin_m, margin_s=config.guide_margin_s,
                            margin_above_mps=config.guide_margin_above_mps,
+                           corridor_m=config.guide_corridor_m,
                            creep=config.guide_creep_mps, model=config.guide_model)
 
 

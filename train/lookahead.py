@@ -76,6 +76,9 @@ class LookaheadParams:
     margin_m: float = 0.5  # clearance kept ahead of the car's centre while it moves ...
     margin_s: float = 0.3  # ... plus this many seconds of its speed ...
     margin_above_mps: float = 2.0  # ... once it is faster than this (slower: contact only)
+    # The speed term applies to pedestrians within this many metres of the car's sides (in
+    # its frame, ahead of its centre); those further out keep margin_m only. inf: everybody.
+    corridor_m: float = math.inf
     # > 0: cruise no faster than this (m/s) while anybody not behind the car is within
     # near_m of its centre, as the creeping guide does (train.guide.anyone_near); 0: no cap.
     creep: float = 0.0
@@ -103,7 +106,9 @@ def _slack(state, params, lp: LookaheadParams, keep_margin: bool = True):
     car = state.car
     local = to_local(state.peds.pos, car.pos, car.yaw)
     gap = box_disc_distance(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - ped_lib.RADIUS_M
-    margin = jnp.where(car.speed > lp.margin_above_mps, lp.margin_m + lp.margin_s * car.speed,
+    moving = car.speed > lp.margin_above_mps
+    in_corridor = jnp.abs(local[:, 1]) <= 0.5 * vp.width_m + lp.corridor_m
+    margin = jnp.where(moving, lp.margin_m + jnp.where(in_corridor, lp.margin_s * car.speed, 0.0),
                        0.0)
     need = jnp.where((local[:, 0] > 0.0) & keep_margin, margin, 0.0)
     return jnp.min(jnp.where(state.peds.active, gap - need, jnp.inf), initial=jnp.inf)

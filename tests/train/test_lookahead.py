@@ -34,10 +34,12 @@ def _box_gap(local, half_l, half_w):
     return np.hypot(d[:, 0], d[:, 1])
 
 
-def _reference_slack(state, action, naive, keep_margin):
+def _reference_slack(state, action, naive, keep_margin, lp=LP):
     """One roll-out played one env.step_env at a time, slack computed in NumPy: the exact
     roll-out (naive False) or the one without the keep-off rule, counting frames in which the
-    car moves (naive True); the clearance ahead kept or not (contact only)."""
+    car moves (naive True); the clearance ahead kept or not (contact only); the speed term
+    only within ``lp.corridor_m`` of the car's sides."""
+    LP = lp
     vp = PARAMS.sim.vehicle
     params = PARAMS.replace(avoid_car=False) if naive else PARAMS
     n = horizon_frames(LP, vp, PARAMS.sim.fps)
@@ -51,7 +53,9 @@ def _reference_slack(state, action, naive, keep_margin):
         local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
         gap = _box_gap(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - 0.3
         v = float(st.car.speed)
-        margin = LP.margin_m + LP.margin_s * v if (keep_margin and v > LP.margin_above_mps) else 0.0
+        in_corridor = np.abs(local[:, 1]) <= 0.5 * vp.width_m + LP.corridor_m
+        margin = LP.margin_m + np.where(in_corridor, LP.margin_s * v, 0.0)
+        margin = margin if (keep_margin and v > LP.margin_above_mps) else 0.0 * margin
         slack = gap - np.where(local[:, 0] > 0.0, margin, 0.0)
         active = np.asarray(st.peds.active)
         if active.any() and (v > 0.05 or not naive):
@@ -61,10 +65,11 @@ def _reference_slack(state, action, naive, keep_margin):
     return worst
 
 
-@pytest.mark.parametrize("model", ["both", "exact"])
+@pytest.mark.parametrize("model, corridor", [("both", np.inf), ("exact", np.inf),
+                                             ("both", 0.3)])
 @pytest.mark.parametrize("action", [0, 3])
-def test_clearance_matches_a_frame_by_frame_reference(action, model):
-    lp = LP.replace(model=model)
+def test_clearance_matches_a_frame_by_frame_reference(action, model, corridor):
+    lp = LP.replace(model=model, corridor_m=corridor)
     _, st = ENV.reset(jax.random.key(11), PARAMS)
     st = st.replace(car=st.car.replace(speed=jnp.float32(6.0)))
     # Run 40 frames of full throttle first so that pedestrians are about, then compare.
@@ -73,8 +78,8 @@ def test_clearance_matches_a_frame_by_frame_reference(action, model):
     exact, naive = jax.jit(clearance, static_argnums=(0, 4))(ENV, st, PARAMS, action, lp)
     # "both": contact in the exact roll-out, the clearance in the naive one; "exact": the
     # clearance in the exact roll-out, no naive one (inf).
-    want_exact = _reference_slack(st, action, naive=False, keep_margin=model == "exact")
-    want_naive = _reference_slack(st, action, True, True) if model == "both" else np.inf
+    want_exact = _reference_slack(st, action, naive=False, keep_margin=model == "exact", lp=lp)
+    want_naive = _reference_slack(st, action, True, True, lp) if model == "both" else np.inf
     assert np.isfinite(want_exact)
     np.testing.assert_allclose(float(exact), want_exact, atol=2e-4)
     np.testing.assert_allclose(float(naive), want_naive, atol=2e-4)
@@ -93,6 +98,22 @@ def test_actions_for_a_pedestrian_standing_in_the_lane(gap_m, speed, want):
     # = 8.9 m; the clearance 0.5 m + 0.3 s x speed applies while faster than 2 m/s.
     st = _standing_ped_ahead(gap_m, speed)
     assert int(lookahead_action(ENV, st, PARAMS, LP)) == want
+
+
+@pytest.mark.parametrize("corridor, want", [(np.inf, 1.0 - 2.3), (2.0, 1.0 - 2.3), (0.3, 0.5)])
+def test_speed_term_only_within_the_corridor(corridor, want):
+    # A pedestrian standing beside the car, 1 m ahead of its centre, its edge 1 m from the
+    # car's side (its centre 1 + 1 + 0.3 = 2.3 m from the axis); the car at 6 m/s. The
+    # clearance 0.5 m + 0.3 s x 6 m/s = 2.3 m; outside the corridor only the 0.5 m.
+    from train.lookahead import _slack
+
+    st = _standing_ped_ahead(0.0, 6.0)
+    c, s = jnp.cos(st.car.yaw), jnp.sin(st.car.yaw)
+    lateral = 0.5 * PARAMS.sim.vehicle.width_m + 1.0 + 0.3
+    beside = st.car.pos + jnp.array([1.0 * c - lateral * s, 1.0 * s + lateral * c])
+    st = st.replace(peds=st.peds.replace(pos=st.peds.pos.at[0].set(beside)))
+    got = float(_slack(st, PARAMS, LP.replace(corridor_m=corridor)))
+    np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 def test_creep_caps_the_cruise_speed_near_people():
@@ -133,10 +154,12 @@ def test_config_reaches_the_guide_and_the_trainer_stores_its_labels():
                       buffer_size=16, learning_starts=16, batch_size=4, action_repeat=3,
                       eps_start=0.0, eps_end=0.0, guide_kind="lookahead", guide_commit=3,
                       guide_margin_m=1.5, guide_margin_s=0.2, guide_margin_above_mps=0.5,
-                      guide_creep_mps=3.0, guide_model="exact", imitation_weight=1.0)
+                      guide_creep_mps=3.0, guide_model="exact", imitation_weight=1.0,
+                      guide_corridor_m=0.4)
     lp = lookahead_params(cfg)
     assert (lp.commit, lp.action_repeat, lp.margin_m, lp.margin_s, lp.margin_above_mps,
-            lp.creep, lp.model, lp.fast) == (3, 3, 1.5, 0.2, 0.5, 3.0, "exact", LP.fast)
+            lp.creep, lp.model, lp.fast, lp.corridor_m) == (3, 3, 1.5, 0.2, 0.5, 3.0, "exact",
+                                                            LP.fast, 0.4)
     tr = make_train(cfg)
     state = tr.init(jax.random.key(3))
     env, params = make_env(cfg)
@@ -154,6 +177,23 @@ def test_lookahead_needs_a_crowdsim_env_and_valid_fields():
         make_guide(TrainConfig(guide_kind="lookahead"), MatchEnv())
     for field, bad in (("guide_kind", "psychic"), ("guide_commit", 0), ("guide_margin_m", -1.0),
                        ("guide_margin_s", float("nan")), ("guide_model", "oracle"),
-                       ("guide_margin_above_mps", -0.5), ("guide_creep_mps", -4.0)):
+                       ("guide_margin_above_mps", -0.5), ("guide_creep_mps", -4.0),
+                       ("guide_corridor_m", -0.1), ("guide_corridor_m", float("nan"))):
         with pytest.raises(ValueError, match=f"{field}: must be .*{bad!r}"):
             TrainConfig(**{field: bad})
+
+
+def test_teacher_command_line(capsys):
+    import json
+
+    from train.teacher import main
+
+    assert main(["--episodes", "6", "--json", "--guide-corridor-m", "0.3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["teacher"]["guide_corridor_m"] == 0.3
+    assert out["teacher"]["guide_margin_m"] == 0.1  # the shipped controller's teacher
+    assert out["episodes"] == 6 and out["collision_free_pct"] == 100.0  # it never collides
+    assert main(["--guide-corridor-m", "-1"]) == 2
+    assert "guide_corridor_m: must be >= 0" in capsys.readouterr().err
+    assert main(["--episodes", "0"]) == 2
+    assert "episodes: must be a positive integer (got 0)" in capsys.readouterr().err
