@@ -28,6 +28,14 @@ its cell the pedestrian's centre lies, so that a learner can tell 0.05 m from 0.
 (The cell centre of row ``r`` is at ``x = ahead_m - (r + 0.5) * cell_m``, of column ``c`` at
 ``y = width_m / 2 - (c + 0.5) * cell_m``; centre + offset x cell_m gives the position back.)
 
+With ``ObsConfig(velocity=True)`` (not the paper's either) two more layers, after the offsets
+when both are on, give the pedestrian's own walking velocity in the ego frame (m/s; 0 while it
+waits for the car), so that where it will be is a straight line a learner can extend; layer 1
+mixes it with the ego speed (|v_ped - v_ego| is about the ego speed whenever the car moves):
+
+5 (or 3 without offsets). along: v_ped . heading, positive walking the way the car drives;
+6 (or 4). across: v_ped . left, positive walking to the car's left.
+
 A pedestrian is marked in the one cell holding its centre (a pedestrian is about one cell wide).
 When several pedestrians share a cell the one in the lowest slot gives layers 1 and 2, so the
 grid is a deterministic function of the state. Everything is vectorised over pedestrians: two
@@ -46,7 +54,7 @@ from flax import struct
 from crowdsim import pedestrians as ped_lib
 from crowdsim.geometry import to_local
 
-N_LAYERS = 3  # the paper's layers; ObsConfig.n_layers is 5 with sub-cell offsets
+N_LAYERS = 3  # the paper's layers; ObsConfig.n_layers adds 2 for offsets, 2 for velocities
 OCCUPANCY, REL_SPEED, REL_HEADING, OFFSET_ALONG, OFFSET_ACROSS = 0, 1, 2, 3, 4
 
 
@@ -59,10 +67,13 @@ class ObsConfig:
     cell_m: float = 0.5
     ahead_m: float = 16.0  # of the ROI length, how much lies ahead of the ego's centre
     subcell: bool = False  # True: layers 3 and 4, the centre's offset within its cell
+    velocity: bool = False  # True: two layers of the pedestrian's own velocity (ego frame)
 
     def __post_init__(self):
-        if not isinstance(self.subcell, bool):
-            raise ValueError(f"ObsConfig.subcell: must be True or False (got {self.subcell!r})")
+        for name in ("subcell", "velocity"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"ObsConfig.{name}: must be True or False "
+                                 f"(got {getattr(self, name)!r})")
         checks = {
             "cell_m": self.cell_m > 0,
             "length_m": self.length_m > 0 and _whole(self.length_m / self.cell_m),
@@ -86,8 +97,8 @@ class ObsConfig:
 
     @property
     def n_layers(self) -> int:
-        """3 (the paper's layers), or 5 with the sub-cell offsets."""
-        return N_LAYERS + 2 * self.subcell
+        """3 (the paper's layers), + 2 with the sub-cell offsets, + 2 with the velocities."""
+        return N_LAYERS + 2 * self.subcell + 2 * self.velocity
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -108,7 +119,7 @@ def _whole(x: float) -> bool:
 class Observation:
     """What the controller sees each step (vmapped: a leading batch axis on both fields)."""
 
-    grid: jax.Array  # f32[3 or 5, 40, 30]: [layer, row, column], see the module docstring
+    grid: jax.Array  # f32[3, 5 or 7, 40, 30]: [layer, row, column], see the module docstring
     speed: jax.Array  # f32[], m/s: the ego speed, the network's second input
 
 
@@ -188,6 +199,9 @@ def ego_grid(
         cm = config.cell_m
         layers.append((local[:, 0] - (config.ahead_m - (row + 0.5) * cm)) / cm)
         layers.append((local[:, 1] - (0.5 * config.width_m - (col + 0.5) * cm)) / cm)
+    if config.velocity:
+        layers.append(c * ped_vel[:, 0] + s * ped_vel[:, 1])
+        layers.append(-s * ped_vel[:, 0] + c * ped_vel[:, 1])
     values = jnp.stack(layers)  # [layers, P]
     # The ego footprint is the background of layer 0; a pedestrian's cell is overwritten with
     # its values. Only winners write, at most one per cell, so the "set" is deterministic.

@@ -27,6 +27,9 @@ class TrainConfig:
     # True: the grid has two more layers, each pedestrian's offset within its 0.5 m cell
     # (crowdsim.observation.ObsConfig.subcell; not the paper's 3-layer grid).
     obs_subcell: bool = False
+    # True: two more layers, each pedestrian's own walking velocity in the ego frame (m/s)
+    # (crowdsim.observation.ObsConfig.velocity; not the paper's either).
+    obs_velocity: bool = False
     # Length of the run and how the host sees it
     total_steps: int = 300_000  # env transitions (the paper: 450 episodes, about 200k-300k)
     chunk_steps: int = 10_000  # transitions per jitted chunk (progress, metrics, checkpoints)
@@ -179,6 +182,7 @@ def validate(c: TrainConfig) -> None:
         ("guide_kind", c.guide_kind in ("creep", "lookahead"), "'creep' or 'lookahead'"),
         ("guide_model", c.guide_model in ("exact", "both"), "'exact' or 'both'"),
         ("obs_subcell", isinstance(c.obs_subcell, bool), "True or False"),
+        ("obs_velocity", isinstance(c.obs_velocity, bool), "True or False"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",

@@ -46,15 +46,22 @@ class Controller:
 
     @property
     def obs_config(self):
-        """The :class:`crowdsim.observation.ObsConfig` of the grid it was trained on (the
-        paper's 3 layers, or 5 with the sub-cell offsets, as its ``grid_shape`` records)."""
+        """The :class:`crowdsim.observation.ObsConfig` of the grid it was trained on: the
+        paper's 3 layers, with the sub-cell offsets and/or velocities its training config's
+        ``obs_subcell`` / ``obs_velocity`` name (controllers that record neither: 5 layers
+        mean the offsets), checked against its ``grid_shape``."""
         from crowdsim.observation import N_LAYERS, ObsConfig
 
-        layers = int(self.meta.get("grid_shape", (N_LAYERS,))[0])
-        if layers not in (N_LAYERS, N_LAYERS + 2):
-            raise ValueError(f"controller: grid_shape {self.meta.get('grid_shape')!r} has "
-                             f"{layers} layers; expected {N_LAYERS} or {N_LAYERS + 2}")
-        return ObsConfig(subcell=layers == N_LAYERS + 2)
+        shape = self.meta.get("grid_shape", (N_LAYERS,))
+        layers = int(shape[0])
+        cfg = self.meta.get("config", {})
+        config = ObsConfig(subcell=bool(cfg.get("obs_subcell", layers == N_LAYERS + 2)),
+                           velocity=bool(cfg.get("obs_velocity", False)))
+        if config.n_layers != layers:
+            raise ValueError(f"controller: grid_shape {shape!r} has {layers} layers; its config "
+                             f"(obs_subcell={config.subcell}, obs_velocity={config.velocity}) "
+                             f"makes {config.n_layers}")
+        return config
 
     def q_values(self, obs) -> jax.Array:
         """f32[..., 4]: Q-values (obs: ``grid f32[..., L, 40, 30]`` with L = ``obs_config``'s

@@ -234,13 +234,15 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
 
 def make_env(config: TrainConfig, env=None, env_params=None):
     """(env, env_params) the learner sees: `env` (default ``crowdsim.make(config.scenario)``,
-    its grid with the sub-cell layers if ``config.obs_subcell``) with the training-side reward
+    its grid with the sub-cell and velocity layers of ``config.obs_subcell`` and
+    ``config.obs_velocity``) with the training-side reward
     and decision interval of `config` (:mod:`train.shaping`)."""
     if env is None:
         import crowdsim
         from crowdsim.observation import ObsConfig
 
-        env, default = crowdsim.make(config.scenario, obs=ObsConfig(subcell=config.obs_subcell))
+        env, default = crowdsim.make(config.scenario, obs=ObsConfig(subcell=config.obs_subcell,
+                                                              velocity=config.obs_velocity))
         env_params = default if env_params is None else env_params
     elif env_params is None:
         env_params = env.default_params

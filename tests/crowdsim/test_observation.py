@@ -230,6 +230,52 @@ def test_subcell_offsets_give_the_position_back(cells, yaw):
     assert np.count_nonzero(g[0] * (1 - FOOT) + np.any(g[3:] != 0, axis=0)) <= len(cells)
 
 
-def test_subcell_must_be_a_bool():
+def test_subcell_and_velocity_must_be_bools():
     with pytest.raises(ValueError, match="subcell"):
         ObsConfig(subcell=1)
+    with pytest.raises(ValueError, match=r"ObsConfig.velocity: must be .* \(got 'yes'\)"):
+        ObsConfig(velocity="yes")
+
+
+@pytest.mark.parametrize("subcell", [False, True])
+@pytest.mark.parametrize("yaw", HEADINGS)
+def test_velocity_layers_by_hand(subcell, yaw):
+    # Two pedestrians in ego-frame cells (20, 15) and (30, 8) walking (1.2, -0.5) m/s (ahead,
+    # to the right) and (0, 1.8) m/s (to the left), the car at 3 m/s: the velocity layers
+    # hold those ego-frame velocities at any car heading; layers 1-2 stay relative.
+    cfg = ObsConfig(subcell=subcell, velocity=True)
+    local, vel_local = [[5.8, -0.2], [1.0, 3.4]], np.array([[1.2, -0.5], [0.0, 1.8]])
+    vel = _world(vel_local, yaw, (0.0, 0.0))
+    origin = (1.0, 2.0)
+    obs = ego_grid(jnp.asarray(origin, jnp.float32), jnp.float32(yaw), jnp.float32(3.0),
+                   jnp.asarray(_world(local, yaw, origin), jnp.float32),
+                   jnp.asarray(vel, jnp.float32), jnp.asarray(vel, jnp.float32),
+                   jnp.ones(2, bool), cfg, FOOT)
+    g = np.asarray(obs.grid)
+    along = 5 if subcell else 3
+    assert cfg.n_layers == along + 2 and g.shape == (along + 2, 40, 30)
+    np.testing.assert_allclose(g[along:, 20, 15], [1.2, -0.5], atol=1e-5)
+    np.testing.assert_allclose(g[along:, 30, 8], [0.0, 1.8], atol=1e-5)
+    rest = g[along:].copy()
+    rest[:, [20, 30], [15, 8]] = 0.0
+    assert not rest.any()  # only the pedestrians' cells carry velocities
+    assert g[1, 20, 15] == pytest.approx(np.hypot(1.2 - 3.0, -0.5), abs=1e-5)
+    np.testing.assert_array_equal(g[:3], _grid(local, yaw, 3.0, vel_local, origin=origin)[0])
+
+
+def test_velocity_layers_read_zero_for_waiting_pedestrians():
+    # observe() takes the walking velocity from the state: a waiting pedestrian shows 0.
+    cfg = ObsConfig(velocity=True)
+    car = Vehicle(pos=jnp.zeros(2), yaw=jnp.float32(0.0), speed=jnp.float32(4.0),
+                  seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
+    peds = P.Pedestrians(
+        pos=jnp.array([[5.0, 0.0], [6.0, 2.0]]), dest=jnp.array([[5.0, 8.0], [6.0, 12.0]]),
+        speed=jnp.array([1.5, 1.0]), active=jnp.ones(2, bool), group=jnp.zeros(2, jnp.int32),
+        leg=jnp.zeros(2, jnp.uint32), seed=jnp.zeros(2, jnp.uint32),
+        waiting=jnp.array([False, True]))
+    g = np.asarray(observe(car, peds, cfg, footprint_mask(cfg, 4.5, 2.0)).grid)
+    r0, c0 = 22, 15  # (5, 0): x in (4.5, 5], y in (-0.5, 0]
+    r1, c1 = 20, 11  # (6, 2): x in (5.5, 6], y in (1.5, 2]
+    np.testing.assert_allclose(g[3:, r0, c0], [0.0, 1.5], atol=1e-6)
+    np.testing.assert_array_equal(g[3:, r1, c1], [0.0, 0.0])
+    assert g[0, r1, c1] == 1.0

@@ -1,5 +1,6 @@
 """The trainer on crowdsim's intersection env, the exported controller, Table V evaluation."""
 
+import dataclasses
 import json
 
 import jax
@@ -112,3 +113,14 @@ def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
     assert make_dqn_driver().obs_config.shape == tuple(shipped.meta["grid_shape"])
     with pytest.raises(ValueError, match="grid_shape"):
         _ = Controller("light", ctrl.params, {"grid_shape": [4, 40, 30]}).obs_config
+    # With the velocity layers too: 7 layers, read from the training config.
+    cfg7 = dataclasses.replace(cfg, obs_velocity=True)
+    run(cfg7, tmp_path / "run7", make_figure=False)
+    ctrl7 = load_controller(tmp_path / "run7" / "controller.msgpack")
+    want = ObsConfig(subcell=True, velocity=True)
+    assert ctrl7.meta["grid_shape"] == [7, 40, 30] and ctrl7.obs_config == want
+    assert make_dqn_driver(tmp_path / "run7").obs_config == want
+    assert ev.evaluate_controller(ctrl7, env, params, jax.random.key(0), episodes=2).n_episodes == 2
+    with pytest.raises(ValueError, match="grid_shape .*obs_velocity=True"):
+        _ = Controller("light", ctrl7.params, {"grid_shape": [5, 40, 30],
+                                               "config": {"obs_velocity": True}}).obs_config
