@@ -44,6 +44,14 @@ reached 99.2% / 84.4% on 1000 validation episodes and is the shipped controller;
 without the speed term (0.2 m + 0 s: 100.0 / 95.0 alone) gave learners at 80-88%
 collision-free.
 
+Session 7 (``corridor_m``, ``python -m train.teacher`` on 200 validation episodes): what
+slows the 0.1 m + 0.3 s x speed teacher is the speed term for pedestrians beside the lane;
+kept only within 0.3 m of the car's sides it reaches 100.0 / 94.0 (0.4 s: 94.5; within 0.6
+m: 88.5; 1 m: 85.5; everybody: 84.5; no clearance at all: 96.0). But learners of the 0.3 m
+corridor (0.3 s and 0.4 s) had 83-84% collision-free validation episodes, with or without
+the velocity layers (``ObsConfig(velocity=True)``), like the teachers without a speed term:
+keeping the speed term for everybody near the car is what a grid learner can follow.
+
 With ``commit = 2`` a chosen action is clear even when the brake comes one decision late,
 the learner's typical error (train/data/README.md). Since a standing car is never walked into
 and the exact roll-out of the chosen action ends standing, the next decision's full brake is
