@@ -119,7 +119,7 @@ def _whole(x: float) -> bool:
 class Observation:
     """What the controller sees each step (vmapped: a leading batch axis on both fields)."""
 
-    grid: jax.Array  # f32[3, 5 or 7, 40, 30]: [layer, row, column], see the module docstring
+    grid: jax.Array  # f32[L, 40, 30], L = 3, 5 or 7 layers: [layer, row, column] (module doc)
     speed: jax.Array  # f32[], m/s: the ego speed, the network's second input
 
 
