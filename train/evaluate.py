@@ -66,27 +66,35 @@ def figures(result) -> dict[str, float]:
     }
 
 
+def evaluate_held(env, params, policy, key, episodes: int, action_repeat: int,
+                  chunk_size: int = 256):
+    """:class:`crowdsim.evaluate.EvalResult` of `policy`, each of its decisions held for
+    `action_repeat` frames of `env` (the outcomes are the env's own, never a shaped reward).
+
+    `policy` is a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]``; with
+    ``action_repeat > 1`` its `state` is :class:`train.shaping.TrainingEnv`'s (``.inner`` the
+    env's). ceil(max_steps / action_repeat) decisions cover every first episode.
+    """
+    from crowdsim.evaluate import evaluate
+
+    if action_repeat == 1:
+        return evaluate(env, params, policy, key, episodes, chunk_size)
+    from train.shaping import TrainingEnv
+
+    # The wrapper plays k frames per call with the env's reward; its info is the env's, of
+    # the last frame played.
+    wrapped = TrainingEnv(env, action_repeat, reward="env")
+    n_decisions = -(-int(params.max_steps_in_episode) // action_repeat)
+    return evaluate(wrapped, params, policy, key, episodes, chunk_size, n_steps=n_decisions)
+
+
 def evaluate_controller(ctrl, env, params, key, episodes: int = 250, chunk_size: int = 256):
     """:class:`crowdsim.evaluate.EvalResult` of a controller, each decision held for
     ``ctrl.action_repeat`` frames, on the grid it was trained on (``ctrl.obs_config``); the
     outcomes are the env's own (never a shaped reward)."""
-    from crowdsim.evaluate import evaluate
-
     params = params.replace(obs=ctrl.obs_config)
-
-    k = ctrl.action_repeat
-    if k == 1:
-        return evaluate(env, params, ctrl.policy(), key, episodes, chunk_size)
-    from train.shaping import TrainingEnv
-
-    # The wrapper plays k frames per call with the env's reward; its info is the env's, of
-    # the last frame played. ceil(max_steps / k) decisions cover every first episode.
-    wrapped = TrainingEnv(env, k, reward="env")
-    n_decisions = -(-int(params.max_steps_in_episode) // k)
-    from crowdsim.evaluate import evaluate
-
-    return evaluate(wrapped, params, ctrl.policy(), key, episodes, chunk_size,
-                    n_steps=n_decisions)
+    return evaluate_held(env, params, ctrl.policy(), key, episodes, ctrl.action_repeat,
+                         chunk_size)
 
 
 def evaluate_all(controller=None, episodes: int = 250, seed: int = EVAL_SEED,

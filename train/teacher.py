@@ -39,27 +39,22 @@ def evaluate_teacher(config: TrainConfig, scenario: str = SCENARIO, episodes: in
     """:class:`crowdsim.evaluate.EvalResult` of the look-ahead guide of `config` driving alone
     (the env's own outcomes), each decision held for ``config.action_repeat`` frames."""
     import crowdsim
-    from crowdsim.evaluate import evaluate
     from train.dqn import lookahead_params
+    from train.evaluate import evaluate_held
     from train.lookahead import lookahead_action
-    from train.shaping import TrainingEnv
 
     env, params = crowdsim.make(scenario)
     lp = lookahead_params(config)
-    wrapped = TrainingEnv(env, config.action_repeat, reward="env")
 
     def policy(key, obs, state, p):
         del key, obs
         return lookahead_action(env, state, p, lp)
 
-    n_decisions = -(-int(params.max_steps_in_episode) // config.action_repeat)
-    return evaluate(wrapped, params, policy, jax.random.key(seed), episodes, chunk_size=100,
-                    n_steps=n_decisions)
+    return evaluate_held(env, params, policy, jax.random.key(seed), episodes,
+                         config.action_repeat, chunk_size=100)
 
 
 def main(argv=None) -> int:
-    from train.__main__ import build_parser as train_parser
-
     ap = argparse.ArgumentParser(prog="python -m train.teacher", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=200)
@@ -68,9 +63,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default=SCENARIO,
                     choices=["intersection-3way", "intersection-4way"])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
-    known = {a.dest: a for a in train_parser()._actions}
+    defaults = TrainConfig()
     for name in TEACHER_FIELDS:
-        default = SHIPPED_TEACHER.get(name, known[name].help.removeprefix("default "))
+        default = SHIPPED_TEACHER.get(name, getattr(defaults, name))
         ap.add_argument(f"--{name.replace('_', '-')}", dest=name, default=None,
                         help=f"default {default} (the shipped controller's teacher)")
     args = ap.parse_args(argv)
