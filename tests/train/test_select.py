@@ -96,3 +96,18 @@ def test_select_errors_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match="episodes"):
         sel.select(_fake_run(tmp_path, 1), episodes=0)
     assert sel.main([str(tmp_path / "nothing")]) == 2
+
+
+@pytest.mark.parametrize("action", [2, 3])
+def test_holding_a_constant_action_for_k_frames_is_the_same_drive(action):
+    """A constant policy held for 3 frames per decision plays the frames one decision per frame
+    plays: every episode's outcome is the same (invariant of evaluate_held's wrapper)."""
+    from crowdsim.evaluate import constant_policy
+
+    env, params = crowdsim.make("intersection-3way")
+    key = jax.random.key(11)
+    one = ev.evaluate_held(env, params, constant_policy(action), key, 4, action_repeat=1)
+    held = ev.evaluate_held(env, params, constant_policy(action), key, 4, action_repeat=3)
+    for field in ("collision", "success", "timeout", "crossing_time_s", "min_distance_m"):
+        chex.assert_trees_all_close(getattr(held, field), getattr(one, field), rtol=1e-6)
+    assert (~one.timeout).any()  # some episode ends before 45 s: the terminal frame counts
