@@ -63,23 +63,60 @@ class Controller:
                              f"makes {config.n_layers}")
         return config
 
+    @property
+    def shield(self):
+        """The :class:`train.shield.Shield` its description names (``"shield"``), or None."""
+        if "shield" not in self.meta:
+            return None
+        from train.shield import Shield
+
+        return Shield.from_meta(dict(self.meta["shield"]), self.action_repeat)
+
+    @property
+    def grid_config(self):
+        """The grid it reads: ``obs_config``'s, or the shield's 7 layers when it has one (the
+        network then reads their first ``obs_config.n_layers``)."""
+        if self.shield is None:
+            return self.obs_config
+        from train.shield import SHIELD_GRID
+
+        net = self.obs_config
+        if net.velocity and not net.subcell:
+            raise ValueError("controller: a shield's 7-layer grid starts with the offsets; a "
+                             "network trained on velocities without offsets cannot read it")
+        return SHIELD_GRID
+
     def q_values(self, obs) -> jax.Array:
-        """f32[..., 4]: Q-values (obs: ``grid f32[..., L, 40, 30]`` with L = ``obs_config``'s
-        layers, ``speed f32[...]`` m/s)."""
+        """f32[..., 4]: Q-values (obs: ``grid f32[..., L, 40, 30]`` with L >= ``obs_config``'s
+        layers, of which the network reads the first ones; ``speed f32[...]`` m/s)."""
+        n = self.obs_config.n_layers
+        if obs.grid.shape[-3] != n:
+            obs = obs.replace(grid=obs.grid[..., :n, :, :])
         return self.network.apply(self.params, obs)
 
     def act(self, obs) -> jax.Array:
-        """i32[...]: the greedy action (0: full brake ... 3: full throttle). Jittable, vmappable."""
+        """i32[...]: the network's greedy action (0: full brake ... 3: full throttle), without
+        the shield. Jittable, vmappable."""
         return jnp.argmax(self.q_values(obs), axis=-1).astype(jnp.int32)
 
-    def policy(self):
+    def policy(self, env=None):
         """As a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]`` (one decision
         per call: with ``action_repeat > 1`` the caller holds it for that many frames, as
-        :func:`train.evaluate.evaluate_all` does)."""
+        :func:`train.evaluate.evaluate_all` does). With a shield, `env` (the intersection env
+        whose ``_transition`` plays its roll-outs) is needed and the observations must be
+        ``grid_config``'s."""
+        shield = self.shield
+        if shield is not None and env is None:
+            raise ValueError("controller: its shield needs the env (policy(env))")
 
         def policy(key, obs, state, env_params):
-            del key, state, env_params
-            return self.act(obs)
+            del key
+            proposed = self.act(obs)
+            if shield is None:
+                return proposed
+            from train.shield import shielded_action
+
+            return shielded_action(shield, env, obs, state, env_params, proposed)[0]
 
         return policy
 

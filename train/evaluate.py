@@ -90,10 +90,10 @@ def evaluate_held(env, params, policy, key, episodes: int, action_repeat: int,
 
 def evaluate_controller(ctrl, env, params, key, episodes: int = 250, chunk_size: int = 256):
     """:class:`crowdsim.evaluate.EvalResult` of a controller, each decision held for
-    ``ctrl.action_repeat`` frames, on the grid it was trained on (``ctrl.obs_config``); the
-    outcomes are the env's own (never a shaped reward)."""
-    params = params.replace(obs=ctrl.obs_config)
-    return evaluate_held(env, params, ctrl.policy(), key, episodes, ctrl.action_repeat,
+    ``ctrl.action_repeat`` frames, on the grid it reads (``ctrl.grid_config``: the one it was
+    trained on, or its shield's); the outcomes are the env's own (never a shaped reward)."""
+    params = params.replace(obs=ctrl.grid_config)
+    return evaluate_held(env, params, ctrl.policy(env), key, episodes, ctrl.action_repeat,
                          chunk_size)
 
 
