@@ -6,7 +6,9 @@ town exactly as the controller saw its intersections: the ego-centric 40 x 30 gr
 :mod:`crowdsim.observation` (occupancy, relative speed, relative heading of the pedestrians,
 and their sub-cell offsets for a controller trained with them, as its ``grid_shape`` says)
 and the ego speed, and picks one of the same four throttle actions; steering still follows the
-path's waypoints (pure pursuit). It knows nothing of the town's turns or speed advice.
+path's waypoints (pure pursuit). It knows nothing of the town's turns or speed advice. A
+controller with a shield (:mod:`train.shield`) reads the 7-layer grid and has each proposal
+checked by the shield's roll-outs along the traversal's own path, as on the intersections.
 
 ``make_driver("rule")`` / ``make_driver("dqn", checkpoint=None)``: the shipped controller by
 default, or a ``controller.msgpack`` file (or a folder holding one) written by ``python -m
@@ -38,6 +40,10 @@ class DqnDriver:
     controller: object  # train.controller.Controller
     obs_config: ObsConfig
     footprint: np.ndarray  # bool[rows, cols], the ego's cells of layer 0
+    # With a shield (train.shield): the intersection env whose transition plays its roll-outs
+    # and params holding the town's SimConfig and the 7-layer grid (the route is the view's).
+    shield_env: object = None
+    shield_params: object = None
 
     @property
     def frames_per_decision(self) -> int:
@@ -46,7 +52,14 @@ class DqnDriver:
 
     def __call__(self, view: DriverInput) -> jax.Array:
         obs = observe(view.car, view.peds, self.obs_config, self.footprint)
-        return self.controller.act(obs)
+        proposed = self.controller.act(obs)
+        shield = self.controller.shield
+        if shield is None:
+            return proposed
+        from train.shield import shielded_action
+
+        params = self.shield_params.replace(route=view.route)
+        return shielded_action(shield, self.shield_env, obs, view.car, params, proposed)[0]
 
 
 def resolve_checkpoint(checkpoint: str | Path | None) -> Path | None:
@@ -74,9 +87,16 @@ def make_dqn_driver(checkpoint=None, config: SimConfig | None = None,
 
     config = config or SimConfig()
     controller = load_controller(resolve_checkpoint(checkpoint))
-    obs_config = obs_config or controller.obs_config
+    obs_config = obs_config or controller.grid_config
     footprint = footprint_mask(obs_config, config.vehicle.length_m, config.vehicle.width_m)
-    return DqnDriver(controller=controller, obs_config=obs_config, footprint=footprint)
+    shield_env = shield_params = None
+    if controller.shield is not None:
+        import crowdsim
+
+        shield_env, shield_params = crowdsim.make("intersection-3way")
+        shield_params = shield_params.replace(sim=config, obs=obs_config)
+    return DqnDriver(controller=controller, obs_config=obs_config, footprint=footprint,
+                     shield_env=shield_env, shield_params=shield_params)
 
 
 def make_driver(name: str, checkpoint=None, config: SimConfig | None = None):

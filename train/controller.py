@@ -116,7 +116,8 @@ class Controller:
                 return proposed
             from train.shield import shielded_action
 
-            return shielded_action(shield, env, obs, state, env_params, proposed)[0]
+            car = getattr(state, "inner", state).car
+            return shielded_action(shield, env, obs, car, env_params, proposed)[0]
 
         return policy
 

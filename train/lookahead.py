@@ -163,6 +163,12 @@ def lookahead_action(env, state, params, lp: LookaheadParams | None = None):
     The highest throttle allowed by the cruise speed whose roll-outs are clear; if there is
     none, the action of the largest exact slack (the first, i.e. braking, among equals).
     """
+    return lookahead_choice(env, state, params, lp)[0]
+
+
+def lookahead_choice(env, state, params, lp: LookaheadParams | None = None):
+    """(i32[] the guide's action, bool[4] each action's roll-outs clear) in `state`: what
+    :func:`lookahead_action` returns, with the clearance of every action beside it."""
     lp = LookaheadParams() if lp is None else lp
     inner = getattr(state, "inner", state)
     acts = jnp.arange(N_ACTIONS)
@@ -174,6 +180,7 @@ def lookahead_action(env, state, params, lp: LookaheadParams | None = None):
         rear = 0.5 * params.sim.vehicle.length_m + ped_lib.RADIUS_M
         near = anyone_near(local, inner.peds.active, rear, lp.near_m)
         target = jnp.where(near, jnp.minimum(target, lp.creep), target)
-    allowed = (exact > 0.0) & (naive > 0.0) & (acts <= cruise_action(v, target))
+    clear = (exact > 0.0) & (naive > 0.0)
+    allowed = clear & (acts <= cruise_action(v, target))
     best = jnp.max(jnp.where(allowed, acts, -1))
-    return jnp.where(best >= 0, best, jnp.argmax(exact)).astype(jnp.int32)
+    return jnp.where(best >= 0, best, jnp.argmax(exact)).astype(jnp.int32), clear

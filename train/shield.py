@@ -162,43 +162,40 @@ class Shield:
                    n_slots=int(meta.get("n_slots", 64)))
 
 
-def rebuilt_state(shield: Shield, obs, env_state, env_params):
-    """(EnvState, EnvParams) of the world as the grid shows it: `env_state`'s car (and its
-    route in `env_params`), the grid's pedestrians in ``shield.n_slots`` slots, all present."""
+def rebuilt_state(shield: Shield, obs, car, env_params):
+    """(EnvState, EnvParams) of the world as the grid shows it: the ego `car` (its route in
+    `env_params`), the grid's pedestrians in ``shield.n_slots`` slots, all present."""
     from crowdsim.env import EnvState
 
     config = env_params.obs
     vp = env_params.sim.vehicle
     footprint = footprint_mask(config, vp.length_m, vp.width_m)
     seen = decode_grid(obs.grid, config, footprint, shield.n_slots)
-    car = env_state.car
     peds = seen_as_pedestrians(seen, car.pos, car.yaw, shield.wait_speed)
-    k = shield.n_slots
-    params = env_params.replace(slot_arrival_step=jnp.zeros(k, jnp.int32))
+    params = env_params.replace(slot_arrival_step=jnp.zeros(shield.n_slots, jnp.int32))
     zero = jnp.asarray(0.0, jnp.float32)
-    state = EnvState(car=car, peds=peds, present=seen.valid, time=env_state.time,
+    state = EnvState(car=car, peds=peds, present=seen.valid, time=jnp.asarray(0, jnp.int32),
                      speeding=jnp.asarray(False), min_gap_m=jnp.asarray(jnp.inf, jnp.float32),
                      gap_sum_m=zero, gap_steps=jnp.asarray(0, jnp.int32), speed_sum=zero,
                      episode_return=zero)
     return state, params
 
 
-def shielded_action(shield: Shield, env, obs, env_state, env_params, proposed):
-    """(i32[] action, bool[] overridden) for one env.
+def shielded_action(shield: Shield, env, obs, car, env_params, proposed):
+    """(i32[] action, bool[] overridden) for one car.
 
     `proposed` (i32[]) is kept when its roll-out on the rebuilt state is clear; otherwise the
     look-ahead's action on that state, capped at `proposed` (the shield only ever slows down).
-    env: an intersection env (its ``_transition`` plays the roll-outs); env_state: its EnvState
-    (or TrainingEnv's state with ``.inner``); obs: the 7-layer :class:`Observation`.
+    env: an intersection env (its ``_transition`` plays the roll-outs); car: the ego's
+    :class:`crowdsim.vehicle.Vehicle`; env_params: params whose ``route`` is the car's and whose
+    ``obs`` is the 7-layer grid of `obs` (:class:`Observation`).
     """
-    from train.lookahead import clearance, lookahead_action
+    from train.lookahead import lookahead_choice
 
-    inner = getattr(env_state, "inner", env_state)
-    state, params = rebuilt_state(shield, obs, inner, env_params)
-    exact, naive = clearance(env, state, params, proposed, shield.lookahead)
-    clear = (exact > 0.0) & (naive > 0.0)
-    fallback = jnp.minimum(lookahead_action(env, state, params, shield.lookahead), proposed)
-    return jnp.where(clear, proposed, fallback).astype(jnp.int32), ~clear
+    state, params = rebuilt_state(shield, obs, car, env_params)
+    plan, clear = lookahead_choice(env, state, params, shield.lookahead)
+    ok = clear[proposed]
+    return jnp.where(ok, proposed, jnp.minimum(plan, proposed)).astype(jnp.int32), ~ok
 
 
 def attach_shield(src, dst, shield: Shield) -> None:

@@ -93,11 +93,11 @@ shielded = jax.jit(shielded_action, static_argnums=(0, 1))
 
 def test_the_shield_brakes_for_somebody_in_the_lane_and_lets_a_clear_road_be():
     blocked = _scene(3.0, 6.0)
-    a, over = shielded(SHIELD, ENV, ENV.get_obs(blocked, PARAMS), blocked, PARAMS,
+    a, over = shielded(SHIELD, ENV, ENV.get_obs(blocked, PARAMS), blocked.car, PARAMS,
                        jnp.int32(3))
     assert bool(over) and int(a) == 0  # full brake: 3 m at 6 m/s is 0.5 s away
     clear = _scene(3.0, 6.0, lateral_m=7.0)  # 7 m to the side, standing
-    a, over = shielded(SHIELD, ENV, ENV.get_obs(clear, PARAMS), clear, PARAMS, jnp.int32(2))
+    a, over = shielded(SHIELD, ENV, ENV.get_obs(clear, PARAMS), clear.car, PARAMS, jnp.int32(2))
     assert not bool(over) and int(a) == 2
 
 
@@ -133,15 +133,15 @@ def test_the_shield_never_speeds_up_and_reads_nothing_the_grid_hides(seed):
     np.testing.assert_array_equal(np.asarray(ENV.get_obs(hidden, PARAMS).grid),
                                   np.asarray(obs.grid))
     for proposed in range(4):
-        a, _ = shielded(SHIELD, ENV, obs, s, PARAMS, jnp.int32(proposed))
-        b, _ = shielded(SHIELD, ENV, obs, hidden, PARAMS, jnp.int32(proposed))
+        a, _ = shielded(SHIELD, ENV, obs, s.car, PARAMS, jnp.int32(proposed))
+        b, _ = shielded(SHIELD, ENV, obs, hidden.car, PARAMS, jnp.int32(proposed))
         assert int(a) <= proposed
         assert int(a) == int(b)
 
 
 def test_the_rebuilt_world_holds_the_grid_s_pedestrians_at_their_places():
     s = _busy_state(4)
-    rebuilt, params = rebuilt_state(SHIELD, ENV.get_obs(s, PARAMS), s, PARAMS)
+    rebuilt, params = rebuilt_state(SHIELD, ENV.get_obs(s, PARAMS), s.car, PARAMS)
     got = np.asarray(rebuilt.peds.pos)[np.asarray(rebuilt.peds.active)]
     true = np.asarray(s.peds.pos)[np.asarray(s.peds.active)]
     assert params.slot_arrival_step.shape == (SHIELD.n_slots,)
