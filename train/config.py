@@ -101,6 +101,17 @@ class TrainConfig:
     imitation_margin: float = 0.8
     imitation_decay_steps: int = 0
     imitation_brake_weight: float = 1.0  # multiplies the loss where the guide brakes fully
+    # Train behind the observation-only shield (train.shield; needs obs_subcell and
+    # obs_velocity, the 7-layer grid it reads): every action played in the env is the shield's
+    # answer to the learner's or exploration's choice (stored as the action taken), and the
+    # exported controllers carry the shield. Its look-ahead: metres plus seconds of speed kept
+    # from anybody ahead above shield_margin_above_mps, no faster than shield_creep_mps near
+    # anybody when it overrides (0: no cap). Defaults: the shipped controller's shield.
+    shield: bool = False
+    shield_margin_m: float = 0.1
+    shield_margin_s: float = 0.1
+    shield_margin_above_mps: float = 0.0
+    shield_creep_mps: float = 4.0
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). With
     # action_repeat k > 1 one decision (one transition, one "env step" below) spans k frames of
     # the 15 FPS simulator. reward: "progress" (train.shaping.ProgressReward: progress pays
@@ -183,6 +194,7 @@ def validate(c: TrainConfig) -> None:
         ("guide_model", c.guide_model in ("exact", "both"), "'exact' or 'both'"),
         ("obs_subcell", isinstance(c.obs_subcell, bool), "True or False"),
         ("obs_velocity", isinstance(c.obs_velocity, bool), "True or False"),
+        ("shield", isinstance(c.shield, bool), "True or False"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",
@@ -222,6 +234,11 @@ def validate(c: TrainConfig) -> None:
         ("guide_margin_above_mps",
          finite(c.guide_margin_above_mps) and c.guide_margin_above_mps >= 0, ">= 0"),
         ("guide_creep_mps", finite(c.guide_creep_mps) and c.guide_creep_mps >= 0, ">= 0"),
+        ("shield_margin_m", finite(c.shield_margin_m) and c.shield_margin_m >= 0, ">= 0"),
+        ("shield_margin_s", finite(c.shield_margin_s) and c.shield_margin_s >= 0, ">= 0"),
+        ("shield_margin_above_mps",
+         finite(c.shield_margin_above_mps) and c.shield_margin_above_mps >= 0, ">= 0"),
+        ("shield_creep_mps", finite(c.shield_creep_mps) and c.shield_creep_mps >= 0, ">= 0"),
         ("imitation_weight", finite(c.imitation_weight) and c.imitation_weight >= 0, ">= 0"),
         ("imitation_margin", finite(c.imitation_margin) and c.imitation_margin >= 0, ">= 0"),
         ("imitation_brake_weight",
@@ -250,6 +267,8 @@ def validate(c: TrainConfig) -> None:
         ("buffer_size", c.buffer_size >= c.num_envs, f">= num_envs = {c.num_envs}"),
         ("learning_starts", c.learning_starts <= c.buffer_size,
          f"<= buffer_size = {c.buffer_size}"),
+        ("shield", not c.shield or (c.obs_subcell and c.obs_velocity),
+         "False unless obs_subcell and obs_velocity are True (it reads the 7-layer grid)"),
     ]
     for name, ok, what in relations:
         if not ok:

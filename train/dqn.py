@@ -301,6 +301,19 @@ def make_guide(config: TrainConfig, env):
     return lambda st, p: env_guide(st, p, g_params)
 
 
+def shield_of(config: TrainConfig):
+    """The :class:`train.shield.Shield` of `config` (its ``shield_*`` fields), or None."""
+    if not config.shield:
+        return None
+    from train.lookahead import LookaheadParams
+    from train.shield import Shield
+
+    return Shield(lookahead=LookaheadParams(
+        action_repeat=config.action_repeat, margin_m=config.shield_margin_m,
+        margin_s=config.shield_margin_s, margin_above_mps=config.shield_margin_above_mps,
+        creep=config.shield_creep_mps))
+
+
 def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     """The jitted-able trainer of `config` on `env` (default: ``crowdsim.make(config.scenario)``).
 
@@ -323,6 +336,16 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     use_guide = config.guide_prob > 0 or config.imitation_weight > 0
     if use_guide:
         v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
+
+    shield = shield_of(config)
+    if shield is not None:
+        from train.shield import shielded_action
+
+        if not hasattr(env, "_transition"):
+            raise ValueError("shield: needs a crowdsim intersection env (got "
+                             f"{type(env).__name__})")
+        v_shield = jax.vmap(lambda o, st, a: shielded_action(
+            shield, env, o, getattr(st, "inner", st).car, env_params, a)[0])
 
     probs = explore_probabilities(config.explore_probs)
     if probs is not None and len(probs) != env.num_actions:
@@ -376,6 +399,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         guide = v_guide(state.env_state, env_params) if use_guide else None
         action = act(state.learner.params, state.obs, k_act, epsilon,
                      guide if config.guide_prob > 0 else None)
+        if shield is not None:  # the action played (and stored) is the shield's answer
+            action = v_shield(state.obs, state.env_state, action)
         obs, env_state, reward, terminated, truncated, info = v_step(
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
         )

@@ -167,3 +167,32 @@ def test_a_shield_travels_with_the_controller(tmp_path):
         Shield.from_meta(meta["shield"], 3)
     with pytest.raises(ValueError, match="wait_speed"):
         Shield(lookahead=LookaheadParams(), wait_speed=-1.0)
+
+
+def test_training_behind_the_shield_stores_its_answers_and_exports_it(tmp_path):
+    """Exploration that always floors it (epsilon 1, all mass on full throttle): without the
+    shield every stored action is 3; behind it some are not (it braked), and the run's
+    controllers carry the shield. A shield on a grid without velocities is refused."""
+    from train.config import TrainConfig
+    from train.dqn import make_train
+
+    base = dict(network="light", num_envs=2, total_steps=120, chunk_steps=120, buffer_size=120,
+                learning_starts=16, batch_size=8, action_repeat=3, obs_subcell=True,
+                obs_velocity=True, eps_start=1.0, eps_end=1.0, explore_probs="0,0,0,1")
+    stored = {}
+    for shield in (False, True):
+        tr = make_train(TrainConfig(**base, shield=shield))
+        state, _ = jax.jit(tr.run_chunk)(tr.init(jax.random.key(5)))
+        stored[shield] = np.asarray(state.replay.storage.action)
+    assert np.all(stored[False] == 3)
+    assert np.any(stored[True] < 3)
+    from train.controller import load_controller
+    from train.run import run
+
+    small = {**base, "total_steps": 24, "chunk_steps": 24, "buffer_size": 24}
+    run(TrainConfig(**small, shield=True, checkpoint_every_chunks=1), tmp_path / "run",
+        make_figure=False)
+    ctrl = load_controller(tmp_path / "run" / "controller.msgpack")
+    assert ctrl.shield is not None and ctrl.shield.lookahead.margin_s == 0.1
+    with pytest.raises(ValueError, match="^shield: must be False unless obs_subcell"):
+        TrainConfig(**{**base, "obs_velocity": False}, shield=True)
