@@ -9,6 +9,8 @@ episodes and the unseen 4-way intersection stays unseen. Each snapshot is scored
 
     score = success - collision_weight * (1 - collision_free)
 
+(``--min-env-steps N`` skips the snapshots of fewer env steps.)
+
 (a collision counts ``collision_weight`` times as much as a time-out; default 3). With
 ``--rescore-top K`` the K best are evaluated again on ``--rescore-episodes`` (default 1000)
 validation episodes (the first ``episodes`` of them are the same ones) and the best of those
@@ -20,6 +22,7 @@ Command line::
 
     python -m train.select RUN [--episodes 200] [--collision-weight 3] [--export PATH]
                                [--rescore-top K] [--rescore-episodes 1000]
+                               [--min-env-steps N]
 """
 
 from __future__ import annotations
@@ -52,6 +55,11 @@ def snapshots(run_dir: str | Path) -> list[Path]:
     return found
 
 
+def _env_steps(path: Path) -> int:
+    """The env steps a snapshot's description records (0 when it records none)."""
+    return int(json.loads(path.with_suffix(".json").read_text()).get("env_steps") or 0)
+
+
 def _copy_controller(src: Path, dst: Path) -> None:
     for s, d in ((src, dst), (src.with_suffix(".json"), dst.with_suffix(".json"))):
         d.parent.mkdir(parents=True, exist_ok=True)
@@ -61,7 +69,7 @@ def _copy_controller(src: Path, dst: Path) -> None:
 
 def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3.0,
            export: str | Path | None = None, progress: bool = True, rescore_top: int = 0,
-           rescore_episodes: int = 1000) -> dict:
+           rescore_episodes: int = 1000, min_env_steps: int = 0) -> dict:
     """Evaluate every snapshot of `run_dir` on the validation episodes; keep the best.
 
     With ``rescore_top = K > 0`` the K best are evaluated again on ``rescore_episodes``
@@ -76,6 +84,8 @@ def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3
         raise ValueError(f"rescore_top: must be a non-negative integer (got {rescore_top!r})")
     if not collision_weight >= 0:
         raise ValueError(f"collision_weight: must be >= 0 (got {collision_weight!r})")
+    if not isinstance(min_env_steps, int) or isinstance(min_env_steps, bool) or min_env_steps < 0:
+        raise ValueError(f"min_env_steps: must be a non-negative integer (got {min_env_steps!r})")
     import crowdsim
     from train.controller import load_controller
     from train.evaluate import evaluate_controller, figures
@@ -90,6 +100,11 @@ def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3
         return ctrl, {"score": score(fig, collision_weight), **fig}
 
     rows = []
+    if min_env_steps:
+        paths = [p for p in paths if _env_steps(p) >= min_env_steps]
+        if not paths:
+            raise ValueError(f"min_env_steps: no snapshot of {run_dir} has {min_env_steps} "
+                             f"env steps or more")
     for path in tqdm(paths, desc="select", unit="snapshot", disable=not progress):
         ctrl, fig = validate(path, episodes)
         rows.append({"snapshot": path.name, "env_steps": ctrl.meta.get("env_steps"),
@@ -143,10 +158,13 @@ def main(argv=None) -> int:
     ap.add_argument("--rescore-top", type=int, default=0,
                     help="re-evaluate the K best on --rescore-episodes episodes (0: no)")
     ap.add_argument("--rescore-episodes", type=int, default=1000)
+    ap.add_argument("--min-env-steps", type=int, default=0,
+                    help="skip snapshots of fewer env steps (default 0: none skipped)")
     args = ap.parse_args(argv)
     try:
         result = select(args.run, args.episodes, args.collision_weight, args.export,
-                        rescore_top=args.rescore_top, rescore_episodes=args.rescore_episodes)
+                        rescore_top=args.rescore_top, rescore_episodes=args.rescore_episodes,
+                        min_env_steps=args.min_env_steps)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -82,6 +82,14 @@ def test_rescoring_the_top_k_on_more_episodes_decides(tmp_path, monkeypatch):
     assert "rescore" not in out["rows"][0] and "re-scored" in sel.table(out)
     with pytest.raises(ValueError, match="rescore_top"):
         sel.select(run, rescore_top=-1)
+    # Skipping the snapshots before 16,000 env steps leaves snapshot 1 out of the first pass.
+    calls.clear()
+    out = sel.select(run, episodes=5, progress=False, rescore_top=1, rescore_episodes=50,
+                     min_env_steps=16000)
+    assert calls == [(2, 5), (3, 5), (3, 50)]
+    assert [r["env_steps"] for r in out["rows"]] == [16000, 24000]
+    with pytest.raises(ValueError, match="min_env_steps: no snapshot"):
+        sel.select(run, min_env_steps=10**6)
 
 
 def test_select_on_real_validation_episodes(tmp_path):
