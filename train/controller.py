@@ -8,6 +8,7 @@ produced it. :func:`load_controller` with no argument loads the one shipped in `
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,10 +95,17 @@ class Controller:
             obs = obs.replace(grid=obs.grid[..., :n, :, :])
         return self.network.apply(self.params, obs)
 
+    @property
+    def q_tolerance(self) -> float:
+        """Q-value slack of its action rule (``"q_tolerance"`` in its description; 0: greedy):
+        it takes the fastest action whose Q-value is within this of the best one."""
+        return check_q_tolerance(self.meta.get("q_tolerance", 0.0))
+
     def act(self, obs) -> jax.Array:
-        """i32[...]: the network's greedy action (0: full brake ... 3: full throttle), without
-        the shield. Jittable, vmappable."""
-        return jnp.argmax(self.q_values(obs), axis=-1).astype(jnp.int32)
+        """i32[...]: the network's action (0: full brake ... 3: full throttle), without the
+        shield: the greedy one, or with ``q_tolerance`` > 0 the fastest one within it of the
+        best Q-value (:func:`fastest_within`). Jittable, vmappable."""
+        return fastest_within(self.q_values(obs), self.q_tolerance)
 
     def policy(self, env=None):
         """As a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]`` (one decision
@@ -120,6 +128,44 @@ class Controller:
             return shielded_action(shield, env, obs, car, env_params, proposed)[0]
 
         return policy
+
+
+def check_q_tolerance(value) -> float:
+    """`value` as a float, or ValueError naming ``q_tolerance`` unless it is finite and >= 0."""
+    try:
+        tol = float(value)
+    except (TypeError, ValueError):
+        tol = math.nan
+    if not (math.isfinite(tol) and tol >= 0.0):
+        raise ValueError(f"controller: q_tolerance must be a finite number >= 0 (got {value!r})")
+    return tol
+
+
+def fastest_within(q, tolerance: float) -> jax.Array:
+    """i32[...]: for Q-values f32[..., A] (actions ordered from full brake to full throttle),
+    the highest action index whose Q-value is at least ``max(q) - tolerance``; tolerance 0 is
+    the plain argmax (the first of equal maxima)."""
+    if tolerance == 0.0:
+        return jnp.argmax(q, axis=-1).astype(jnp.int32)
+    near_best = q >= jnp.max(q, axis=-1, keepdims=True) - tolerance
+    index = jnp.arange(q.shape[-1], dtype=jnp.int32)
+    return jnp.max(jnp.where(near_best, index, -1), axis=-1).astype(jnp.int32)
+
+
+def copy_controller(src: str | Path, dst: str | Path, **meta_updates) -> None:
+    """Copy the controller at `src` (``.msgpack`` + ``.json``) to `dst` with `meta_updates`
+    merged into its description (the weights are unchanged). Each file is written atomically."""
+    import shutil
+
+    src, dst = Path(src), Path(dst)
+    if not src.exists():
+        raise FileNotFoundError(f"controller: no weights at {src}")
+    meta = json.loads(src.with_suffix(".json").read_text())
+    meta.update(meta_updates)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
+    write_text(dst.with_suffix(".json"), json.dumps(meta, indent=2, sort_keys=True) + "\n")
 
 
 def save_controller(path: str | Path, network_name: str, params, meta: dict) -> None:

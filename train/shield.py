@@ -198,31 +198,21 @@ def shielded_action(shield: Shield, env, obs, car, env_params, proposed):
     return jnp.where(ok, proposed, jnp.minimum(plan, proposed)).astype(jnp.int32), ~ok
 
 
-def attach_shield(src, dst, shield: Shield) -> None:
-    """Copy the controller at `src` (``.msgpack`` + ``.json``) to `dst` with `shield` in its
-    description (the weights are unchanged). Each file is written atomically."""
-    import json
-    import shutil
-    from pathlib import Path
+def attach_shield(src, dst, shield: Shield, q_tolerance: float | None = None) -> None:
+    """Copy the controller at `src` (``.msgpack`` + ``.json``) to `dst` with `shield` (and
+    `q_tolerance`, unless None: keep the source's) in its description; the weights are
+    unchanged. Each file is written atomically."""
+    from train.controller import check_q_tolerance, copy_controller
 
-    from crowdsim.atomic import atomic_path, write_text
-
-    src, dst = Path(src), Path(dst)
-    if not src.exists():
-        raise FileNotFoundError(f"shield: no controller weights at {src}")
-    meta = json.loads(src.with_suffix(".json").read_text())
-    meta["shield"] = shield.as_meta()
-    meta["shield_source"] = str(src)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(dst) as tmp:
-        shutil.copyfile(src, tmp)
-    write_text(dst.with_suffix(".json"), json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    extra = {} if q_tolerance is None else {"q_tolerance": check_q_tolerance(q_tolerance)}
+    copy_controller(src, dst, shield=shield.as_meta(), shield_source=str(src), **extra)
 
 
 def main(argv=None) -> int:
     """``python -m train.shield SRC.msgpack --out DST.msgpack [look-ahead options]
-    [--validate N]``: give a controller a shield and (optionally) score it on N validation
-    episodes of the 3-way intersection (``train.select``'s, never the test episodes)."""
+    [--q-tolerance X] [--validate N]``: give a controller a shield (and an action rule) and
+    optionally score it on N validation episodes of the 3-way intersection (``train.select``'s,
+    never the test episodes)."""
     import argparse
     import sys
 
@@ -239,6 +229,9 @@ def main(argv=None) -> int:
                         default=getattr(defaults, name), help=f"default {getattr(defaults, name)}")
     ap.add_argument("--wait-speed", type=float, default=1.8)
     ap.add_argument("--n-slots", type=int, default=64)
+    ap.add_argument("--q-tolerance", type=float, default=None,
+                    help="the network's action rule: the fastest action within this of the best "
+                         "Q-value (default: keep the source's; 0: greedy)")
     ap.add_argument("--validate", type=int, default=0, help="validation episodes (0: none)")
     args = ap.parse_args(argv)
     try:
@@ -250,7 +243,7 @@ def main(argv=None) -> int:
                              margin_above_mps=args.margin_above_mps, corridor_m=args.corridor_m,
                              creep=args.creep, near_m=args.near_m)
         attach_shield(args.src, args.out, Shield(lookahead=lp, wait_speed=args.wait_speed,
-                                                 n_slots=args.n_slots))
+                                                 n_slots=args.n_slots), args.q_tolerance)
         print(f"wrote {args.out}")
         if args.validate:
             import crowdsim

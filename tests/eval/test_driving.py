@@ -57,19 +57,23 @@ def test_drivers_give_valid_actions_for_a_batch(name, batch_view):
     assert bool(jnp.all((actions >= 0) & (actions < 4)))
 
 
-def test_dqn_driver_loads_the_shipped_controller_and_acts_greedily(batch_view):
+def test_dqn_driver_loads_the_shipped_controller_and_acts_by_its_rule(batch_view):
     driver = make_driver("dqn")
     assert isinstance(driver, DqnDriver)
     from crowdsim.observation import observe
 
     obs = jax.vmap(lambda c, p: observe(c, p, driver.obs_config, driver.footprint))(
         batch_view.car, batch_view.peds)
-    greedy = np.argmax(driver.controller.q_values(obs), axis=-1)
+    q = np.asarray(driver.controller.q_values(obs))
+    proposed = np.asarray(driver.controller.act(obs))  # its action rule, without the shield
+    assert np.all(proposed >= np.argmax(q, axis=-1))  # greedy, or faster within its tolerance
+    tol = driver.controller.q_tolerance
+    assert np.all(q[np.arange(len(q)), proposed] >= q.max(-1) - tol)
     actions = np.asarray(jax.vmap(driver)(batch_view))
     if driver.controller.shield is None:
-        np.testing.assert_array_equal(actions, greedy)
+        np.testing.assert_array_equal(actions, proposed)
     else:  # the shield only ever slows the network down
-        assert np.all(actions <= greedy)
+        assert np.all(actions <= proposed)
 
 
 def _shielded_driver(tmp_path):

@@ -167,6 +167,14 @@ def test_a_shield_travels_with_the_controller(tmp_path):
         Shield.from_meta(meta["shield"], 3)
     with pytest.raises(ValueError, match="wait_speed"):
         Shield(lookahead=LookaheadParams(), wait_speed=-1.0)
+    # the network's action rule travels too: set, then kept when re-shielded without one
+    attach_shield(DEFAULT_CONTROLLER, dst, SHIELD, q_tolerance=0.5)
+    assert load_controller(dst).q_tolerance == 0.5
+    again = tmp_path / "again.msgpack"
+    attach_shield(dst, again, SHIELD)
+    assert load_controller(again).q_tolerance == 0.5
+    with pytest.raises(ValueError, match="q_tolerance"):
+        attach_shield(dst, again, SHIELD, q_tolerance=-0.5)
 
 
 def test_training_behind_the_shield_stores_its_answers_and_exports_it(tmp_path):
