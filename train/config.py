@@ -112,6 +112,10 @@ class TrainConfig:
     shield_margin_s: float = 0.1
     shield_margin_above_mps: float = 0.0
     shield_creep_mps: float = 4.0
+    # The learner's action rule when it acts (not its targets, which stay Double DQN's argmax):
+    # the fastest action whose Q-value is within this of the best (train.controller
+    # .fastest_within; 0: greedy). Exported controllers carry it as "q_tolerance".
+    act_q_tolerance: float = 0.0
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). With
     # action_repeat k > 1 one decision (one transition, one "env step" below) spans k frames of
     # the 15 FPS simulator. reward: "progress" (train.shaping.ProgressReward: progress pays
@@ -239,6 +243,7 @@ def validate(c: TrainConfig) -> None:
         ("shield_margin_above_mps",
          finite(c.shield_margin_above_mps) and c.shield_margin_above_mps >= 0, ">= 0"),
         ("shield_creep_mps", finite(c.shield_creep_mps) and c.shield_creep_mps >= 0, ">= 0"),
+        ("act_q_tolerance", finite(c.act_q_tolerance) and c.act_q_tolerance >= 0, ">= 0"),
         ("imitation_weight", finite(c.imitation_weight) and c.imitation_weight >= 0, ">= 0"),
         ("imitation_margin", finite(c.imitation_margin) and c.imitation_margin >= 0, ">= 0"),
         ("imitation_brake_weight",

@@ -28,6 +28,7 @@ import optax
 from flax import struct
 
 from train.config import TrainConfig, explore_probabilities
+from train.controller import fastest_within
 from train.networks import make_network
 from train.replay import PrioritizedReplay, ReplayState
 
@@ -355,8 +356,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     def act(params, obs, key, epsilon, guide=None):
         """Epsilon-greedy actions i32[B] for a batch of observations; `guide` i32[B]: actions
         an exploratory step takes with probability ``config.guide_prob`` (train.guide)."""
-        q = network.apply(params, obs)
-        greedy = jnp.argmax(q, axis=-1).astype(jnp.int32)
+        greedy = fastest_within(network.apply(params, obs), config.act_q_tolerance)
         k_u, k_a, k_g = jax.random.split(key, 3)
         b = greedy.shape[0]
         explore = jax.random.uniform(k_u, (b,)) < epsilon

@@ -175,6 +175,7 @@ def _export(trainer, config: TrainConfig, state: TrainState, seed: int, command:
         "env_steps": int(np.asarray(state.iteration)[seed]) * config.num_envs,
         "action_repeat": int(config.action_repeat),
         **({"shield": shield_of(config).as_meta()} if config.shield else {}),
+        **({"q_tolerance": config.act_q_tolerance} if config.act_q_tolerance else {}),
     })
 
 

@@ -216,7 +216,8 @@ def test_tiny_config_learns_the_toy_task(tiny):
                                           ("imitation_margin", float("nan")),
                                           ("imitation_decay_steps", -5),
                                           ("imitation_brake_weight", -2.0),
-                                          ("obs_subcell", 1)])
+                                          ("obs_subcell", 1), ("act_q_tolerance", -0.1),
+                                          ("act_q_tolerance", float("inf"))])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})
@@ -234,6 +235,23 @@ def test_explore_probs_bias_the_random_actions():
     a = np.asarray(tr.act(params, obs, jax.random.key(2), 1.0))
     counts = np.bincount(a, minlength=4) / len(a)
     assert counts[0] == 0 and counts[1] == 0 and abs(counts[3] - 0.75) < 0.03
+
+
+def test_the_acting_rule_takes_the_fastest_action_within_its_tolerance():
+    """Epsilon 0: with act_q_tolerance 0 the actions are the argmax of Q; with a tolerance
+    above every Q spread they are all full throttle (3); in between, NumPy's rule."""
+    obs, _ = jax.vmap(MatchEnv().reset)(jax.random.split(jax.random.key(0), 256))
+    tr = make_train(TrainConfig(**TINY), MatchEnv())
+    params = tr.network.init(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
+    q = np.asarray(tr.network.apply(params, obs))
+    spread = float(np.max(q.max(-1) - q.min(-1)))
+    for tol in (0.0, 0.5 * spread, 2.0 * spread + 1.0):
+        tr_tol = make_train(TrainConfig(**{**TINY, "act_q_tolerance": tol}), MatchEnv())
+        a = np.asarray(tr_tol.act(params, obs, jax.random.key(2), 0.0))
+        ref = [max(i for i in range(4) if row[i] >= row.max() - tol) if tol else
+               int(np.argmax(row)) for row in q]
+        np.testing.assert_array_equal(a, ref)
+    assert np.all(a == 3)
 
 
 def test_progress_reward_needs_the_intersection_env():

@@ -180,7 +180,8 @@ def test_a_shield_travels_with_the_controller(tmp_path):
 def test_training_behind_the_shield_stores_its_answers_and_exports_it(tmp_path):
     """Exploration that always floors it (epsilon 1, all mass on full throttle): without the
     shield every stored action is 3; behind it some are not (it braked), and the run's
-    controllers carry the shield. A shield on a grid without velocities is refused."""
+    controllers carry the shield (and the acting rule). A shield on a grid without velocities
+    is refused."""
     from train.config import TrainConfig
     from train.dqn import make_train
 
@@ -198,9 +199,10 @@ def test_training_behind_the_shield_stores_its_answers_and_exports_it(tmp_path):
     from train.run import run
 
     small = {**base, "total_steps": 24, "chunk_steps": 24, "buffer_size": 24}
-    run(TrainConfig(**small, shield=True, checkpoint_every_chunks=1), tmp_path / "run",
-        make_figure=False)
+    run(TrainConfig(**small, shield=True, checkpoint_every_chunks=1, act_q_tolerance=0.25),
+        tmp_path / "run", make_figure=False)
     ctrl = load_controller(tmp_path / "run" / "controller.msgpack")
     assert ctrl.shield is not None and ctrl.shield.lookahead.margin_s == 0.1
+    assert ctrl.q_tolerance == 0.25  # the acting rule it trained with travels with it
     with pytest.raises(ValueError, match="^shield: must be False unless obs_subcell"):
         TrainConfig(**{**base, "obs_velocity": False}, shield=True)
