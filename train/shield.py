@@ -227,6 +227,8 @@ def main(argv=None) -> int:
         kind = int if name == "commit" else float
         ap.add_argument(f"--{name.replace('_', '-')}", dest=name, type=kind,
                         default=getattr(defaults, name), help=f"default {getattr(defaults, name)}")
+    ap.add_argument("--model", choices=("both", "exact"), default=defaults.model,
+                    help="roll-outs that must be clear (train.lookahead), default both")
     ap.add_argument("--wait-speed", type=float, default=1.8)
     ap.add_argument("--n-slots", type=int, default=64)
     ap.add_argument("--q-tolerance", type=float, default=None,
@@ -241,7 +243,7 @@ def main(argv=None) -> int:
         lp = LookaheadParams(commit=args.commit, action_repeat=repeat, fast=args.fast,
                              margin_m=args.margin_m, margin_s=args.margin_s,
                              margin_above_mps=args.margin_above_mps, corridor_m=args.corridor_m,
-                             creep=args.creep, near_m=args.near_m)
+                             creep=args.creep, near_m=args.near_m, model=args.model)
         attach_shield(args.src, args.out, Shield(lookahead=lp, wait_speed=args.wait_speed,
                                                  n_slots=args.n_slots), args.q_tolerance)
         print(f"wrote {args.out}")

@@ -91,13 +91,18 @@ def _scene(gap_m, speed_mps, lateral_m=0.0):
 shielded = jax.jit(shielded_action, static_argnums=(0, 1))
 
 
-def test_the_shield_brakes_for_somebody_in_the_lane_and_lets_a_clear_road_be():
+EXACT = Shield(lookahead=LookaheadParams(margin_m=0.1, margin_s=0.1, margin_above_mps=0.0,
+                                         creep=4.0, model="exact"))
+
+
+@pytest.mark.parametrize("shield", [SHIELD, EXACT], ids=["both", "exact"])
+def test_the_shield_brakes_for_somebody_in_the_lane_and_lets_a_clear_road_be(shield):
     blocked = _scene(3.0, 6.0)
-    a, over = shielded(SHIELD, ENV, ENV.get_obs(blocked, PARAMS), blocked.car, PARAMS,
+    a, over = shielded(shield, ENV, ENV.get_obs(blocked, PARAMS), blocked.car, PARAMS,
                        jnp.int32(3))
     assert bool(over) and int(a) == 0  # full brake: 3 m at 6 m/s is 0.5 s away
     clear = _scene(3.0, 6.0, lateral_m=7.0)  # 7 m to the side, standing
-    a, over = shielded(SHIELD, ENV, ENV.get_obs(clear, PARAMS), clear.car, PARAMS, jnp.int32(2))
+    a, over = shielded(shield, ENV, ENV.get_obs(clear, PARAMS), clear.car, PARAMS, jnp.int32(2))
     assert not bool(over) and int(a) == 2
 
 
@@ -206,3 +211,19 @@ def test_training_behind_the_shield_stores_its_answers_and_exports_it(tmp_path):
     assert ctrl.q_tolerance == 0.25  # the acting rule it trained with travels with it
     with pytest.raises(ValueError, match="^shield: must be False unless obs_subcell"):
         TrainConfig(**{**base, "obs_velocity": False}, shield=True)
+
+
+def test_the_command_line_writes_the_shield_and_action_rule_it_names(tmp_path, capsys):
+    from train.controller import DEFAULT_CONTROLLER, load_controller
+    from train.shield import main
+
+    dst = tmp_path / "cli.msgpack"
+    assert main([str(DEFAULT_CONTROLLER), "--out", str(dst), "--model", "exact", "--margin-m",
+                 "0.2", "--margin-s", "0.05", "--q-tolerance", "0.8"]) == 0
+    ctrl = load_controller(dst)
+    lp = ctrl.shield.lookahead
+    assert (lp.model, lp.margin_m, lp.margin_s, ctrl.q_tolerance) == ("exact", 0.2, 0.05, 0.8)
+    assert main([str(DEFAULT_CONTROLLER), "--out", str(dst), "--q-tolerance", "-1"]) == 2
+    assert "q_tolerance" in capsys.readouterr().err
+    assert main([str(tmp_path / "none.msgpack"), "--out", str(dst)]) == 2
+    assert "no weights" in capsys.readouterr().err
