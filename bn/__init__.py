@@ -1,5 +1,17 @@
 """Exact, jitted, batched discrete Bayesian networks (variable elimination as einsum).
 
+The paper's accident network as a lookup table::
+
+    import bn
+    p = bn.accident.accident_table()   # f32[4, 2, 4, 4]
+    p[bn.accident.pedestrian_bin(10), bn.accident.night_state("21:00"),
+      bn.accident.weekday_state("Fri"), bn.accident.WEATHERS.index("rain")]
+
+``p`` is P(Accident="yes" | Pedestrians, Night, Weekday, Weather), indexed by the discretisers'
+states (:mod:`bn.accident`). Any network: ``net = bn.read_bif(path)``, then ``bn.posterior(net,
+"Accident", {"Pedestrians": 2, "Night": 1})`` gives f[B, |Accident|] for a batch of evidence
+rows (state indices or names; scalars broadcast).
+
 Imports nothing else of the project; pgmpy is only needed for ``to_pgmpy``/``from_pgmpy``.
 """
 

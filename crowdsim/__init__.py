@@ -1,7 +1,20 @@
 """crowdsim: a pure-JAX 2D kinematic vehicle-and-pedestrian simulator.
 
 The town and its pedestrians (:func:`load_town`, :func:`load_demand`), the Monte Carlo traversal
-engine (:func:`traversal_grid`, :func:`simulate_traversals`) and the drivers that steer the car.
+engine (:func:`traversal_grid`, :func:`simulate_traversals`), the drivers that steer the car
+(:func:`make_rule_based_driver`), and the controller's intersection env (:func:`make`,
+``SCENARIOS``; gymnax-style ``env, params = crowdsim.make("intersection-3way")``).
+
+Monte Carlo runs of every traversal (path x day x time) of the shipped town::
+
+    import jax, crowdsim
+    town = crowdsim.load_town(); grid = crowdsim.traversal_grid(town)   # 147 traversals
+    res = crowdsim.simulate_traversals(jax.random.key(0), town, grid, n_runs=100)
+
+``res`` is a :class:`TraversalResult` of NumPy arrays over traversals x runs
+(``res.collisions`` i32[T, R], ``res.near_counts`` i32[T, R, S] pedestrians near the car at
+each second, ``res.duration_s``, ...), driven by the rule-based driver unless ``driver=`` names
+another (e.g. ``eval.drivers.make_driver("dqn")``).
 """
 
 from crowdsim.demand import DAYS, TIMES, Demand, DemandError, load_demand

@@ -150,8 +150,8 @@ _ATAN = (-0.3333314528, 0.1999355085, -0.1420889944, 0.1065626393, -0.0752896400
 def atan2(y, x):
     """atan2 in (-pi, pi] from a polynomial (error < 3e-7 rad, that of jnp.arctan2 in float32).
 
-    XLA's CPU arctan2 does not vectorise; this one, of multiplies and selects, does, and was the
-    largest single cost of a grid. atan2(0, 0) = 0.
+    XLA's CPU arctan2 does not vectorise (it would be the largest single cost of a grid); this
+    one, of multiplies and selects, does. atan2(0, 0) = 0.
     """
     ax, ay = jnp.abs(x), jnp.abs(y)
     a = jnp.minimum(ax, ay) / jnp.maximum(jnp.maximum(ax, ay), 1e-30)

@@ -25,12 +25,11 @@ their arrival step), so 50 slots cover the 45 s episode.
 
 They do not yield to the car: they walk in front of it whatever its speed. They only never walk
 into its body (:attr:`EnvParams.avoid_car`): once within ``avoid_margin_m`` of it they never step
-closer. Without that, a car that stops for them gets walked into, and with the rule-based driver
-over 90 % of collisions happened with the car standing still, which no driver can avoid; the
-paper's DDQN reached 100 % collision-free episodes. (Until session 3 the rule only kept them
-from entering a box around the car, so one the car had stopped beside walked on into its side:
-with it the privileged guide of train/guide.py had 83 % collision-free episodes, with the present
-rule 97-100 %.)
+closer, whichever side of the car they are on. Without that, a car that stops for them gets
+walked into, and most of the rule-based driver's collisions would be with the car standing
+still, which no driver can avoid; the paper's DDQN reached 100 % collision-free episodes. A rule
+that only kept them out of a box around the car would not do either: one the car had stopped
+beside would walk on into its side.
 """
 
 from __future__ import annotations

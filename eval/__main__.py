@@ -4,7 +4,8 @@
 
 Simulates every traversal (3 paths x 7 days x 7 times) with Monte Carlo runs, computes its risk
 with the accident network, makes the three leave-one-out decisions and writes risk.csv,
-folds.csv, accuracy.json, report.md, normalized_risk.png and town.png to --out.
+folds.csv, accuracy.json, runs_curve.json, spikes.json, config.json, driving.json (unless
+--no-drive), report.md, normalized_risk.png, accuracy_vs_runs.png and town.png to --out.
 """
 
 from __future__ import annotations

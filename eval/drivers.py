@@ -1,13 +1,17 @@
 """Drivers of the town traversals: the rule-based one and the trained Double DQN controller.
 
 Both are ``crowdsim`` drivers, plain ``DriverInput -> i32[]`` action functions that the Monte
-Carlo engine calls once per frame and per run (it vmaps them over runs). The DQN driver sees the
+Carlo engine calls once per decision and per run (it vmaps them over runs): every frame for the
+rule, every ``frames_per_decision`` frames (the controller's ``action_repeat``) for the DQN
+driver, which holds each action in between. The DQN driver sees the
 town exactly as the controller saw its intersections: the ego-centric 40 x 30 grid of
 :mod:`crowdsim.observation` (occupancy, relative speed, relative heading of the pedestrians,
-and their sub-cell offsets for a controller trained with them, as its ``grid_shape`` says)
-and the ego speed, and picks one of the same four throttle actions; steering still follows the
-path's waypoints (pure pursuit). It knows nothing of the town's turns or speed advice. A
-controller with a shield (:mod:`train.shield`) reads the 7-layer grid and has each proposal
+plus the layers its ``grid_config`` names: sub-cell offsets and/or walking velocities) and the
+ego speed, and picks one of the same four throttle actions by the controller's own rule
+(``Controller.act``: the fastest action whose Q-value is within its ``q_tolerance`` of the
+best; the argmax when that is 0); steering still follows the path's waypoints (pure pursuit).
+It knows nothing of the town's turns or speed advice. A controller with a shield
+(:mod:`train.shield`, as the shipped one has) reads the 7-layer grid and has each proposal
 checked by the shield's roll-outs along the traversal's own path, as on the intersections.
 
 ``make_driver("rule")`` / ``make_driver("dqn", checkpoint=None)``: the shipped controller by
@@ -32,7 +36,8 @@ DRIVERS = ("rule", "dqn")
 
 @dataclass(frozen=True, eq=False)
 class DqnDriver:
-    """The greedy action of a trained Q-network on the town's ego-centric grid.
+    """A trained controller's action on the town's ego-centric grid: its network's proposal
+    (``Controller.act``, by its ``q_tolerance`` rule), put through its shield when it has one.
 
     Hashed by identity: the engine compiles once per driver object, with the weights baked in.
     """

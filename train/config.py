@@ -1,4 +1,6 @@
-"""Training configuration: one frozen dataclass whose defaults follow the published controller.
+"""Training configuration: one frozen dataclass; defaults are the paper's set-up where it gives one.
+
+The shipped controller's own values are its ``"config"`` in ``train/data/controller.json``.
 
 Units: "steps" are env transitions summed over the vectorized envs unless a name says
 "iterations" (one step of every env) or "updates" (gradient updates).
@@ -70,16 +72,17 @@ class TrainConfig:
     # random driver hardly leaves the start and never sees the goal; e.g. "0.1,0.2,0.3,0.4"
     # drifts at +0.3 m/s^2.
     explore_probs: str = ""
-    # Probability that an exploratory action is the scripted creeping driver's (train.guide,
-    # privileged: it reads the true car and pedestrians) rather than a random one; 0: none.
+    # Probability that an exploratory action is the privileged guide's (guide_kind: it reads the
+    # true car and pedestrians) rather than a random one; 0: none.
     guide_prob: float = 0.0
     # Which guide: "creep" (train.guide, reads positions and velocities) or "lookahead"
     # (train.lookahead: plays the deterministic env forward, then takes the fastest action
     # after which a full brake still keeps clear). For "lookahead" (train.lookahead's
     # LookaheadParams): decisions an action is held before its roll-out brakes, metres plus
-    # seconds of speed kept from anybody ahead while moving, and the roll-out model. Learnable
-    # teachers keep a clearance at every speed (margin_above_mps 0) with creep 4; session 6's
-    # learners on the sub-cell grid used margin_m 0.1-0.2, margin_s 0-0.3 (train/data/README.md).
+    # seconds of speed kept from anybody ahead while moving, and the roll-out model. A grid
+    # learner follows a teacher that keeps a clearance at every speed (margin_above_mps 0) and
+    # creeps near pedestrians (creep > 0) best; the shipped controller's teacher: margin_m 0.1,
+    # margin_s 0.4 within corridor_m 0.3, margin_above_mps 0, creep 4 (train.lookahead).
     guide_kind: str = "creep"
     guide_commit: int = 2
     guide_margin_m: float = 0.5
@@ -106,7 +109,9 @@ class TrainConfig:
     # answer to the learner's or exploration's choice (stored as the action taken), and the
     # exported controllers carry the shield. Its look-ahead: metres plus seconds of speed kept
     # from anybody ahead above shield_margin_above_mps, no faster than shield_creep_mps near
-    # anybody when it overrides (0: no cap). Defaults: the shipped controller's shield.
+    # anybody when it overrides (0: no cap). Its roll-outs use the look-ahead's default model
+    # "both" (train.dqn.shield_of); the defaults are the clearance and creep of the shipped
+    # controller's shield, whose model is "exact" (train/data/controller.json).
     shield: bool = False
     shield_margin_m: float = 0.1
     shield_margin_s: float = 0.1
@@ -120,10 +125,12 @@ class TrainConfig:
     # action_repeat k > 1 one decision (one transition, one "env step" below) spans k frames of
     # the 15 FPS simulator. reward: "progress" (train.shaping.ProgressReward: progress pays
     # everywhere, finishing pays, time costs, r4 once per slow-down) or "env" (the env's
-    # reward, crowdsim.reward's reading of the published chart, which does not learn to cross).
+    # reward, crowdsim.reward's reading of the published chart: it pays r4 at every slow-down
+    # near a pedestrian and charges nothing for standing still, see train.shaping).
     action_repeat: int = 1
     reward: str = "progress"
-    # (defaults: those of the shipped controller's run, train/data/README.md)
+    # (the shipped controller's run: these five defaults, but time_cost 0.006;
+    # train/data/controller.json)
     progress_per_m: float = 0.1  # "progress": reward per metre advanced along the path
     time_cost: float = 0.002  # "progress": cost per frame
     finish_bonus: float = 5.0  # "progress": paid when the path is completed

@@ -2,7 +2,11 @@
 
 ``controller.msgpack`` holds the online parameters (``flax.serialization``, no orbax needed to
 load); ``controller.json`` names the network and keeps the training config and the command that
-produced it. :func:`load_controller` with no argument loads the one shipped in ``train/data``.
+produced it, and may name an action rule (``"q_tolerance"``) and a shield (``"shield"``,
+:mod:`train.shield`). :func:`load_controller` with no argument loads the one shipped in
+``train/data``: weights trained by Double DQN with imitation of a look-ahead teacher, acting by
+the fastest action within ``q_tolerance`` = 0.8 of the best Q-value, behind an exact-model
+shield.
 """
 
 from __future__ import annotations
@@ -26,8 +30,12 @@ DEFAULT_CONTROLLER = DATA_DIR / "controller.msgpack"
 
 @dataclass(frozen=True)
 class Controller:
-    """A greedy Q-network driver. ``act(obs)``: i32[B] actions for observations with batch [B].
+    """A Q-network driver, optionally behind a shield.
 
+    ``act(obs)``: i32[...] actions for observations with any batch shape [...], the network's
+    proposal alone: the fastest action whose Q-value is within ``q_tolerance`` of the best
+    (:func:`fastest_within`; the greedy argmax when ``q_tolerance`` is 0). ``policy(env)``: the
+    driver as it is meant to drive, each proposal put through its ``shield`` when it has one.
     ``action_repeat``: each action is meant to be held for that many simulator frames (the
     decision interval it was trained with; 1 for controllers that record none).
     """
@@ -103,8 +111,8 @@ class Controller:
 
     def act(self, obs) -> jax.Array:
         """i32[...]: the network's action (0: full brake ... 3: full throttle), without the
-        shield: the greedy one, or with ``q_tolerance`` > 0 the fastest one within it of the
-        best Q-value (:func:`fastest_within`). Jittable, vmappable."""
+        shield: the fastest one whose Q-value is within ``q_tolerance`` of the best
+        (:func:`fastest_within`; with ``q_tolerance`` 0 the argmax). Jittable, vmappable."""
         return fastest_within(self.q_values(obs), self.q_tolerance)
 
     def policy(self, env=None):

@@ -4,7 +4,8 @@
 
 - ``init(key) -> TrainState``: networks, optimiser, empty replay, ``num_envs`` fresh episodes;
 - ``run_chunk(state) -> (state, ChunkMetrics)``: ``iterations_per_chunk`` iterations as one
-  ``lax.scan``; an iteration steps every env once (epsilon-greedy), adds the ``num_envs``
+  ``lax.scan``; an iteration steps every env once (epsilon-greedy, the network's action taken
+  by ``act_q_tolerance``'s rule, and put through the shield with ``shield``), adds the ``num_envs``
   transitions to the replay, then (once it holds ``learning_starts`` of them) does
   ``updates_per_iteration`` prioritized Double DQN updates and the target syncs they call for;
 - ``train(key) -> (TrainState, ChunkMetrics[num_chunks])``: the whole run, one scan over chunks.
@@ -354,8 +355,11 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                          f"(got {config.explore_probs!r})")
 
     def act(params, obs, key, epsilon, guide=None):
-        """Epsilon-greedy actions i32[B] for a batch of observations; `guide` i32[B]: actions
-        an exploratory step takes with probability ``config.guide_prob`` (train.guide)."""
+        """Actions i32[B] for a batch of observations: with probability epsilon an exploratory
+        one, otherwise the network's by ``config.act_q_tolerance`` (the fastest action within
+        it of the best Q-value, :func:`train.controller.fastest_within`; the argmax at 0).
+        `guide` i32[B]: actions an exploratory step takes with probability
+        ``config.guide_prob`` (the privileged guide of ``config.guide_kind``)."""
         greedy = fastest_within(network.apply(params, obs), config.act_q_tolerance)
         k_u, k_a, k_g = jax.random.split(key, 3)
         b = greedy.shape[0]

@@ -9,19 +9,17 @@ action in every stored state is also kept as a label for a large-margin imitatio
 (:func:`train.dqn.margin_loss`). The trained controller never sees what the guide sees: it acts
 on the grid and its speed only.
 
-The guide, with the defaults of :class:`GuideParams`, measured alone on the 250 evaluation
-episodes of ``python -m train.evaluate`` (it reads the true state, so it is no baseline for the
-grid-only controller): 3-way 99.6% collision-free / 81.6% success (18.0% time-outs), 4-way
-98.8% / 90.0% (8.8%). It drives at ``fast`` m/s (capped by the route's advisory speed) while
-nobody ahead is within ``near_m`` of the car, creeps at ``creep`` m/s otherwise, and brakes
-fully when a pedestrian, now or ``predict_s`` later, is in the corridor ahead closer than the
-stopping distance plus ``gap_m``. The corridor follows the route (it bends with the turn), car
-half width + ``margin_m`` either side, and just in front of the bumper (``close_m``) also runs
-straight along the car's heading (coming out of the turn the car points outside the route).
-Tried on the same episodes (3-way | 4-way, collision-free / success): creep 3, predict 1.0 s,
-straight corridor only: 100.0/72.4 | 99.6/85.2; route corridor only (close_m = 0): 97.6/82.8 |
-98.0/91.6; close_m 2 or 3: 100.0/80.8-80.0 | 98.8/88.0; margin 0.3 m: collision-free falls to
-80-90%; arrival-time prediction (in the corridor when the car gets there): no better.
+The guide reads the true state, so it is no baseline for the grid-only controller. It drives
+at ``fast`` m/s (capped by the route's advisory speed) while nobody ahead is within ``near_m``
+of the car, creeps at ``creep`` m/s otherwise, and brakes fully when a pedestrian, now or
+``predict_s`` later, is in the corridor ahead closer than the stopping distance plus ``gap_m``.
+The corridor follows the route (it bends with the turn), car half width + ``margin_m`` either
+side, and just in front of the bumper (``close_m``) also runs straight along the car's heading
+(coming out of the turn the car points outside the route, so the route corridor alone misses
+pedestrians just ahead of the bumper). Since it brakes for anybody in the corridor within
+``predict_s``, whether or not the gap would still be open when the car gets there, its
+successes are fewer than the look-ahead guide's (:mod:`train.lookahead`); its figures and the
+settings compared are in train/data/README.md.
 """
 
 from __future__ import annotations

@@ -6,7 +6,9 @@ state can play the future. For each of the four actions this guide plays it for 
 decisions (``commit x action_repeat`` frames of the env's own ``_transition``), then brakes
 fully until the car stands, and keeps the actions whose roll-outs are clear; it takes the
 highest such throttle allowed by its cruise speed (``fast``, capped by the route's advisory
-speed), and if none is clear the action whose exact roll-out keeps furthest from contact.
+speed and, with ``creep`` > 0, by ``creep`` while anybody not behind the car is within
+``near_m`` of its centre), and if none is clear the action whose exact roll-out keeps furthest
+from contact.
 
 "Clear" depends on ``model``:
 
@@ -16,46 +18,39 @@ speed), and if none is clear the action whose exact roll-out keeps furthest from
   from everybody ahead of its centre (frames with the car standing do not count there).
 - ``"exact"``: the exact roll-out only, keeping that clearance in it.
 
-Why: the creeping guide of :mod:`train.guide` reads only where pedestrians are and where they
-will be 0.5 s later; its ceiling on the 250 test episodes of ``python -m train.evaluate`` is
-99.6% / 81.6% (3-way) and 98.8% / 90.0% (4-way) collision-free / success, below the issue's
-targets, so a learner that imitates it cannot reach them. Measured alone on the same episodes
-(session 5, while choosing these settings on them; a teacher, never shipped), collision-free /
-success, 3-way | 4-way:
+The speed term ``margin_s x speed`` applies to pedestrians within ``corridor_m`` of the car's
+sides (default inf: everybody); those further out keep ``margin_m`` only.
 
-- "exact", clearance 0.5 m + 0.1 s x speed: 100.0 / 96.0 | 100.0 / 100.0. It leans on the
-  keep-off rule (a pedestrian stops rather than walk into the car's side), so it drives
-  through gaps that close as it passes; a learner trained to imitate it (s5a, 200k decisions)
-  had 30.5% collision-free validation episodes.
-- "both", 0.5 m + 0.3 s x speed (the defaults): 100.0 / 93.6 | 100.0 / 98.0, mean crossing
-  time 29.06 s | 25.81 s (the paper's DDQN/PER: 30.08 s | 27.86 s); 0.2 s: 100.0 / 94.4 |
-  100.0 / 98.8. The naive roll-out alone (no exact check) has 98.8% collision-free episodes.
+Where it is used:
 
-What a grid-only learner makes of these teachers (train/data/README.md, session 5): the
-"exact" and the default "both" settings, which pass walking pedestrians with centimetres to
-spare below 2 m/s, gave learners with 30-35% collision-free validation episodes; "both" with
-0.2 m at every speed (``margin_above_mps = 0``, teacher 100.0 / 78.8 | 100.0 / 90.8) and
-``creep = 4`` (100.0 / 78.0 | 100.0 / 90.0) gave the best learner by validation (97.6% / 78.8%
-on 1000 episodes; session 4's shipped one: 96.1% / 78.8%), not shipped because it collides
-five times as often in the town, whose pedestrians yield. Session 6: on the grid with
-sub-cell offsets (``ObsConfig(subcell=True)``) the learner of "both" with 0.1 m + 0.3 s x speed
-at every speed and ``creep = 4`` (teacher alone on 200 validation episodes: 100.0 / 84.5)
-reached 99.2% / 84.4% on 1000 validation episodes and is the shipped controller; teachers
-without the speed term (0.2 m + 0 s: 100.0 / 95.0 alone) gave learners at 80-88%
-collision-free.
+- as the teacher of a training run (``TrainConfig.guide_kind = "lookahead"``, its ``guide_*``
+  fields): exploratory actions are the guide's with probability ``guide_prob``, and with
+  ``imitation_weight`` > 0 its action on every stored state is the label of the large-margin
+  imitation loss (:func:`train.dqn.margin_loss`). It reads the true state; the learner reads
+  only its grid and speed. ``python -m train.teacher`` scores a teacher driving alone;
+- as the shield of a controller (:mod:`train.shield`): the same roll-outs on a world rebuilt
+  from the controller's own grid.
 
-Session 7 (``corridor_m``, ``python -m train.teacher`` on 200 validation episodes): what
-slows the 0.1 m + 0.3 s x speed teacher is the speed term for pedestrians beside the lane;
-kept only within 0.3 m of the car's sides it reaches 100.0 / 94.0 (0.4 s: 94.5; within 0.6
-m: 88.5; 1 m: 85.5; everybody: 84.5; no clearance at all: 96.0). But learners of the 0.3 m
-corridor (0.3 s and 0.4 s) had 83-84% collision-free validation episodes, with or without
-the velocity layers (``ObsConfig(velocity=True)``), like the teachers without a speed term:
-keeping the speed term for everybody near the car is what a grid learner can follow.
+The shipped controller (``train/data/controller.json``) is a Double DQN trained with imitation
+of this guide (``"both"``, 0.1 m + 0.4 s x speed within 0.3 m of the car's sides, at every
+speed, ``creep = 4``: its ``guide_*`` config) and trained behind a shield; it acts by the
+fastest action within ``q_tolerance`` = 0.8 of the best Q-value, behind a shield with
+``model = "exact"`` keeping 0.1 m + 0.1 s x speed at every speed with ``creep = 4`` (its
+``"shield"`` entry).
 
-With ``commit = 2`` a chosen action is clear even when the brake comes one decision late,
-the learner's typical error (train/data/README.md). Since a standing car is never walked into
-and the exact roll-out of the chosen action ends standing, the next decision's full brake is
-clear too, so the guide driving alone never collides (tests/train/test_lookahead.py).
+Why a look-ahead: the creeping guide of :mod:`train.guide` reads only where pedestrians are and
+where they will be ``predict_s`` later, so it brakes for gaps that stay open and a learner
+that imitates it cannot drive better than it does. As a teacher, settings that keep a
+clearance at every speed (``margin_above_mps = 0``) and creep near pedestrians (``creep``
+> 0) are easier for a grid-only learner to follow than ones that pass walking pedestrians
+with centimetres to spare at low speed or count on the keep-off rule (``"exact"``, which drives
+through gaps that close as the car passes); the defaults here are not those of the shipped
+teacher. The settings compared, with their figures, are in train/data/README.md.
+
+With ``commit = 2`` a chosen action is clear even when the brake comes one decision late, the
+learner's typical error. Since a standing car is never walked into and the exact roll-out of
+the chosen action ends standing, the next decision's full brake is clear too, so the guide
+driving alone never collides (tests/train/test_lookahead.py).
 """
 
 from __future__ import annotations

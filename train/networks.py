@@ -1,10 +1,11 @@
 """Q-networks on the ego-centric grid and the ego speed (Flax linen).
 
 Both take an :class:`crowdsim.Observation`-like pytree ``obs`` with ``obs.grid f32[..., L, H, W]``
-(layers: occupancy 0/1, relative speed m/s, relative heading degrees, and with L = 5 the
-sub-cell offsets in cells, see :mod:`crowdsim.observation`) and ``obs.speed f32[...]`` (m/s), and
-return Q-values ``f32[..., n_actions]``. Inputs are scaled to about unit range first (speeds /
-10 m/s, headings / 180 degrees, offsets as they are); the grid may be stored as float16.
+(layers: occupancy 0/1, relative speed m/s, relative heading degrees, then those its
+``ObsConfig`` adds: the sub-cell offsets in cells and/or the walking velocities in m/s, so L is
+3, 5 or 7, see :mod:`crowdsim.observation`) and ``obs.speed f32[...]`` (m/s), and return
+Q-values ``f32[..., n_actions]``. Inputs are scaled to about unit range first (speeds / 10 m/s,
+headings / 180 degrees, the added layers as they are); the grid may be stored as float16.
 
 - :class:`PaperQNetwork` the published controller: 3 x [conv 64 3x3 stride 1, ReLU,
   average pool 5x5 stride 3], flatten, concat ego speed, FC 512-256-64 (ReLU), 4 outputs. The

@@ -14,8 +14,8 @@ episodes and the unseen 4-way intersection stays unseen. Each snapshot is scored
 (a collision counts ``collision_weight`` times as much as a time-out; default 3). With
 ``--rescore-top K`` the K best are evaluated again on ``--rescore-episodes`` (default 1000)
 validation episodes (the first ``episodes`` of them are the same ones) and the best of those
-scores wins: the best of many snapshots on 200 episodes overstates itself by 10-15 points of
-score (train/data/README.md). The winner is copied to ``RUN/selected.msgpack`` (and
+scores wins, since the best of many snapshots on a few hundred episodes overstates its own
+score (selection bias). The winner is copied to ``RUN/selected.msgpack`` (and
 ``--export PATH``); every snapshot's figures go to ``RUN/selection.json``.
 
 Command line::

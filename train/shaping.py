@@ -3,33 +3,25 @@
 The default training reward is :class:`ProgressReward` ("progress", ``TrainConfig.reward``),
 played through :class:`TrainingEnv` (one decision every ``action_repeat`` frames); the env's
 own reward (the published reading of :mod:`crowdsim.reward`) is ``reward="env"``. Evaluation
-always uses the env's own success/collision figures, never a training reward. The history
-that led there (the first three runs below with the published reading plus knobs, then the
-"progress" reading and the exploration guide of :mod:`train.guide`) is in train/data/README.md.
+always uses the env's own success/collision figures, never a training reward.
 
-Why: under :mod:`crowdsim.reward`'s reading of the chart, r4 = +0.25 is paid at every step that
-slows down from above v1 = 1.5 m/s within d1 = 7 m of a pedestrian, while free driving earns
-about 0.004 per step. A policy that hovers near pedestrians just above 1.5 m/s and alternates
-accelerating and slowing collects r4 over and over and never needs to reach the goal (the
-first paper-config run did exactly that: 0% success, 100% time-outs). These knobs let a run
-scale r4, add a goal bonus and a cost per step; evaluation always uses the env's own
-figures, not the reward.
+Why a training reward: under :mod:`crowdsim.reward`'s reading of the chart
 
-The second run (r4 off, goal bonus 1) learned the opposite: standing still earns exactly 0 while
-every approach to a pedestrian costs r6/r7, so the greedy policy braked for the whole episode
-(0% success, 100% time-outs). Nothing in the published reward charges for time, so
-``step_penalty`` adds a cost per step.
+- r4 = +0.25 is paid at every step that slows down from above v1 = 1.5 m/s within d1 = 7 m of
+  a pedestrian, while free driving earns about 0.004 per step, so a policy that hovers near
+  pedestrians just above 1.5 m/s, alternating accelerating and slowing, collects r4 over and
+  over and never needs to reach the goal;
+- standing still earns exactly 0 while every approach to a pedestrian costs r6/r7, and nothing
+  charges for time, so a learner settles on braking for the whole episode;
+- the progress reward r1 (0.005 per metre) is paid only with nobody within d1 = 7 m, which in
+  the crowded intersections is almost never, so scaling it does not make crossing pay.
 
-The third run (plus a step cost of 0.01) still stood still: with gamma 0.99 and truncation
-bootstrapped, standing forever is worth -1 while crossing the crowd costs as much in time plus
-the near-pedestrian penalties, and the progress reward (r1 = 0.005 per metre) is too small to
-matter. So r1 can be scaled too (it did not help: r1 is paid only with nobody within d1 = 7 m,
-which in the crowded intersections is almost never; hence the "progress" reading below).
-
-:func:`shape_params` scales r4 and r1 in the env params (``RewardParams`` fields);
-``ShapedEnv(env, goal_bonus, step_penalty)`` has the env's gymnax interface and adds
-``goal_bonus`` when ``info["goal"]`` (the path was completed without collision) and subtracts
-``step_penalty`` at every step.
+:class:`ProgressReward` pays progress everywhere, a bonus for finishing, a cost per frame, and
+r4 only once per slow-down. Further knobs, with either reward: :func:`shape_params` scales r4
+and r1 in the env params (``RewardParams`` fields); ``goal_bonus`` is added when
+``info["goal"]`` (the path was completed without collision) and ``step_penalty`` subtracted at
+every step, by :class:`TrainingEnv` or, for the env's reward at one frame per decision, by
+``ShapedEnv(env, goal_bonus, step_penalty)``, which has the env's gymnax interface.
 """
 
 from __future__ import annotations
@@ -111,7 +103,8 @@ class ProgressReward:
            otherwise                          -> 0
     """
 
-    # Defaults: the shipped controller's run (train/data/README.md).
+    # Defaults: TrainConfig's (the shipped controller's run differs in time_cost: 0.006;
+    # train/data/controller.json).
     progress_per_m: float = 0.1  # the 101 m path is worth about 10
     time_cost: float = 0.002  # per frame: 1.35 over a whole 45 s episode
     goal_bonus: float = 5.0

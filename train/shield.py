@@ -18,9 +18,16 @@ outside the 20 m x 15 m ROI, later arrivals. The roll-out's pedestrians keep the
 yielding rules (they wait rather than step in front of a moving car or into a standing one),
 which a car can see pedestrians follow.
 
-Validation (``train/data/README.md``, session 9): the look-ahead on this rebuilt state, driving
-alone with the shipped teacher's clearance, matched the privileged teacher (100.0% / 84.5% on
-the same 200 validation episodes).
+Within the ROI the rebuilt world holds the pedestrians (one per cell, the ``n_slots`` nearest)
+at their true positions and walking velocities, so on it the look-ahead sees the present as the
+privileged look-ahead does; what it assumes of the future (straight legs, ``wait_speed``) is
+where the two differ.
+
+A controller's description names its shield (``"shield"``: the look-ahead's settings,
+``wait_speed``, ``n_slots``; :meth:`Shield.as_meta`): ``python -m train.shield`` attaches one,
+``TrainConfig.shield`` trains behind one. The shipped controller's shield keeps 0.1 m + 0.1 s x
+speed from everybody ahead at every speed (``margin_above_mps`` 0) with ``model = "exact"``,
+``commit = 2`` and ``creep = 4`` (``train/data/controller.json``).
 """
 
 from __future__ import annotations

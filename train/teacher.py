@@ -29,7 +29,10 @@ from train.select import SCENARIO, VALIDATION_SEED
 TEACHER_FIELDS = ("action_repeat",) + tuple(
     f.name for f in fields(TrainConfig) if f.name.startswith("guide_") and f.name not in
     ("guide_prob", "guide_kind", "guide_gap_m", "guide_predict_s"))
-# What the shipped controller's teacher used where the config defaults differ.
+# This command's defaults where they differ from the config's: the shipped controller's
+# action_repeat and its teacher's margin_m, margin_above_mps and creep. That teacher also keeps
+# guide_margin_s 0.4 within guide_corridor_m 0.3 (train/data/controller.json), which these
+# defaults leave at the config's (0.3, everybody).
 SHIPPED_TEACHER = {"action_repeat": "3", "guide_margin_m": "0.1",
                    "guide_margin_above_mps": "0", "guide_creep_mps": "4"}
 
