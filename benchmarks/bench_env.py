@@ -238,7 +238,8 @@ def check_same_model(env, params, n_steps: int = 300) -> dict:
     agree_done = True
     for _ in range(n_steps):
         a = int(rng.integers(0, 4))
-        obs, st, r, te, tr, _ = step(jax.random.key(0), st, jnp.int32(a), params)
+        obs, st, r, te, info = step(jax.random.key(0), st, jnp.int32(a), params)
+        tr = info["truncated"]
         (grid, _), r_np, te_np, tr_np, _ = ref.step(a)
         worst["car_pos_m"] = max(worst["car_pos_m"],
                                  float(np.abs(np.asarray(st.car.pos) - ref.s["car_pos"]).max()))

@@ -3,7 +3,7 @@
 The town and its pedestrians (:func:`load_town`, :func:`load_demand`), the Monte Carlo traversal
 engine (:func:`traversal_grid`, :func:`simulate_traversals`), the drivers that steer the car
 (:func:`make_rule_based_driver`), and the controller's intersection env (:func:`make`,
-``SCENARIOS``; gymnax-style ``env, params = crowdsim.make("intersection-3way")``).
+``SCENARIOS``; a gymnax ``Environment``: ``env, params = crowdsim.make("intersection-3way")``).
 
 Monte Carlo runs of every traversal (path x day x time) of the shipped town::
 
@@ -50,8 +50,20 @@ __all__ = [
     "traversal_grid",
 ]
 
-from crowdsim.env import EnvState, IntersectionEnv, make  # noqa: E402
 from crowdsim.observation import Observation  # noqa: E402
 from crowdsim.scenarios import SCENARIOS, EnvParams  # noqa: E402
 
 __all__ += ["EnvParams", "EnvState", "IntersectionEnv", "Observation", "SCENARIOS", "make"]
+
+# The env is imported on first use: importing gymnax initialises JAX's backend (its bundled
+# environments build arrays at import time), after which jax.distributed.initialize() refuses
+# to start, so a plain `import crowdsim` must not import it.
+_ENV_NAMES = ("EnvState", "IntersectionEnv", "make")
+
+
+def __getattr__(name: str):
+    if name in _ENV_NAMES:
+        from crowdsim import env
+
+        return getattr(env, name)
+    raise AttributeError(f"module 'crowdsim' has no attribute {name!r}")

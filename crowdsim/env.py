@@ -1,6 +1,7 @@
-"""The controller's environment with the gymnax 1.0 interface (no gymnax dependency).
+"""The controller's environment, a gymnax 1.0 ``Environment`` with gymnax ``spaces``.
 
-Usage, as with gymnax::
+Usage, as with gymnax (and its wrappers: ``LogWrapper``, ``GymnaxToGymWrapper``; with
+:class:`crowdsim.wrappers.ArrayObservationWrapper`, ``FlattenObservationWrapper`` too)::
 
     env, params = crowdsim.make("intersection-3way")    # or IntersectionEnv(), .default_params
     obs, state = env.reset(key, params)
@@ -10,7 +11,8 @@ Observation
     :class:`~crowdsim.observation.Observation`, a pytree ``(grid f32[3, 40, 30], speed f32[])``:
     the ego-centric grid of :mod:`crowdsim.observation` and the ego speed (m/s). Batched envs
     give ``grid f32[B, 3, 40, 30]`` and ``speed f32[B]``. :meth:`IntersectionEnv.observation_space`
-    describes both (``.spaces["grid"]``, ``.spaces["speed"]``; its ``.shape`` is the grid's).
+    describes both: a gymnax ``spaces.Dict`` of two ``spaces.Box`` (``.spaces["grid"]``,
+    ``.spaces["speed"]``; its ``.shape`` is the grid's), bounds from each layer's definition.
 Action
     i32[] in {0, 1, 2, 3}: throttle -1.0, -0.4, +0.2, +1.0 (:data:`crowdsim.ACTION_THROTTLE`);
     steering follows the scenario's waypoints (pure pursuit in :mod:`crowdsim.vehicle`).
@@ -21,8 +23,9 @@ Termination and truncation (bool[] each, never both)
     (goal: the left turn is completed); truncated: ``max_steps_in_episode`` steps (45 s at
     15 FPS for the intersections) passed without either. A Double DQN bootstraps on truncation.
 Auto-reset
-    :meth:`Environment.step` resets an env whose episode ended, with a key split from the step
-    key; ``info["final_observation"]`` is the observation of the terminal state. The other
+    :meth:`IntersectionEnv.step` resets an env whose episode ended, with a key split from the
+    step key; ``info["final_observation"]`` is the observation of the terminal state,
+    ``info["terminated"]``/``info["truncated"]`` repeat the two flags. The other
     ``info`` fields (f32[]/bool[]/i32[]) describe the episode that ended at this step (when
     ``info["done"]``; otherwise the episode so far): ``collision``, ``goal``, ``success`` (goal,
     no collision, speed limit never exceeded), ``timeout``, ``speeding`` (the limit was exceeded
@@ -48,11 +51,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from gymnax.environments import environment as gymnax_env
+from gymnax.environments import spaces
 
 from crowdsim import pedestrians as ped_lib
 from crowdsim import vehicle as veh_lib
 from crowdsim.geometry import box_disc_distance, to_local
-from crowdsim.observation import Observation, footprint_mask, observe
+from crowdsim.observation import ObsConfig, Observation, footprint_mask, observe
 from crowdsim.pedestrians import destination_index
 from crowdsim.reward import bumper_distances, conditional_reward
 from crowdsim.scenarios import SCENARIOS, EnvParams, make_params
@@ -60,57 +65,15 @@ from crowdsim.scenarios import SCENARIOS, EnvParams, make_params
 MAX_PED_SPEED = ped_lib.SPEED_RANGE_MPS[1]  # m/s; with the car top speed, bounds relative speed
 
 
-class Discrete:
-    """Integers 0..n-1 (gymnax's ``spaces.Discrete``)."""
+class ObservationSpace(spaces.Dict):
+    """gymnax ``Dict`` space of the :class:`Observation` pytree: ``{"grid": Box, "speed": Box}``.
 
-    def __init__(self, num_categories: int):
-        if not (isinstance(num_categories, int) and num_categories > 0):
-            raise ValueError(f"num_categories: must be a positive integer (got {num_categories!r})")
-        self.n = num_categories
-        self.shape: tuple[int, ...] = ()
-        self.dtype = jnp.int32
-
-    def sample(self, key) -> jax.Array:
-        """A uniformly random i32[] action."""
-        return jax.random.randint(key, self.shape, 0, self.n, dtype=self.dtype)
-
-    def contains(self, x) -> jax.Array:
-        """bool[]: x is an integer in range."""
-        x = jnp.asarray(x)
-        if not jnp.issubdtype(x.dtype, jnp.integer) or x.shape != self.shape:
-            return jnp.asarray(False)
-        return (x >= 0) & (x < self.n)
-
-
-class Box:
-    """Arrays of one shape with elementwise bounds (gymnax's ``spaces.Box``)."""
-
-    def __init__(self, low, high, shape: tuple[int, ...], dtype=jnp.float32):
-        self.shape = tuple(shape)
-        self.dtype = dtype
-        self.low = jnp.broadcast_to(jnp.asarray(low, dtype), self.shape)
-        self.high = jnp.broadcast_to(jnp.asarray(high, dtype), self.shape)
-
-    def sample(self, key) -> jax.Array:
-        """Uniform within the bounds."""
-        return jax.random.uniform(key, self.shape, self.dtype, self.low, self.high)
-
-    def contains(self, x) -> jax.Array:
-        """bool[]: x has the shape and lies within the bounds."""
-        x = jnp.asarray(x)
-        if x.shape != self.shape:
-            return jnp.asarray(False)
-        return jnp.all(x >= self.low) & jnp.all(x <= self.high)
-
-
-class ObservationSpace:
-    """The :class:`Observation` pytree: ``spaces = {"grid": Box, "speed": Box}`` (gymnax Dict).
-
-    ``shape`` is the grid's (3, 40, 30); the ego speed is the second, scalar, input.
+    ``contains`` and gymnax's converters (``gymnax_space_to_gym_space``) see it as the Dict it
+    is; ``sample`` returns an :class:`Observation`; ``shape``/``dtype`` are the grid's.
     """
 
-    def __init__(self, grid: Box, speed: Box):
-        self.spaces = {"grid": grid, "speed": speed}
+    def __init__(self, grid: spaces.Box, speed: spaces.Box):
+        super().__init__({"grid": grid, "speed": speed})
         self.shape = grid.shape
         self.dtype = grid.dtype
 
@@ -120,8 +83,24 @@ class ObservationSpace:
             grid=self.spaces["grid"].sample(k_grid), speed=self.spaces["speed"].sample(k_speed)
         )
 
-    def contains(self, obs: Observation) -> jax.Array:
-        return self.spaces["grid"].contains(obs.grid) & self.spaces["speed"].contains(obs.speed)
+
+def grid_bounds(obs: ObsConfig, max_car_speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) f32[L, rows, cols] of every grid cell, from the layers' definitions.
+
+    occupancy in [0, 1]; |v_ped - v_ego| in [0, v_ped_max + v_car_max] m/s; relative heading in
+    [-180, 180] degrees; sub-cell offsets in [-0.5, 0.5] cells; own velocity components in
+    [-v_ped_max, v_ped_max] m/s (see :mod:`crowdsim.observation`).
+    """
+    bounds = [(0.0, 1.0), (0.0, MAX_PED_SPEED + max_car_speed), (-180.0, 180.0)]
+    if obs.subcell:
+        bounds += [(-0.5, 0.5)] * 2
+    if obs.velocity:
+        bounds += [(-MAX_PED_SPEED, MAX_PED_SPEED)] * 2
+    low = np.empty(obs.shape, np.float32)
+    high = np.empty(obs.shape, np.float32)
+    for layer, (lo, hi) in enumerate(bounds):
+        low[layer], high[layer] = lo, hi
+    return low, high
 
 
 @struct.dataclass
@@ -140,60 +119,11 @@ class EnvState:
     episode_return: jax.Array  # f32[]: undiscounted sum of rewards
 
 
-class Environment:
-    """gymnax-style base: ``step``/``reset`` wrap ``step_env``/``reset_env`` with auto-reset."""
-
-    @property
-    def default_params(self) -> EnvParams:
-        raise NotImplementedError
-
-    def step(self, key, state, action, params=None):
-        """One step with auto-reset: (obs, state, reward, terminated, truncated, info)."""
-        if params is None:
-            params = self.default_params
-        key_step, key_reset = jax.random.split(key)
-        obs_st, state_st, reward, terminated, truncated, info = self._transition(
-            key_step, state, action, params
-        )
-        done = terminated | truncated
-        state_re = self._initial_state(key_reset, params)
-        state = jax.tree.map(lambda r, s: jnp.where(done, r, s), state_re, state_st)
-        info["final_observation"] = obs_st
-        # Observing the selected state (not selecting between two observations) saves a pass
-        # over the grids; the result is the same.
-        return self.get_obs(state, params), state, reward, terminated, truncated, info
-
-    def reset(self, key, params=None):
-        """(obs, state) of a fresh episode."""
-        if params is None:
-            params = self.default_params
-        return self.reset_env(key, params)
-
-    def step_env(self, key, state, action, params):
-        """One step without auto-reset: (obs, state, reward, terminated, truncated, info)."""
-        obs, state, reward, terminated, truncated, info = self._transition(
-            key, state, action, params
-        )
-        info["final_observation"] = obs
-        return obs, state, reward, terminated, truncated, info
-
-    def reset_env(self, key, params):
-        state = self._initial_state(key, params)
-        return self.get_obs(state, params), state
-
-    def _transition(self, key, state, action, params):
-        raise NotImplementedError
-
-    def _initial_state(self, key, params):
-        raise NotImplementedError
-
-    def get_obs(self, state, params):
-        raise NotImplementedError
-
-
-class IntersectionEnv(Environment):
+class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
     """The controller's env on a scenario of :mod:`crowdsim.scenarios` (intersections or town).
 
+    A :class:`gymnax.environments.environment.Environment`: ``reset`` is gymnax's, ``step``
+    keeps gymnax's contract and auto-reset, ``step_env``/``reset_env`` are the env's own.
     scenario: one of :data:`crowdsim.scenarios.SCENARIOS`; scenario_kwargs go to its builder
     (e.g. ``path``, ``day``, ``time`` for "town"; ``episode_s``, ``initial_range`` for an
     intersection). See the module docstring for observation, action, reward, termination.
@@ -223,21 +153,55 @@ class IntersectionEnv(Environment):
     def num_actions(self) -> int:
         return len(veh_lib.ACTION_THROTTLE)
 
-    def action_space(self, params: EnvParams | None = None) -> Discrete:
-        return Discrete(self.num_actions)
+    def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
+        return spaces.Discrete(self.num_actions)
 
     def observation_space(self, params: EnvParams | None = None) -> ObservationSpace:
         params = self.default_params if params is None else params
         vp = params.sim.vehicle
-        shape = params.obs.shape
-        rel = MAX_PED_SPEED + vp.max_speed
-        low = np.zeros(shape, np.float32)
-        high = np.ones(shape, np.float32)
-        high[1], low[2], high[2] = rel, -180.0, 180.0
-        low[3:], high[3:] = -0.5, 0.5  # the sub-cell offsets, when the grid has them
+        low, high = grid_bounds(params.obs, vp.max_speed)
         return ObservationSpace(
-            grid=Box(low, high, shape, jnp.float32), speed=Box(0.0, vp.max_speed, (), jnp.float32)
+            grid=spaces.Box(jnp.asarray(low), jnp.asarray(high), params.obs.shape, jnp.float32),
+            speed=spaces.Box(0.0, vp.max_speed, (), jnp.float32),
         )
+
+    @functools.partial(jax.jit, static_argnames=("self",))
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
+        """One step with auto-reset: (obs, state, reward, terminated, truncated, info).
+
+        As gymnax's ``Environment.step`` (``info`` gains ``terminated``, ``truncated`` and
+        ``final_observation``), except that truncation is never reported together with
+        termination, and the grid is built once, of the state kept (the same result as
+        selecting between two grids, one pass over them cheaper).
+        """
+        if params is None:
+            params = self.default_params
+        key_step, key_reset = jax.random.split(key)
+        obs_st, state_st, reward, terminated, truncated, info = self._transition(
+            key_step, state, action, params
+        )
+        done = terminated | truncated
+        state_re = self._initial_state(key_reset, params)
+        state = jax.tree.map(lambda r, s: jnp.where(done, r, s), state_re, state_st)
+        info = {**info, "terminated": terminated, "truncated": truncated,
+                "final_observation": obs_st}
+        return self.get_obs(state, params), state, reward, terminated, truncated, info
+
+    def step_env(self, key, state: EnvState, action, params: EnvParams):
+        """One step without auto-reset, gymnax's contract: (obs, state, reward, terminated,
+        info); ``info["truncated"]`` says whether the time limit ended the episode."""
+        obs, state, reward, terminated, truncated, info = self._transition(
+            key, state, action, params
+        )
+        return obs, state, reward, terminated, {**info, "truncated": truncated}
+
+    def reset_env(self, key, params: EnvParams):
+        state = self._initial_state(key, params)
+        return self.get_obs(state, params), state
+
+    def is_truncated(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """bool[]: the episode has used its ``max_steps_in_episode`` steps."""
+        return state.time >= params.max_steps_in_episode
 
     def get_obs(self, state: EnvState, params: EnvParams) -> Observation:
         vp = params.sim.vehicle

@@ -136,7 +136,7 @@ def _run(env, params: EnvParams, policy: Policy, keys, n_steps: int):
 
 def _dtypes(env, params):
     _, state = jax.eval_shape(env.reset, jax.random.key(0), params)
-    info = jax.eval_shape(lambda s: env.step_env(jax.random.key(0), s, 0, params)[5], state)
+    info = jax.eval_shape(lambda s: env.step_env(jax.random.key(0), s, 0, params)[-1], state)
     return {k: info[k].dtype for k in OUTCOMES}
 
 

@@ -131,6 +131,8 @@ def test_two_real_processes_on_localhost_equal_one_process(whole, tmp_path):
         for p in procs:
             if p.poll() is None:
                 p.kill()
+    joined = " | ".join(outs)
+    assert "must be called before any JAX calls" not in joined, joined[-1000:]
     if any(p.returncode == 3 for p in procs):
         pytest.skip("jax.distributed did not start on localhost: " + " | ".join(outs)[-500:])
     for p, out in zip(procs, outs):
@@ -139,3 +141,15 @@ def test_two_real_processes_on_localhost_equal_one_process(whole, tmp_path):
         got = np.load(tmp_path / f"p{pid}.npz")
         for f in FIELDS:
             assert np.array_equal(got[f], getattr(whole, f)), (pid, f)
+
+
+def test_importing_the_packages_leaves_the_jax_backend_uninitialised():
+    """jax.distributed.initialize() must still be possible after `import crowdsim` (the env,
+    whose gymnax import starts the backend, is imported on first use)."""
+    script = ("import crowdsim, crowdsim.distributed, crowdsim.rollout\n"
+              "import jax._src.xla_bridge as xb\n"
+              "print('BACKENDS', sorted(xb._backends))\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         env=dict(os.environ, JAX_PLATFORMS="cpu"), timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "BACKENDS []" in out.stdout, out.stdout

@@ -58,7 +58,8 @@ def _drive(state, policy, n, params=PARAMS, key=0):
     (reward, terminated, truncated, info without observations) and the final state."""
 
     def body(st, k):
-        _, st2, r, te, tr, info = ENV.step_env(k, st, policy(st), params)
+        _, st2, r, te, info = ENV.step_env(k, st, policy(st), params)
+        tr = info["truncated"]
         info = {k_: v for k_, v in info.items() if k_ != "final_observation"}
         return st2, (r, te, tr, info)
 
@@ -124,7 +125,7 @@ def test_collision_terminates_and_auto_resets():
     assert fin[0, 27:37, 13:17].all() and np.count_nonzero(fin[1]) == 1
     assert float(info["final_observation"].speed) == pytest.approx(8.2)
     # step_env does not reset
-    _, s3, _, te3, _, _ = STEP_ENV(key, s, jnp.int32(3), PARAMS)
+    _, s3, _, te3, _ = STEP_ENV(key, s, jnp.int32(3), PARAMS)
     assert bool(te3) and int(s3.time) == 1
 
 

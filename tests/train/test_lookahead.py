@@ -47,7 +47,7 @@ def _reference_slack(state, action, naive, keep_margin, lp=LP):
     worst, st = np.inf, state
     for t in range(n):
         a = action if t < LP.commit * LP.action_repeat else 0
-        _, st, _, _, _, info = step(jax.random.key(0), st, jnp.int32(a), params)
+        _, st, *_, info = step(jax.random.key(0), st, jnp.int32(a), params)
         c, s = float(np.cos(st.car.yaw)), float(np.sin(st.car.yaw))
         d = np.asarray(st.peds.pos, np.float64) - np.asarray(st.car.pos, np.float64)
         local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
