@@ -7,7 +7,7 @@ per benchmark: sizes, figures, baseline, ratio, targets met or missed) and
 ``benchmarks/results.md`` (the table), both atomically.
 
 Sizes: the default finishes in about 10-15 minutes on a 2-core CPU; ``--quick`` in about 3;
-``--full`` uses the sizes of the issue (147 traversals x 100 runs, the experiment at 100 runs).
+``--full`` uses the full sizes (147 traversals x 100 runs, the experiment at 100 runs).
 
 Run: .venv/bin/python benchmarks/run_all.py [--quick | --full] [--only sim env bn train eval]
 """
@@ -285,7 +285,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     size = ap.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true", help="small sizes, about 3 minutes")
-    size.add_argument("--full", action="store_true", help="the issue's sizes (long)")
+    size.add_argument("--full", action="store_true", help="147 traversals x 100 runs (long)")
     ap.add_argument("--only", nargs="+", choices=ORDER, default=list(ORDER))
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks",
                     help="folder for results.json and results.md")

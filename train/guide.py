@@ -2,7 +2,7 @@
 
 Why: uniformly random throttles brake on average, and a biased random driver drives into the
 crowd, so neither shows the learner a crossing; Q-learning then settles on standing still
-(see train/data/README.md). With ``TrainConfig.guide_prob = p`` an exploratory action is this
+(see docs/experiments.md). With ``TrainConfig.guide_prob = p`` an exploratory action is this
 driver's with probability p (otherwise uniformly random), so the replay holds crossings that
 the off-policy Double DQN target can learn from. With ``TrainConfig.imitation_weight > 0`` its
 action in every stored state is also kept as a label for a large-margin imitation loss
@@ -19,7 +19,7 @@ side, and just in front of the bumper (``close_m``) also runs straight along the
 pedestrians just ahead of the bumper). Since it brakes for anybody in the corridor within
 ``predict_s``, whether or not the gap would still be open when the car gets there, its
 successes are fewer than the look-ahead guide's (:mod:`train.lookahead`); its figures and the
-settings compared are in train/data/README.md.
+settings compared are in docs/experiments.md.
 """
 
 from __future__ import annotations

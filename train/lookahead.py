@@ -45,7 +45,7 @@ clearance at every speed (``margin_above_mps = 0``) and creep near pedestrians (
 > 0) are easier for a grid-only learner to follow than ones that pass walking pedestrians
 with centimetres to spare at low speed or count on the keep-off rule (``"exact"``, which drives
 through gaps that close as the car passes); the defaults here are not those of the shipped
-teacher. The settings compared, with their figures, are in train/data/README.md.
+teacher. The settings compared, with their figures, are in docs/experiments.md.
 
 With ``commit = 2`` a chosen action is clear even when the brake comes one decision late, the
 learner's typical error. Since a standing car is never walked into and the exact roll-out of
