@@ -10,6 +10,8 @@ from train.lookahead import LookaheadParams, clearance, horizon_frames, lookahea
 
 ENV, PARAMS = crowdsim.make("intersection-3way")
 LP = LookaheadParams()  # commit 2 decisions of 3 frames; 0.5 m + 0.3 s x speed above 2 m/s
+STEP_ENV = jax.jit(ENV.step_env)
+CLEARANCE = jax.jit(clearance, static_argnums=(0,))
 
 
 def _standing_ped_ahead(gap_m, speed_mps):
@@ -43,7 +45,7 @@ def _reference_slack(state, action, naive, keep_margin, lp=LP):
     vp = PARAMS.sim.vehicle
     params = PARAMS.replace(avoid_car=False) if naive else PARAMS
     n = horizon_frames(LP, vp, PARAMS.sim.fps)
-    step = jax.jit(ENV.step_env)
+    step = STEP_ENV
     worst, st = np.inf, state
     for t in range(n):
         a = action if t < LP.commit * LP.action_repeat else 0
@@ -74,8 +76,9 @@ def test_clearance_matches_a_frame_by_frame_reference(action, model, corridor):
     st = st.replace(car=st.car.replace(speed=jnp.float32(6.0)))
     # Run 40 frames of full throttle first so that pedestrians are about, then compare.
     for _ in range(40):
-        _, st, *_ = jax.jit(ENV.step_env)(jax.random.key(0), st, jnp.int32(3), PARAMS)
-    exact, naive = jax.jit(clearance, static_argnums=(0, 4))(ENV, st, PARAMS, action, lp)
+        _, st, *_ = STEP_ENV(jax.random.key(0), st, jnp.int32(3), PARAMS)
+    # lp's numbers are traced (one compiled program per model, not per case)
+    exact, naive = CLEARANCE(ENV, st, PARAMS, action, lp)
     # "both": contact in the exact roll-out, the clearance in the naive one; "exact": the
     # clearance in the exact roll-out, no naive one (inf).
     want_exact = _reference_slack(st, action, naive=False, keep_margin=model == "exact", lp=lp)

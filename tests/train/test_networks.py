@@ -36,13 +36,14 @@ def test_q_network_shapes_and_batch_independence(name):
     net = make_network(name)
     grid = jax.random.uniform(jax.random.key(0), (5, 3, 40, 30))
     obs = Observation(grid=grid, speed=jnp.linspace(0, 10, 5))
-    p = net.init(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
-    q = net.apply(p, obs)
+    p = jax.jit(net.init)(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
+    apply = jax.jit(net.apply)
+    q = apply(p, obs)
     assert q.shape == (5, 4) and q.dtype == jnp.float32
-    q2 = net.apply(p, jax.tree.map(lambda x: x[2], obs))
+    q2 = apply(p, jax.tree.map(lambda x: x[2], obs))
     np.testing.assert_allclose(np.asarray(q2), np.asarray(q[2]), rtol=1e-5, atol=1e-6)
     # The ego speed is an input: changing it changes the Q-values.
-    q3 = net.apply(p, obs.replace(speed=obs.speed + 3.0))
+    q3 = apply(p, obs.replace(speed=obs.speed + 3.0))
     assert not np.allclose(np.asarray(q3), np.asarray(q))
 
 

@@ -30,8 +30,14 @@ SHIELD = Shield(lookahead=LookaheadParams(margin_m=0.1, margin_s=0.15, margin_ab
                                           creep=4.0))
 
 
+MAX_PLACED = 40
+_decode = jax.jit(lambda grid: decode_grid(grid, SHIELD_GRID, FOOTPRINT, 64))
+_placed_grid = jax.jit(lambda car, yaw, pos, vel, active: ego_grid(
+    car, yaw, jnp.float32(3.0), pos, vel, vel, active, SHIELD_GRID, FOOTPRINT).grid)
+
+
 @settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 40))
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, MAX_PLACED))
 def test_decoding_gives_back_every_pedestrian_alone_in_its_cell(seed, n):
     """NumPy reference: positions and velocities of pedestrians placed at random in the ROI
     (each in its own cell, outside the ego footprint) come back to float32 rounding."""
@@ -48,10 +54,12 @@ def test_decoding_gives_back_every_pedestrian_alone_in_its_cell(seed, n):
     world = car + local @ rot.T
     vel_local = rng.uniform(-1.8, 1.8, (len(r), 2))
     vel = vel_local @ rot.T
-    obs = ego_grid(jnp.asarray(car, jnp.float32), jnp.float32(yaw), jnp.float32(3.0),
-                   jnp.asarray(world, jnp.float32), jnp.asarray(vel, jnp.float32),
-                   jnp.asarray(vel, jnp.float32), jnp.ones(len(r), bool), cfg, FOOTPRINT)
-    seen = decode_grid(obs.grid, cfg, FOOTPRINT, 64)
+    pad = ((0, MAX_PLACED - len(r)), (0, 0))  # one compiled program for every n
+    vel_p = jnp.asarray(np.pad(vel, pad), jnp.float32)
+    grid = _placed_grid(jnp.asarray(car, jnp.float32), jnp.float32(yaw),
+                        jnp.asarray(np.pad(world, pad), jnp.float32), vel_p,
+                        jnp.arange(MAX_PLACED) < len(r))
+    seen = _decode(grid)
     assert int(seen.valid.sum()) == len(r)
     got_pos = np.asarray(seen.pos)[np.asarray(seen.valid)]
     got_vel = np.asarray(seen.vel)[np.asarray(seen.valid)]
@@ -193,19 +201,16 @@ def test_training_behind_the_shield_stores_its_answers_and_exports_it(tmp_path):
     base = dict(network="light", num_envs=2, total_steps=120, chunk_steps=120, buffer_size=120,
                 learning_starts=16, batch_size=8, action_repeat=3, obs_subcell=True,
                 obs_velocity=True, eps_start=1.0, eps_end=1.0, explore_probs="0,0,0,1")
-    stored = {}
-    for shield in (False, True):
-        tr = make_train(TrainConfig(**base, shield=shield))
-        state, _ = jax.jit(tr.run_chunk)(tr.init(jax.random.key(5)))
-        stored[shield] = np.asarray(state.replay.storage.action)
-    assert np.all(stored[False] == 3)
-    assert np.any(stored[True] < 3)
+    tr = make_train(TrainConfig(**base, shield=False))
+    state, _ = jax.jit(tr.run_chunk)(tr.init(jax.random.key(5)))
+    assert np.all(np.asarray(state.replay.storage.action) == 3)
     from train.controller import load_controller
     from train.run import run
 
-    small = {**base, "total_steps": 24, "chunk_steps": 24, "buffer_size": 24}
-    run(TrainConfig(**small, shield=True, checkpoint_every_chunks=1, act_q_tolerance=0.25),
-        tmp_path / "run", make_figure=False)
+    # behind the shield (one run, which also exports the controllers)
+    state, _ = run(TrainConfig(**base, shield=True, checkpoint_every_chunks=1,
+                               act_q_tolerance=0.25), tmp_path / "run", make_figure=False)
+    assert np.any(np.asarray(state.replay.storage.action) < 3)
     ctrl = load_controller(tmp_path / "run" / "controller.msgpack")
     assert ctrl.shield is not None and ctrl.shield.lookahead.margin_s == 0.1
     assert ctrl.q_tolerance == 0.25  # the acting rule it trained with travels with it
