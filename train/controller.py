@@ -198,6 +198,8 @@ def load_controller(path: str | Path | None = None) -> Controller:
 
     shape = tuple(meta.get("grid_shape", (3, 40, 30)))
     dummy = Observation(grid=jnp.zeros(shape, jnp.float32), speed=jnp.zeros((), jnp.float32))
-    template = network.init(jax.random.key(0), dummy)
+    # Only the tree's structure is needed: shapes, no initialisation to compute or compile.
+    template = jax.eval_shape(network.init, jax.random.key(0), dummy)
     params = serialization.from_bytes(template, path.read_bytes())
+    params = jax.tree.map(jnp.asarray, params)
     return Controller(network_name=name, params=params, meta=meta)

@@ -32,7 +32,8 @@ def _reference(q: np.ndarray, tol: float) -> np.ndarray:
 
 @settings(max_examples=60, deadline=None)
 @given(q=arrays(np.float32, st.tuples(st.integers(1, 5), st.just(4)),
-                elements=st.floats(-5, 5, width=32)),
+                # XLA on the CPU flushes subnormals to zero (1e-45 == 0 there, not in NumPy)
+                elements=st.floats(-5, 5, width=32, allow_subnormal=False)),
        tol=st.sampled_from([0.0, 0.1, 0.5, 1.2, 10.0]))
 def test_fastest_within_matches_a_numpy_reference(q, tol):
     got = np.asarray(fastest_within(jnp.asarray(q), tol))

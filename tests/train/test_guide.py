@@ -74,9 +74,10 @@ def test_trainer_stores_the_guides_labels_only_when_asked():
     assert (g.gap_m, g.predict_s, g.creep) == (2.5, 0.75, GuideParams().creep)
     for weight, want_labels in ((1.0, True), (0.0, False)):
         tr = make_train(TrainConfig(**base, imitation_weight=weight))
-        state = tr.init(jax.random.key(3))
+        state = jax.jit(tr.init)(jax.random.key(3))
         env, params = make_env(TrainConfig(**base))
-        expect = np.asarray(jax.vmap(env_guide, (0, None, None))(state.env_state, params, g))
+        guide = jax.jit(jax.vmap(lambda s, p: env_guide(s, p, g), (0, None)))
+        expect = np.asarray(guide(state.env_state, params))
         after, _ = jax.jit(tr.run_chunk)(state)
         stored = np.asarray(after.replay.storage.guide_action[:3])
         if want_labels:

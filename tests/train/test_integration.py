@@ -79,10 +79,10 @@ def test_controller_action_repeat_meta_and_evaluation(tmp_path):
     key = jax.random.fold_in(jax.random.key(5), 0)
     k_reset, k_loop = jax.random.split(key)
     o, s = wrapped.reset(k_reset, params)
-    step = jax.jit(wrapped.step)
+    step, act = jax.jit(wrapped.step), jax.jit(ctrl.act)
     for k in jax.random.split(k_loop, 225):
         _, k_step = jax.random.split(k)
-        o, s, _, _, _, info = step(k_step, s, ctrl.act(o), params)
+        o, s, _, _, _, info = step(k_step, s, act(o), params)
         if bool(info["done"]):
             break
     assert bool(info["done"])

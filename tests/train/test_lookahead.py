@@ -164,9 +164,10 @@ def test_config_reaches_the_guide_and_the_trainer_stores_its_labels():
             lp.creep, lp.model, lp.fast, lp.corridor_m) == (3, 3, 1.5, 0.2, 0.5, 3.0, "exact",
                                                             LP.fast, 0.4)
     tr = make_train(cfg)
-    state = tr.init(jax.random.key(3))
+    state = jax.jit(tr.init)(jax.random.key(3))
     env, params = make_env(cfg)
-    expect = np.asarray(jax.vmap(make_guide(cfg, env), (0, None))(state.env_state, params))
+    expect = np.asarray(jax.jit(jax.vmap(make_guide(cfg, env), (0, None)))(state.env_state,
+                                                                            params))
     after, _ = jax.jit(tr.run_chunk)(state)
     np.testing.assert_array_equal(np.asarray(after.replay.storage.guide_action[:3]), expect)
 

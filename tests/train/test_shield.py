@@ -119,9 +119,10 @@ def _busy_state(seed, at_least=3):
     pedestrians."""
     _, s = ENV.reset(jax.random.key(seed), PARAMS)
     step = jax.jit(ENV.step_env)
+    grid_of = jax.jit(lambda s: ENV.get_obs(s, PARAMS).grid)
     for _ in range(600):
         _, s, *_ = step(jax.random.key(0), s, jnp.int32(2), PARAMS)
-        seen = decode_grid(ENV.get_obs(s, PARAMS).grid, SHIELD_GRID, FOOTPRINT, 64)
+        seen = _decode(grid_of(s))
         if int(seen.valid.sum()) >= at_least:
             return s
     raise AssertionError(f"seed {seed}: the grid never showed {at_least} pedestrians")
