@@ -183,14 +183,19 @@ def test_observe_reads_walking_direction_from_the_state():
 SUB = ObsConfig(subcell=True)
 
 
+_PAD = 8  # pedestrians padded to this many (inactive) slots: one compiled grid for every n
+_standing_grid = jax.jit(lambda origin, yaw, pos, active: ego_grid(
+    origin, yaw, jnp.float32(3.0), pos, jnp.zeros_like(pos), jnp.zeros_like(pos), active, SUB,
+    FOOT).grid)
+
+
 def _subcell_grid(local, yaw=0.4, origin=(1.0, 2.0)):
     n = len(local)
-    obs = ego_grid(
-        jnp.asarray(origin, jnp.float32), jnp.float32(yaw), jnp.float32(3.0),
-        jnp.asarray(_world(local, yaw, origin), jnp.float32), jnp.zeros((n, 2), jnp.float32),
-        jnp.zeros((n, 2), jnp.float32), jnp.ones(n, bool), SUB, FOOT,
-    )
-    return np.asarray(obs.grid)
+    world = np.zeros((max(_PAD, n), 2))
+    world[:n] = _world(local, yaw, origin)
+    grid = _standing_grid(jnp.asarray(origin, jnp.float32), jnp.float32(yaw),
+                          jnp.asarray(world, jnp.float32), jnp.arange(len(world)) < n)
+    return np.asarray(grid)
 
 
 def test_subcell_layers_by_hand():

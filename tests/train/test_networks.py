@@ -15,10 +15,10 @@ from train.networks import Conv, avg_pool, make_network
 def test_conv_equals_flax_conv(stride, hw):
     x = jax.random.normal(jax.random.key(0), (2, *hw, 3))
     ours = Conv(5, 3, stride)
-    p = ours.init(jax.random.key(1), x)
+    p = jax.jit(ours.init)(jax.random.key(1), x)
     ref = nn.Conv(5, (3, 3), strides=(stride, stride), padding="SAME")
-    got = ours.apply(p, x)
-    want = ref.apply({"params": p["params"]}, x)  # same parameter names and layout
+    got = jax.jit(ours.apply)(p, x)
+    want = jax.jit(ref.apply)({"params": p["params"]}, x)  # same parameter names and layout
     assert got.shape == want.shape
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
 
@@ -26,9 +26,10 @@ def test_conv_equals_flax_conv(stride, hw):
 @pytest.mark.parametrize("k, stride, hw", [(5, 3, (40, 30)), (5, 3, (5, 4)), (3, 2, (7, 9))])
 def test_avg_pool_equals_flax(k, stride, hw):
     x = jax.random.normal(jax.random.key(0), (2, *hw, 4))
-    want = nn.avg_pool(x, (k, k), strides=(stride, stride), padding="SAME")
-    np.testing.assert_allclose(np.asarray(avg_pool(x, k, stride)), np.asarray(want), rtol=1e-6,
-                               atol=1e-6)
+    want = jax.jit(lambda x: nn.avg_pool(x, (k, k), strides=(stride, stride),
+                                         padding="SAME"))(x)
+    got = jax.jit(lambda x: avg_pool(x, k, stride))(x)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["paper", "light"])
