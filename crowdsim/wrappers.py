@@ -36,10 +36,9 @@ class ArrayObservationWrapper(GymnaxWrapper):
     def observation_space(self, params=None) -> spaces.Box:
         space = self._env.observation_space(params)
         grid, speed = space.spaces["grid"], space.spaces["speed"]
-        low = jnp.concatenate([jnp.ravel(grid.low), jnp.ravel(jnp.asarray(speed.low))[:1]])
-        high = jnp.concatenate([jnp.ravel(grid.high), jnp.ravel(jnp.asarray(speed.high))[:1]])
-        return spaces.Box(low.astype(jnp.float32), high.astype(jnp.float32), low.shape,
-                          jnp.float32)
+        low = jnp.append(jnp.ravel(grid.low), jnp.float32(speed.low))
+        high = jnp.append(jnp.ravel(grid.high), jnp.float32(speed.high))
+        return spaces.Box(low, high, low.shape, jnp.float32)
 
     def reset(self, key, params=None):
         obs, state = self._env.reset(key, params)
