@@ -36,7 +36,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 import crowdsim  # noqa: E402
 from crowdsim.atomic import write_text  # noqa: E402
-from crowdsim.numpy_baseline import destination_index, to_local  # noqa: E402
+from crowdsim.numpy_baseline import (  # noqa: E402
+    NumpyRun,
+    destination_index,
+    pedestrian_step,
+    run_from,
+    to_local,
+    vehicle_step,
+)
 
 F32 = np.float32
 THROTTLE = np.array(crowdsim.ACTION_THROTTLE, F32)
@@ -46,20 +53,24 @@ THROTTLE = np.array(crowdsim.ACTION_THROTTLE, F32)
 # (b) The env in plain NumPy.
 # --------------------------------------------------------------------------------------------
 class NumpyEnv:
-    """One intersection env, float32 NumPy, same model as crowdsim.env (no auto-reset)."""
+    """One env, float32 NumPy, same model as crowdsim.env (no auto-reset): the car and the
+    walkers of crowdsim.numpy_baseline, the reward and grid written out below."""
 
     def __init__(self, params, seed: int = 0):
+        scene = params.scene
+        self.route = {k: np.asarray(v) for k, v in {
+            "xy": scene.route.xy, "n": scene.route.n, "spacing_m": scene.route.spacing_m,
+            "length_m": scene.route.length_m, "advisory_speed": scene.route.advisory_speed,
+        }.items()}
         self.p = {k: np.asarray(v) for k, v in {
-            "route_xy": params.route.xy, "route_n": params.route.n,
-            "spacing": params.route.spacing_m, "length": params.route.length_m,
-            "points": params.points, "n_points": params.n_points,
-            "n_spawn": params.n_spawn_points, "arrival": params.slot_arrival_step,
+            "points": scene.points, "n_points": scene.n_points, "roads": scene.roads,
+            "n_spawn": scene.n_spawn_points, "arrival": scene.slot_arrival_step,
             "max_steps": params.max_steps_in_episode,
         }.items()}
-        self.vp, self.rp, self.cfg = params.sim.vehicle, params.reward, params.obs
+        self.sim, self.rp, self.cfg = params.sim, params.reward, params.obs
+        self.vp = params.sim.vehicle
         self.dt = F32(1.0 / params.sim.fps)
-        self.margin = F32(params.avoid_margin_m)
-        self.lo_hi = (int(params.n_initial_min), int(params.n_initial_max))
+        self.lo_hi = (int(scene.n_initial_min), int(scene.n_initial_max))
         self.footprint = crowdsim.observation.footprint_mask(
             self.cfg, self.vp.length_m, self.vp.width_m)
         self.rng = np.random.default_rng(seed)
@@ -75,104 +86,45 @@ class NumpyEnv:
         start = rng.integers(0, p["n_spawn"][group])
         seed = rng.integers(0, 2**32, n, dtype=np.uint32)
         leg = np.zeros(n, np.uint32)
-        xy = p["route_xy"]
+        xy = self.route["xy"]
         d = xy[1] - xy[0]
-        self.set_state(dict(
+        self.run = NumpyRun(
             car_pos=xy[0].astype(F32), car_yaw=F32(np.arctan2(d[1], d[0])), car_speed=F32(0),
             car_seg=0, car_progress=F32(0), arrived=False,
-            pos=p["points"][group, start].astype(F32),
-            dest=p["points"][group, destination_index(seed, leg, p["n_points"][group])].astype(F32),
-            speed=rng.uniform(0.2, 1.8, n).astype(F32), group=group, leg=leg, seed=seed,
-            present=present, active=present & initial, waiting=np.zeros(n, bool), time=0,
-        ))
+            ped_pos=p["points"][group, start].astype(F32),
+            ped_dest=p["points"][group, destination_index(seed, leg, p["n_points"][group])]
+            .astype(F32),
+            ped_speed=rng.uniform(0.2, 1.8, n).astype(F32), ped_active=present & initial,
+            ped_group=group, ped_leg=leg, ped_seed=seed, ped_waiting=np.zeros(n, bool),
+            ped_wait_s=np.zeros(n, F32), ped_present=present,
+            ped_appear_frame=p["arrival"].astype(np.int32),
+        )
+        self.time = 0
         return self.observe()
-
-    def set_state(self, s: dict):
-        self.s = dict(s)
-
-    def _car_step(self, throttle):
-        s, vp, xy, dt = self.s, self.vp, self.p["route_xy"], self.dt
-        if s["arrived"]:
-            s["car_speed"] = F32(0)
-            return
-        accel = throttle * F32(vp.accel_max) if throttle >= 0 else throttle * F32(vp.brake_max)
-        v = F32(np.clip(s["car_speed"] + accel * dt, 0.0, vp.max_speed))
-        look = F32(np.clip(2.0 + 0.6 * v, 3.0, 12.0))
-        n = int(self.p["route_n"])
-        ti = min(s["car_seg"] + 1 + int(np.ceil(look)), n - 1)
-        tgt = to_local(xy[ti], s["car_pos"], s["car_yaw"])
-        dist = max(F32(np.sqrt(np.sum(tgt * tgt))), F32(1e-3))
-        alpha = np.arctan2(tgt[1], tgt[0])
-        steer = np.clip(np.arctan2(F32(2.0 * vp.wheelbase_m) * np.sin(alpha), dist),
-                        -vp.max_steer_rad, vp.max_steer_rad)
-        yaw = F32(s["car_yaw"] + v / F32(vp.wheelbase_m) * np.tan(steer) * dt)
-        pos = (s["car_pos"] + v * dt * np.array([np.cos(yaw), np.sin(yaw)], F32)).astype(F32)
-        idx = np.minimum(s["car_seg"] + np.arange(6), n - 2)
-        a = xy[idx]
-        ab = xy[idx + 1] - a
-        t = np.clip(np.sum((pos - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), F32(1e-9)), 0, 1)
-        gap = pos - (a + t[:, None] * ab)
-        best = int(np.argmin(np.sum(gap * gap, -1)))
-        seg = max(int(idx[best]), s["car_seg"])
-        prog = max(s["car_progress"], F32((F32(seg) + F32(t[best])) * self.p["spacing"]))
-        s.update(car_pos=pos, car_yaw=yaw, car_speed=v, car_seg=seg, car_progress=prog,
-                 arrived=bool(prog >= self.p["length"] - F32(0.5)))
 
     def step(self, action: int):
         """(grid, speed), reward, terminated, truncated, info (outcome of the episode)."""
-        s, p, vp, rp, dt = self.s, self.p, self.vp, self.rp, self.dt
-        prev_speed, prev_progress = s["car_speed"], s["car_progress"]
-        self._car_step(THROTTLE[action])
-        old_pos, old_leg, act = s["pos"], s["leg"], s["active"]
-        n_grp = p["n_points"][s["group"]]
-        delta = s["dest"] - old_pos
-        dist = np.sqrt(np.sum(delta * delta, -1))
-        reach = s["speed"] * dt
-        arrived = dist <= reach
-        frac = np.where(arrived, F32(1), reach / np.maximum(dist, F32(1e-6)))
-        moved = np.where(act[:, None], old_pos + delta * frac[:, None], old_pos)
-        leg = np.where(act, old_leg + arrived.astype(np.uint32), old_leg)
-        nxt = p["points"][s["group"], destination_index(s["seed"], leg, n_grp)]
-        dest = np.where((arrived & act)[:, None], nxt, s["dest"])
-        # keep off the car
-        reach_m = F32(0.3) + self.margin
-        hl, hw = F32(0.5 * vp.length_m) + reach_m, F32(0.5 * vp.width_m) + reach_m
-
-        def near(q):
-            lo = to_local(q, s["car_pos"], s["car_yaw"])
-            return (np.abs(lo[:, 0]) <= hl) & (np.abs(lo[:, 1]) <= hw)
-
-        blocked = near(moved) & ~near(old_pos) & act
-        leg = leg + blocked.astype(np.uint32)
-        turn = p["points"][s["group"], destination_index(s["seed"], leg, n_grp)]
-        moved = np.where(blocked[:, None], old_pos, moved)
-        dest = np.where(blocked[:, None], turn, dest)
-        # exits, arrivals
-        left = act & arrived & ~blocked & (destination_index(s["seed"], old_leg, n_grp)
-                                           >= p["n_spawn"][s["group"]])
-        s["present"] = s["present"] & ~left
-        s["time"] += 1
-        s.update(pos=moved.astype(F32), dest=dest.astype(F32), leg=leg, waiting=blocked,
-                 active=s["present"] & (p["arrival"] <= s["time"]))
-        # contact, reward
-        act = s["active"]
-        lo = to_local(s["pos"], s["car_pos"], s["car_yaw"])
-        dx = np.maximum(np.abs(lo[:, 0]) - F32(0.5 * vp.length_m), F32(0))
-        dy = np.maximum(np.abs(lo[:, 1]) - F32(0.5 * vp.width_m), F32(0))
-        gap = np.where(act, np.sqrt(dx * dx + dy * dy) - F32(0.3), np.inf)
+        run, p, vp, rp = self.run, self.p, self.vp, self.rp
+        prev_speed, prev_progress = run.car_speed, run.car_progress
+        vehicle_step(run, THROTTLE[action], self.route, vp, self.dt)
+        self.time += 1
+        gap = pedestrian_step(run, p["points"], p["n_points"], p["n_spawn"], p["roads"],
+                              self.dt, self.sim, self.time)
         collision = bool(gap.min(initial=np.inf) <= 0)
+        act = run.ped_active
+        lo = to_local(run.ped_pos, run.car_pos, run.car_yaw)
         bx = lo[:, 0] - F32(0.5 * vp.length_m)
         d_l = min(np.min(np.where(act, np.hypot(bx, lo[:, 1] - F32(0.5 * vp.width_m)), np.inf),
                          initial=np.inf), rp.d2)
         d_r = min(np.min(np.where(act, np.hypot(bx, lo[:, 1] + F32(0.5 * vp.width_m)), np.inf),
                          initial=np.inf), rp.d2)
-        v, d = s["car_speed"], min(d_l, d_r)
+        v, d = run.car_speed, min(d_l, d_r)
         if collision:
             r = rp.r5
         elif v > rp.v2:
             r = rp.r3
         elif d > rp.d1:
-            r = rp.r1 * (s["car_progress"] - prev_progress) + rp.r2 * v / rp.v2
+            r = rp.r1 * (run.car_progress - prev_progress) + rp.r2 * v / rp.v2
         elif d <= rp.d3 and v > 0:
             r = rp.r6
         elif v < prev_speed and prev_speed > rp.v1:
@@ -181,47 +133,34 @@ class NumpyEnv:
             r = rp.r7
         else:
             r = 0.0
-        terminated = collision or s["arrived"]
-        truncated = (s["time"] >= int(p["max_steps"])) and not terminated
-        info = {"collision": collision, "goal": s["arrived"]}
+        terminated = collision or run.arrived
+        truncated = (self.time >= int(p["max_steps"])) and not terminated
+        info = {"collision": collision, "goal": run.arrived}
         return self.observe(), F32(r), terminated, truncated, info
 
     def observe(self):
         """(grid f32[3, 40, 30], speed): the same grid as crowdsim.observation."""
-        s, cfg = self.s, self.cfg
+        run, cfg = self.run, self.cfg
         grid = np.zeros((3, cfg.n_rows, cfg.n_cols), F32)
         grid[0] = self.footprint
-        lo = to_local(s["pos"], s["car_pos"], s["car_yaw"])
+        lo = to_local(run.ped_pos, run.car_pos, run.car_yaw)
         row = np.floor((F32(cfg.ahead_m) - lo[:, 0]) / F32(cfg.cell_m)).astype(np.int64)
         col = np.floor((F32(0.5 * cfg.width_m) - lo[:, 1]) / F32(cfg.cell_m)).astype(np.int64)
-        ok = s["active"] & (row >= 0) & (row < cfg.n_rows) & (col >= 0) & (col < cfg.n_cols)
+        ok = run.ped_active & (row >= 0) & (row < cfg.n_rows) & (col >= 0) & (col < cfg.n_cols)
         idx = np.flatnonzero(ok)[::-1]  # reversed: the lowest slot is written last, and wins
-        delta = s["dest"] - s["pos"]
+        delta = run.ped_dest - run.ped_pos
         dist = np.sqrt(np.sum(delta * delta, -1, keepdims=True))
-        moving = (~s["waiting"] & (dist[:, 0] > 1e-6))[:, None]
-        vel = np.where(moving, delta / np.maximum(dist, F32(1e-6)) * s["speed"][:, None], 0)
-        ego = s["car_speed"] * np.array([np.cos(s["car_yaw"]), np.sin(s["car_yaw"])], F32)
+        moving = (~run.ped_waiting & (dist[:, 0] > 1e-6))[:, None]
+        vel = np.where(moving, delta / np.maximum(dist, F32(1e-6)) * run.ped_speed[:, None], 0)
+        ego = run.car_speed * np.array([np.cos(run.car_yaw), np.sin(run.car_yaw)], F32)
         rel = np.sqrt(np.sum((vel - ego) ** 2, -1))
-        dl = to_local(delta, np.zeros(2, F32), s["car_yaw"])  # walking direction, ego frame
+        dl = to_local(delta, np.zeros(2, F32), run.car_yaw)  # walking direction, ego frame
         head = np.rad2deg(np.arctan2(dl[:, 1], dl[:, 0]))
         r, c = row[idx], col[idx]
         grid[0, r, c] = 1.0
         grid[1, r, c] = rel[idx]
         grid[2, r, c] = head[idx]
-        return grid, s["car_speed"]
-
-
-def numpy_state_of(state) -> dict:
-    """The NumPy env's state dict of a JAX EnvState (one env)."""
-    car, peds = state.car, state.peds
-    return dict(
-        car_pos=np.asarray(car.pos), car_yaw=F32(car.yaw), car_speed=F32(car.speed),
-        car_seg=int(car.seg), car_progress=F32(car.progress_m), arrived=bool(car.arrived),
-        pos=np.asarray(peds.pos), dest=np.asarray(peds.dest), speed=np.asarray(peds.speed),
-        group=np.asarray(peds.group).astype(np.int64), leg=np.asarray(peds.leg),
-        seed=np.asarray(peds.seed), present=np.asarray(state.present),
-        active=np.asarray(peds.active), waiting=np.asarray(peds.waiting), time=int(state.time),
-    )
+        return grid, run.car_speed
 
 
 def check_same_model(env, params, n_steps: int = 300) -> dict:
@@ -230,7 +169,7 @@ def check_same_model(env, params, n_steps: int = 300) -> dict:
     # start 30 m along the path, close to the crowd, so the grids hold pedestrians
     st = st.replace(car=st.car.replace(pos=params.route.xy[30], seg=jnp.int32(30)))
     ref = NumpyEnv(params)
-    ref.set_state(numpy_state_of(st))
+    ref.run, ref.time = run_from(st.car, st.peds), int(st.time)
     step = jax.jit(env.step_env)
     rng = np.random.default_rng(0)
     worst = {"car_pos_m": 0.0, "ped_pos_m": 0.0, "reward": 0.0, "grid": 0.0,  # max |diff|
@@ -242,9 +181,9 @@ def check_same_model(env, params, n_steps: int = 300) -> dict:
         tr = info["truncated"]
         (grid, _), r_np, te_np, tr_np, _ = ref.step(a)
         worst["car_pos_m"] = max(worst["car_pos_m"],
-                                 float(np.abs(np.asarray(st.car.pos) - ref.s["car_pos"]).max()))
+                                 float(np.abs(np.asarray(st.car.pos) - ref.run.car_pos).max()))
         worst["ped_pos_m"] = max(worst["ped_pos_m"],
-                                 float(np.abs(np.asarray(st.peds.pos) - ref.s["pos"]).max()))
+                                 float(np.abs(np.asarray(st.peds.pos) - ref.run.ped_pos).max()))
         worst["reward"] = max(worst["reward"], abs(float(r) - float(r_np)))
         worst["grid"] = max(worst["grid"], float(np.abs(np.asarray(obs.grid) - grid).max()))
         worst["grids_with_pedestrians"] += int(np.asarray(obs.grid)[1].any())

@@ -75,21 +75,15 @@ def bench_numpy(town, res, n_sample: int) -> dict:
     for flat in picks:
         t, r = divmod(int(flat), res.n_pedestrians.shape[1])
         key = rollout.run_keys(jax.random.key(0), np.array([t]), np.array([r]))[0]
-        car, peds, route = rollout.init_run(
+        car, peds, scene = rollout.init_run(
             key, grid.path_idx[t], grid.day_idx[t], grid.time_idx[t], world
         )
-        run = numpy_baseline.NumpyRun(
-            car_pos=np.asarray(car.pos), car_yaw=np.float32(car.yaw),
-            car_speed=np.float32(0.0), car_seg=0, car_progress=np.float32(0.0), arrived=False,
-            ped_pos=np.asarray(peds.pos), ped_dest=np.asarray(peds.dest),
-            ped_speed=np.asarray(peds.speed), ped_active=np.asarray(peds.active),
-            ped_group=np.asarray(peds.group).astype(np.int64), ped_leg=np.asarray(peds.leg),
-            ped_seed=np.asarray(peds.seed), ped_waiting=np.asarray(peds.waiting),
-        )
-        np_route = {k: np.asarray(v) for k, v in dataclasses.asdict(route).items()}
+        run = numpy_baseline.run_from(car, peds)
+        np_route = {k: np.asarray(v) for k, v in dataclasses.asdict(scene.route).items()}
         t0 = time.perf_counter()
         out = numpy_baseline.run_traversal(
-            run, np_route, np.asarray(world.points), np.asarray(world.n_points), config, n_seconds
+            run, np_route, np.asarray(world.points), np.asarray(world.n_points),
+            np.asarray(world.roads), config, n_seconds,
         )
         wall += time.perf_counter() - t0
         steps += int(round(out["duration_s"] * config.fps)) * out["n_pedestrians"]

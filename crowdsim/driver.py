@@ -40,7 +40,10 @@ class RuleDriverParams:
     """Parameters of the time-to-collision rule (metres, seconds, m/s)."""
 
     cruise_speed: float = 8.0  # below the 10 m/s limit
-    corridor_margin_m: float = 1.2  # beyond the car's half width, each side
+    # Beyond the car's half width, each side. Less than the 0.75 m between the car's side (in
+    # its lane centre) and the kerb: a walker standing at the kerb, waiting for the car to pass
+    # (pedestrians.WalkerParams), is not in its way, or car and walker would wait for each other.
+    corridor_margin_m: float = 0.5
     lookahead_m: float = 30.0
     predict_s: float = 1.0  # also look at where each pedestrian will be this much later
     ttc_brake_s: float = 2.0

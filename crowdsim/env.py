@@ -34,12 +34,16 @@ Auto-reset
     ``mean_closest_distance_m`` (per-step distance to the closest pedestrian, averaged over the
     steps that had one; nan if none), ``episode_return``, ``episode_length`` (steps).
 
-Dynamics per step: the car follows its path under the chosen throttle; pedestrians walk (they
-never walk into the car's body, and leave at exits: see :mod:`crowdsim.scenarios`); late
-pedestrians appear; contact, goal, speed and the reward are evaluated on the new state.
+Dynamics per step: :func:`crowdsim.world.frame_step`, the frame step of the Monte Carlo engine:
+the car follows its path under the chosen throttle; pedestrians walk by the walker model of
+:mod:`crowdsim.pedestrians` (they stop and check at the kerb, never walk into the car's body,
+and leave at exits); late pedestrians appear; contact, goal, speed and the reward are evaluated
+on the new state. ``info["contacts"]`` counts the pedestrians that started touching the car at
+this step, as the engine counts collisions. The town scenario is the engine's traversal: reset
+with the engine's run key and driven by the same actions, an episode is that run.
 
-Every method is a pure function of its arguments; jit it, vmap it over keys/states (and over
-params of one scenario kind), scan it over steps.
+Every method is a pure function of its arguments; jit it, vmap it over keys/states and over
+params (of any scenarios, stacked by :func:`crowdsim.scenarios.stack`), scan it over steps.
 """
 
 from __future__ import annotations
@@ -56,11 +60,10 @@ from gymnax.environments import spaces
 
 from crowdsim import pedestrians as ped_lib
 from crowdsim import vehicle as veh_lib
-from crowdsim.geometry import box_disc_distance, to_local
 from crowdsim.observation import ObsConfig, Observation, footprint_mask, observe
-from crowdsim.pedestrians import destination_index
 from crowdsim.reward import bumper_distances, conditional_reward
 from crowdsim.scenarios import SCENARIOS, EnvParams, make_params
+from crowdsim.world import frame_step, spawn
 
 MAX_PED_SPEED = ped_lib.SPEED_RANGE_MPS[1]  # m/s; with the car top speed, bounds relative speed
 
@@ -108,8 +111,8 @@ class EnvState:
     """One env's state; episode statistics are reduced in place (no history is kept)."""
 
     car: veh_lib.Vehicle
-    peds: ped_lib.Pedestrians  # P slots; ``active`` = present and already arrived
-    present: jax.Array  # bool[P]: the slot takes part in this episode (and has not left)
+    peds: ped_lib.Pedestrians  # P slots; ``active`` = in the scene now
+    touching: jax.Array  # bool[P]: touching the car body after the last step
     time: jax.Array  # i32[]: steps taken in this episode
     speeding: jax.Array  # bool[]: the speed limit was exceeded at some step
     min_gap_m: jax.Array  # f32[]: closest pedestrian-to-car-body distance so far (inf: none)
@@ -209,59 +212,15 @@ class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
         return observe(state.car, state.peds, params.obs, footprint)
 
     def _initial_state(self, key, params: EnvParams) -> EnvState:
-        # One threefry draw per reset; the per-slot numbers come from a cheap integer hash of
-        # it (the same mixer as the pedestrians' destinations). A reset runs at every step of
-        # every env under auto-reset, and P threefry draws per field would cost more than the
-        # step itself.
-        seed = jax.random.bits(key, (2,), jnp.uint32)
-        n_slots = params.slot_arrival_step.shape[0]
-        slot = jnp.arange(n_slots, dtype=jnp.uint32)
-
-        def bits(stream: int):
-            x = ped_lib.hash_u32(seed[0] ^ (slot * jnp.uint32(0x9E3779B9) + jnp.uint32(stream)))
-            return ped_lib.hash_u32(x ^ seed[1])
-
-        def unit(b):  # u32 -> f32 uniform in [0, 1)
-            return (b >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
-
-        initial = params.slot_arrival_step == 0
-        if params.spawn_mode == "uniform":
-            span = (params.n_initial_max - params.n_initial_min + 1).astype(jnp.uint32)
-            n0 = params.n_initial_min + (ped_lib.hash_u32(seed[1]) % span).astype(jnp.int32)
-            rank = jnp.cumsum(initial.astype(jnp.int32)) - 1  # among the initial slots
-            present = ~initial | (rank < n0)
-            cdf = jnp.cumsum(params.group_weight)
-            group = jnp.searchsorted(cdf, unit(bits(1)) * cdf[-1], side="right")
-            group = jnp.minimum(group, params.points.shape[0] - 1).astype(jnp.int32)
-        elif params.spawn_mode == "demand":
-            group = jnp.maximum(params.slot_group, 0)
-            present = (params.slot_group >= 0) & (unit(bits(2)) < params.slot_presence)
-        else:
-            raise ValueError(f"spawn_mode: unknown mode {params.spawn_mode!r}")
-        # They appear at one of their group's spawn points (the first n_spawn_points of it) and
-        # walk to its points in the order of ped_lib's destination hash of their seed.
-        start = (bits(3) % params.n_spawn_points[group].astype(jnp.uint32)).astype(jnp.int32)
-        lo, hi = ped_lib.SPEED_RANGE_MPS
-        ped_seed = bits(5)
-        leg = jnp.zeros(n_slots, jnp.uint32)
-        dest = params.points[
-            group, ped_lib.destination_index(ped_seed, leg, params.n_points[group])
-        ]
-        peds = ped_lib.Pedestrians(
-            pos=params.points[group, start],
-            dest=dest,
-            speed=jnp.float32(lo) + jnp.float32(hi - lo) * unit(bits(4)),
-            active=present & initial,
-            group=group,
-            leg=leg,
-            seed=ped_seed,
-            waiting=jnp.zeros(n_slots, bool),
-        )
+        # The spawn routine of every world (crowdsim.world.spawn): one threefry draw per
+        # reset, then an integer hash per slot (a reset runs at every step of every env under
+        # auto-reset, and P threefry draws per field would cost more than the step itself).
+        car, peds = spawn(key, params.scene)
         f32 = jnp.float32
         return EnvState(
-            car=veh_lib.start_on(params.route),
+            car=car,
             peds=peds,
-            present=present,
+            touching=jnp.zeros(peds.active.shape, bool),
             time=jnp.asarray(0, jnp.int32),
             speeding=jnp.asarray(False),
             min_gap_m=jnp.asarray(jnp.inf, f32),
@@ -273,29 +232,13 @@ class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
 
     def _transition(self, key, state: EnvState, action, params: EnvParams):
         del key  # given the state, a step is deterministic (destinations come from a hash)
-        sim = params.sim
-        vp = sim.vehicle
-        dt = 1.0 / sim.fps
-        car = veh_lib.step(state.car, veh_lib.throttle_of(action), params.route, vp, dt)
-        peds = ped_lib.step(state.peds, params.points, params.n_points, dt)
-        if sim.pedestrians_yield:
-            zone = sim.yield_zone(car.speed)
-            peds = ped_lib.yield_to_car(state.peds, peds, car.pos, car.yaw, zone, dt)
-        old = state.peds
-        arrived = peds.leg != old.leg  # reached the destination it walked to
-        if params.avoid_car:
-            peds, blocked = _keep_off_the_car(old, peds, car, params)
-            arrived &= ~blocked
-        # Those that reached an exit point of their group leave the scene.
-        reached = destination_index(old.seed, old.leg, params.n_points[old.group])
-        left = old.active & arrived & (reached >= params.n_spawn_points[old.group])
-        present = state.present & ~left
+        vp = params.sim.vehicle
+        dt = 1.0 / params.sim.fps
+        car, peds, gap = frame_step(state.car, state.peds, state.time, action, params.scene,
+                                    params.sim)
         time = state.time + 1
-        peds = peds.replace(active=present & (params.slot_arrival_step <= time))
-
-        local = to_local(peds.pos, car.pos, car.yaw)
-        gap = box_disc_distance(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - ped_lib.RADIUS_M
-        closest = jnp.min(jnp.where(peds.active, gap, jnp.inf), initial=jnp.inf)
+        touching = gap <= 0.0
+        closest = jnp.min(gap, initial=jnp.inf)
         collision = closest <= 0.0
         goal = car.arrived
         speeding = state.speeding | (car.speed > vp.speed_limit)
@@ -313,7 +256,7 @@ class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
         new = EnvState(
             car=car,
             peds=peds,
-            present=present,
+            touching=touching,
             time=time,
             speeding=speeding,
             min_gap_m=jnp.minimum(state.min_gap_m, jnp.maximum(closest, 0.0)),
@@ -326,6 +269,8 @@ class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
         info = {
             "done": terminated | truncated,
             "collision": collision,
+            # pedestrians that started touching the car this step (the engine's count)
+            "contacts": jnp.sum(touching & ~state.touching, dtype=jnp.int32),
             "goal": goal,
             "success": goal & ~collision & ~speeding,
             "timeout": truncated,
@@ -340,40 +285,6 @@ class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
             "episode_length": time,
         }
         return self.get_obs(new, params), new, reward, terminated, truncated, info
-
-
-def _keep_off_the_car(old, moved, car, params: EnvParams):
-    """Pedestrians never step towards the car body once within ``avoid_margin_m`` of it.
-
-    A pedestrian whose move would bring its edge closer to the car body (the car where it is
-    after this frame) than ``avoid_margin_m``, and closer than it already was, stays where it
-    is and turns to its next destination. Moves that keep or widen the gap are free, so one
-    the car came up to can walk away, but nobody walks into a standing car, from any side
-    (an earlier rule only stopped pedestrians entering a box around the car, so one the car
-    had stopped beside walked on into its side). The car can still drive into somebody.
-
-    Returns (pedestrians, blocked bool[P]).
-    """
-    vp = params.sim.vehicle
-    half_l, half_w = 0.5 * vp.length_m, 0.5 * vp.width_m
-
-    def gap(pos):  # f32[P] m: pedestrian edge to the car body
-        local = to_local(pos, car.pos, car.yaw)
-        return box_disc_distance(local, half_l, half_w) - ped_lib.RADIUS_M
-
-    g_old, g_new = gap(old.pos), gap(moved.pos)
-    blocked = (g_new < params.avoid_margin_m) & (g_new < g_old) & old.active
-    leg = moved.leg + blocked.astype(jnp.uint32)
-    turn = params.points[
-        moved.group, ped_lib.destination_index(moved.seed, leg, params.n_points[moved.group])
-    ]
-    peds = moved.replace(
-        pos=jnp.where(blocked[:, None], old.pos, moved.pos),
-        dest=jnp.where(blocked[:, None], turn, moved.dest),
-        leg=leg,
-        waiting=moved.waiting | blocked,
-    )
-    return peds, blocked
 
 
 def make(scenario: str = "intersection-3way", **scenario_kwargs: Any):

@@ -2,7 +2,10 @@
 pedestrians, a Python loop over frames (the way common Python crowd simulators are written).
 
 It is the baseline of ``benchmarks/bench_sim.py`` and an independent re-statement of the JAX
-engine's model: started from the same initial state, both produce the same trajectory.
+engine's model (the car of :mod:`crowdsim.vehicle`, the walker model of
+:mod:`crowdsim.pedestrians`: stop and check at the kerb, the car body an obstacle): started from
+the same initial state, both produce the same trajectory. ``benchmarks/bench_env.py`` builds its
+NumPy env on the same two steps.
 """
 
 from __future__ import annotations
@@ -59,15 +62,35 @@ class NumpyRun:
     ped_leg: np.ndarray  # u32[P]
     ped_seed: np.ndarray  # u32[P]
     ped_waiting: np.ndarray  # bool[P]
+    ped_wait_s: np.ndarray  # f32[P]
+    ped_present: np.ndarray  # bool[P]
+    ped_appear_frame: np.ndarray  # i32[P]
+
+
+def run_from(car, peds) -> NumpyRun:
+    """The NumPy state of a run drawn by the JAX engine (``crowdsim.rollout.init_run``)."""
+    return NumpyRun(
+        car_pos=np.asarray(car.pos), car_yaw=np.float32(car.yaw),
+        car_speed=np.float32(car.speed), car_seg=int(car.seg),
+        car_progress=np.float32(car.progress_m), arrived=bool(car.arrived),
+        ped_pos=np.asarray(peds.pos), ped_dest=np.asarray(peds.dest),
+        ped_speed=np.asarray(peds.speed), ped_active=np.asarray(peds.active),
+        ped_group=np.asarray(peds.group).astype(np.int64), ped_leg=np.asarray(peds.leg),
+        ped_seed=np.asarray(peds.seed), ped_waiting=np.asarray(peds.waiting),
+        ped_wait_s=np.asarray(peds.wait_s), ped_present=np.asarray(peds.present),
+        ped_appear_frame=np.asarray(peds.appear_frame),
+    )
 
 
 def run_traversal(
-    run: NumpyRun, route: dict, points: np.ndarray, n_points: np.ndarray, config: SimConfig,
-    n_seconds: int,
+    run: NumpyRun, route: dict, points: np.ndarray, n_points: np.ndarray, roads: np.ndarray,
+    config: SimConfig, n_seconds: int,
 ) -> dict:
     """Simulate one run to arrival or `n_seconds`; returns the same per-run outputs as JAX.
 
-    route: dict of NumPy arrays xy f32[W, 2], n, spacing_m, length_m, advisory_speed f32[W].
+    route: dict of NumPy arrays xy f32[W, 2], n, spacing_m, length_m, advisory_speed f32[W];
+    points f32[G, K, 2], n_points i32[G]: the town's landmarks (no exits); roads f32[R, 6]:
+    its carriageways (see crowdsim.pedestrians.on_carriageway).
     """
     vp = config.vehicle
     dt = F32(1.0 / config.fps)
@@ -85,12 +108,8 @@ def run_traversal(
         for _ in range(config.fps):
             was_arrived = run.arrived
             action = _rule_action(run, route, config)
-            _vehicle_step(run, F32((-1.0, -0.4, 0.2, 1.0)[action]), route, vp, dt)
-            _pedestrian_step(run, points, n_points, dt, config)
-            loc = to_local(run.ped_pos, run.car_pos, run.car_yaw)
-            dx = np.maximum(np.abs(loc[:, 0]) - F32(0.5 * vp.length_m), F32(0))
-            dy = np.maximum(np.abs(loc[:, 1]) - F32(0.5 * vp.width_m), F32(0))
-            gap = np.sqrt(dx * dx + dy * dy) - F32(0.3)
+            vehicle_step(run, F32((-1.0, -0.4, 0.2, 1.0)[action]), route, vp, dt)
+            gap = pedestrian_step(run, points, n_points, n_points, roads, dt, config, frames + 1)
             now_touch = run.ped_active & (gap <= 0) & (not was_arrived)
             collisions += int(np.sum(now_touch & ~touching))
             touching = now_touch
@@ -136,7 +155,7 @@ def _rule_action(run: NumpyRun, route: dict, config: SimConfig) -> int:
     return 3 if v < target - F32(1.0) else (2 if v < target else 1)
 
 
-def _vehicle_step(run: NumpyRun, throttle, route: dict, vp, dt) -> None:
+def vehicle_step(run: NumpyRun, throttle, route: dict, vp, dt) -> None:
     if run.arrived:
         run.car_speed = F32(0.0)
         return
@@ -165,46 +184,53 @@ def _vehicle_step(run: NumpyRun, throttle, route: dict, vp, dt) -> None:
     run.arrived = bool(progress >= route["length_m"] - F32(0.5))
 
 
-def _pedestrian_step(run: NumpyRun, points, n_points, dt, config: SimConfig) -> None:
-    vp, rd = config.vehicle, config.rule_driver
-    old_pos, old_dest, old_leg = run.ped_pos, run.ped_dest, run.ped_leg
-    delta = old_dest - old_pos
+def _body_gap(pos, run: NumpyRun, vp) -> np.ndarray:
+    loc = to_local(pos, run.car_pos, run.car_yaw)
+    dx = np.maximum(np.abs(loc[:, 0]) - F32(0.5 * vp.length_m), F32(0))
+    dy = np.maximum(np.abs(loc[:, 1]) - F32(0.5 * vp.width_m), F32(0))
+    return np.sqrt(dx * dx + dy * dy) - F32(0.3)
+
+
+def _on_road(pos, roads) -> np.ndarray:
+    d = pos[:, None, :] - roads[None, :, 0:2]
+    along = d[..., 0] * roads[None, :, 2] + d[..., 1] * roads[None, :, 3]
+    across = d[..., 1] * roads[None, :, 2] - d[..., 0] * roads[None, :, 3]
+    inside = (np.abs(along) <= roads[None, :, 4]) & (np.abs(across) <= roads[None, :, 5])
+    return inside.any(axis=-1)
+
+
+def pedestrian_step(run: NumpyRun, points, n_points, n_spawn_points, roads, dt,
+                    config: SimConfig, frame: int):
+    """The walkers' frame `frame` around the car where it now is (pedestrians reaching an exit
+    leave, late ones appear); returns the contact gap f32[P] (inf for those not in the scene)."""
+    vp, wp = config.vehicle, config.walkers
+    pos, dest, leg, act = run.ped_pos, run.ped_dest, run.ped_leg, run.ped_active
+    group = run.ped_group
+    delta = dest - pos
     dist = np.sqrt(np.sum(delta * delta, axis=-1))
     reach = run.ped_speed * dt
-    arrived = dist <= reach
-    frac = np.where(arrived, F32(1.0), reach / np.maximum(dist, F32(1e-6)))
-    moved = old_pos + delta * frac[:, None]
-    leg = old_leg + arrived.astype(np.uint32)
-    nxt = points[run.ped_group, destination_index(run.ped_seed, leg, n_points[run.ped_group])]
-    act = run.ped_active
-    pos = np.where(act[:, None], moved, old_pos)
-    dest = np.where((arrived & act)[:, None], nxt, old_dest)
-    leg = np.where(act, leg, old_leg)
-    waiting = np.zeros_like(act)
-    if config.pedestrians_yield:
-        behind = F32(0.5 * vp.length_m + config.yield_margin_m)
-        ahead = F32(0.5 * vp.length_m + config.yield_gap_m) + run.car_speed * F32(
-            config.yield_time_s
-        )
-        half_w = F32(0.5 * vp.width_m + rd.corridor_margin_m + config.yield_margin_m)
-        lo_old = to_local(old_pos, run.car_pos, run.car_yaw)
-        lo_new = to_local(pos, run.car_pos, run.car_yaw)
-
-        def inside(lo):
-            return (lo[:, 0] >= -behind) & (lo[:, 0] <= ahead) & (np.abs(lo[:, 1]) <= half_w)
-
-        inside_old = inside(lo_old) & act
-        wait = inside(lo_new) & ~inside_old & act
-        y_dest = to_local(old_dest, run.car_pos, run.car_yaw)[:, 1]
-        beside = np.abs(lo_old[:, 0]) <= F32(0.5 * vp.length_m)
-        side = np.where(beside, np.sign(lo_old[:, 1]), np.sign(y_dest)).astype(F32)
-        side = np.where(side == 0, F32(1.0), side)
-        left = np.array([-np.sin(run.car_yaw), np.cos(run.car_yaw)], F32)
-        escape = old_pos + (side * run.ped_speed * dt)[:, None] * left
-        hold = wait | inside_old
-        pos = np.where(inside_old[:, None], escape, np.where(wait[:, None], old_pos, pos))
-        dest = np.where(hold[:, None], old_dest, dest)
-        leg = np.where(hold, old_leg, leg)
-        waiting = wait
-    run.ped_pos, run.ped_dest, run.ped_leg = pos.astype(F32), dest.astype(F32), leg
-    run.ped_waiting = waiting
+    arrives = dist <= reach
+    frac = np.where(arrives, F32(1.0), reach / np.maximum(dist, F32(1e-6)))
+    moved = (pos + delta * frac[:, None]).astype(F32)
+    gap_here, gap_moved = _body_gap(pos, run, vp), _body_gap(moved, run, vp)
+    entering = ~_on_road(pos, roads) & _on_road(moved, roads)
+    at_kerb = act & entering & (gap_here <= F32(wp.check_distance_m))
+    kept_off = act & (gap_moved < F32(wp.body_clearance_m)) & (gap_moved < gap_here)
+    wait_s = np.where(at_kerb, run.ped_wait_s + dt, F32(0)).astype(F32)
+    gives_up = at_kerb & (wait_s >= F32(wp.timeout_s))
+    hold = at_kerb | kept_off
+    walks = act & ~hold
+    arrived = walks & arrives
+    leaves = arrived & (destination_index(run.ped_seed, leg, n_points[group])
+                        >= n_spawn_points[group])
+    turn = arrived | kept_off | gives_up
+    leg = leg + turn.astype(np.uint32)
+    nxt = points[group, destination_index(run.ped_seed, leg, n_points[group])]
+    run.ped_pos = np.where(walks[:, None], moved, pos).astype(F32)
+    run.ped_dest = np.where(turn[:, None], nxt, dest).astype(F32)
+    run.ped_leg, run.ped_waiting = leg, hold
+    run.ped_wait_s = np.where(gives_up, F32(0), wait_s).astype(F32)
+    run.ped_present = run.ped_present & ~leaves
+    run.ped_active = run.ped_present & (run.ped_appear_frame <= frame)
+    gap = np.where(walks, gap_moved, gap_here)
+    return np.where(run.ped_active, gap, F32(np.inf)).astype(F32)

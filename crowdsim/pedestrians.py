@@ -1,22 +1,74 @@
-"""Pedestrians: padded fixed-size state and their one-frame straight-line walking dynamics.
+"""Pedestrians: padded fixed-size state and the one walker model of every world.
 
 Each pedestrian belongs to a spawn group (a landmark, or an intersection spawn area) with K
-candidate points. It spawns at a random candidate point and walks in a straight line, at a
-constant speed drawn uniformly from [0.2, 1.8] m/s, to a random candidate point of its group; on
-arrival it picks the next one. Destinations come from a counter-based hash of a per-pedestrian
-seed and the number of legs walked, so they need no random key inside the time loop and the NumPy
-reference can reproduce them bit for bit.
+candidate points. It appears at one of its group's spawn points and walks in a straight line, at
+a constant speed drawn uniformly from [0.2, 1.8] m/s, to a point of its group; on arrival it picks
+the next one. Reaching an exit point (a point past the group's spawn points) it leaves the scene.
+Destinations come from a counter-based hash of a per-pedestrian seed and the number of legs
+walked, so they need no random key inside the time loop and the NumPy reference reproduces them
+bit for bit.
+
+How walkers treat the car (:class:`WalkerParams`) follows CARLA's walkers, the simulator the
+paper ran in (CARLA 0.9, ``carla::nav::WalkerManager`` and ``WalkerEventStopAndCheck``):
+
+- **Stop and check at the kerb.** Where a walker's straight leg leaves the sidewalk for the
+  carriageway (road or crosswalk: the scene's ``roads``), it stops at the kerb while the car is
+  within ``check_distance_m`` (CARLA: ``HasVehicleNear(walker, 6.0 m, ...)``; here the distance
+  from the walker's edge to the car body, in any direction) and walks on as soon as it is not.
+  After ``timeout_s`` of waiting (CARLA 0.9: 60 s) it gives up and takes a new route from where
+  it stands (its next destination).
+- **No yielding on the carriageway.** A walker already on the carriageway keeps walking, in
+  front of the car whatever its speed.
+- **The car's body is an obstacle** (CARLA adds vehicles to the walkers' crowd as obstacles): a
+  walker never steps to within ``body_clearance_m`` of the car body closer than it already was;
+  it stays where it is and turns to its next destination. Moves that keep or widen the gap are
+  free, so nobody walks into a standing car from any side, and a walker the car came up to can
+  walk away. The car can still drive into somebody: that is a contact.
+
+The defaults are CARLA's (6 m, 60 s) and a clearance of 0.2 m (about the gap CARLA's crowd
+keeps between agents); they were chosen once, from CARLA, not tuned to any driver.
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from crowdsim.geometry import box_disc_distance, to_local
+
 SPEED_RANGE_MPS = (0.2, 1.8)
 RADIUS_M = 0.3
 _GOLDEN = 0x9E3779B9
+
+
+@dataclass(frozen=True)
+class WalkerParams:
+    """How walkers treat the car (metres, seconds); see the module docstring.
+
+    check_distance_m: a walker at the kerb waits while its edge is within this distance of the
+    car body (CARLA: 6 m). timeout_s: it gives up waiting and re-routes after this long (CARLA
+    0.9: 60 s). body_clearance_m: it never steps closer than this to the car body.
+    """
+
+    check_distance_m: float = 6.0
+    timeout_s: float = 60.0
+    body_clearance_m: float = 0.2
+
+    def __post_init__(self):
+        checks = {
+            "check_distance_m": (self.check_distance_m, "a finite number >= 0", 0.0, False),
+            "timeout_s": (self.timeout_s, "a finite number > 0", 0.0, True),
+            "body_clearance_m": (self.body_clearance_m, "a finite number >= 0", 0.0, False),
+        }
+        for name, (value, want, low, strict) in checks.items():
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            ok = ok and math.isfinite(value) and (value > low if strict else value >= low)
+            if not ok:
+                raise ValueError(f"WalkerParams.{name}: must be {want} (got {value!r})")
 
 
 @struct.dataclass
@@ -26,11 +78,14 @@ class Pedestrians:
     pos: jax.Array  # f32[P, 2], metres
     dest: jax.Array  # f32[P, 2], metres, the point walked to
     speed: jax.Array  # f32[P], m/s
-    active: jax.Array  # bool[P]
+    active: jax.Array  # bool[P]: in the scene now (present and appeared)
+    present: jax.Array  # bool[P]: takes part in this run and has not left at an exit
+    appear_frame: jax.Array  # i32[P]: frame at which a present slot enters the scene
     group: jax.Array  # i32[P], spawn group (landmark) index; 0 for unused slots
-    leg: jax.Array  # u32[P], number of destinations reached so far
+    leg: jax.Array  # u32[P], number of destinations reached (or given up) so far
     seed: jax.Array  # u32[P], per-pedestrian seed of the destination hash
-    waiting: jax.Array  # bool[P], stood still this frame to let the car pass
+    waiting: jax.Array  # bool[P]: stood still this frame (at the kerb, or kept off the car)
+    wait_s: jax.Array  # f32[P]: seconds waited so far at the kerb it stands at
 
 
 def hash_u32(x):
@@ -49,50 +104,115 @@ def destination_index(seed, leg, n_points):
     return (h % jnp.maximum(n_points, 1).astype(jnp.uint32)).astype(jnp.int32)
 
 
-def spawn(key, group, active, points, n_points, speed_range=SPEED_RANGE_MPS) -> Pedestrians:
-    """Place pedestrians at random candidate points of their groups.
+def slot_bits(seed, slot, stream: int):
+    """u32[P]: the random bits of stream `stream` for slots `slot` u32[P] of a run whose seed is
+    `seed` u32[2] (one threefry draw per run; the rest is an integer hash, cheap enough for an
+    env that resets at every step of every episode)."""
+    x = hash_u32(seed[0] ^ (slot * jnp.uint32(_GOLDEN) + jnp.uint32(stream)))
+    return hash_u32(x ^ seed[1])
 
-    key: PRNG key; group: i32[P] group of each slot; active: bool[P]; points: f32[G, K, 2]
-    candidate points (padded); n_points: i32[G] valid points per group.
+
+def unit_float(bits):
+    """u32[...] -> f32[...] uniform in [0, 1) (the top 24 bits)."""
+    return (bits >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
+
+
+def place(seed, slot, group, present, appear_frame, points, n_points, n_spawn_points):
+    """The pedestrians of one run: where they appear, how fast and where they walk.
+
+    seed: u32[2] the run's seed; slot: u32[P] slot numbers (the streams); group: i32[P];
+    present: bool[P]; appear_frame: i32[P] (those at 0 are in the scene from the start);
+    points: f32[G, K, 2]; n_points, n_spawn_points: i32[G]. Each appears at one of the first
+    n_spawn_points of its group and walks to its points in the order of its destination hash.
     """
-    k_start, k_speed, k_seed = jax.random.split(key, 3)
-    n = n_points[group]
-    start = jax.random.randint(k_start, group.shape, 0, jnp.iinfo(jnp.int32).max) % n
-    speed = jax.random.uniform(
-        k_speed, group.shape, minval=speed_range[0], maxval=speed_range[1], dtype=jnp.float32
-    )
-    seed = jax.random.bits(k_seed, group.shape, dtype=jnp.uint32)
-    leg = jnp.zeros(group.shape, jnp.uint32)
-    dest = points[group, destination_index(seed, leg, n)]
+    start = slot_bits(seed, slot, 3) % jnp.maximum(n_spawn_points[group], 1).astype(jnp.uint32)
+    lo, hi = SPEED_RANGE_MPS
+    ped_seed = slot_bits(seed, slot, 5)
+    leg = jnp.zeros(slot.shape, jnp.uint32)
     return Pedestrians(
-        pos=points[group, start],
-        dest=dest,
-        speed=speed,
-        active=active,
+        pos=points[group, start.astype(jnp.int32)],
+        dest=points[group, destination_index(ped_seed, leg, n_points[group])],
+        speed=jnp.float32(lo) + jnp.float32(hi - lo) * unit_float(slot_bits(seed, slot, 4)),
+        active=present & (appear_frame <= 0),
+        present=present,
+        appear_frame=appear_frame,
         group=group,
         leg=leg,
-        seed=seed,
-        waiting=jnp.zeros(group.shape, bool),
+        seed=ped_seed,
+        waiting=jnp.zeros(slot.shape, bool),
+        wait_s=jnp.zeros(slot.shape, jnp.float32),
     )
 
 
-def step(peds: Pedestrians, points, n_points, dt: float) -> Pedestrians:
-    """Advance every pedestrian by one frame of `dt` seconds (inactive slots do not move)."""
+def on_carriageway(pos, roads):
+    """bool[P]: whether points f32[P, 2] lie on any carriageway of ``roads`` f32[R, 6].
+
+    A carriageway is a rectangle (centre x, centre y, unit direction x, y, half length, half
+    width), metres; padding rows have a negative half length and hold nothing.
+    """
+    d = pos[:, None, :] - roads[None, :, 0:2]
+    along = d[..., 0] * roads[None, :, 2] + d[..., 1] * roads[None, :, 3]
+    across = d[..., 1] * roads[None, :, 2] - d[..., 0] * roads[None, :, 3]
+    inside = (jnp.abs(along) <= roads[None, :, 4]) & (jnp.abs(across) <= roads[None, :, 5])
+    return jnp.any(inside, axis=-1)
+
+
+def body_gap(pos, car_pos, car_yaw, vehicle):
+    """f32[P] metres from each pedestrian's edge (disc of RADIUS_M) to the car body (a
+    vehicle.length_m x vehicle.width_m box at car_pos, heading car_yaw); <= 0 is a contact.
+    The one contact formula of every world."""
+    local = to_local(pos, car_pos, car_yaw)
+    return box_disc_distance(local, 0.5 * vehicle.length_m, 0.5 * vehicle.width_m) - RADIUS_M
+
+
+def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, dt: float):
+    """Advance every pedestrian by one frame of `dt` seconds around the car where it now is.
+
+    car: the :class:`crowdsim.vehicle.Vehicle` after its own move this frame; scene: anything
+    with ``roads`` f32[R, 6], ``points`` f32[G, K, 2], ``n_points`` and ``n_spawn_points``
+    i32[G] (a :class:`crowdsim.world.Scene`); frame: i32[], the number of this frame (frames
+    played once it is done: slots whose ``appear_frame`` it reaches enter the scene).
+    Returns (pedestrians, gap f32[P]): the gap of :func:`body_gap` after the move, inf for the
+    slots not in the scene.
+    """
+    active = peds.active
     delta = peds.dest - peds.pos
     dist = jnp.sqrt(jnp.sum(delta * delta, axis=-1))
     reach = peds.speed * dt
-    arrived = dist <= reach
-    frac = jnp.where(arrived, 1.0, reach / jnp.maximum(dist, 1e-6))
+    arrives = dist <= reach
+    frac = jnp.where(arrives, 1.0, reach / jnp.maximum(dist, 1e-6))
     moved = peds.pos + delta * frac[:, None]
-    leg = peds.leg + arrived.astype(jnp.uint32)
-    next_dest = points[peds.group, destination_index(peds.seed, leg, n_points[peds.group])]
-    active = peds.active[:, None]
-    return peds.replace(
-        pos=jnp.where(active, moved, peds.pos),
-        dest=jnp.where(arrived[:, None] & active, next_dest, peds.dest),
-        leg=jnp.where(peds.active, leg, peds.leg),
-        waiting=jnp.zeros_like(peds.waiting),
+
+    gap_here = body_gap(peds.pos, car.pos, car.yaw, vehicle)
+    gap_moved = body_gap(moved, car.pos, car.yaw, vehicle)
+    entering = ~on_carriageway(peds.pos, scene.roads) & on_carriageway(moved, scene.roads)
+    at_kerb = active & entering & (gap_here <= walkers.check_distance_m)
+    kept_off = active & (gap_moved < walkers.body_clearance_m) & (gap_moved < gap_here)
+    wait_s = jnp.where(at_kerb, peds.wait_s + jnp.float32(dt), 0.0)
+    gives_up = at_kerb & (wait_s >= walkers.timeout_s)
+    hold = at_kerb | kept_off
+    walks = active & ~hold
+
+    arrived = walks & arrives
+    reached = destination_index(peds.seed, peds.leg, scene.n_points[peds.group])
+    leaves = arrived & (reached >= scene.n_spawn_points[peds.group])
+    leg = peds.leg + (arrived | kept_off | gives_up).astype(jnp.uint32)
+    n_points = scene.n_points[peds.group]
+    next_dest = scene.points[peds.group, destination_index(peds.seed, leg, n_points)]
+    new_dest = arrived | kept_off | gives_up
+    present = peds.present & ~leaves
+    now_active = present & (peds.appear_frame <= frame)
+    new = peds.replace(
+        pos=jnp.where(walks[:, None], moved, peds.pos),
+        dest=jnp.where(new_dest[:, None], next_dest, peds.dest),
+        active=now_active,
+        present=present,
+        leg=leg,
+        waiting=hold,
+        wait_s=jnp.where(gives_up, 0.0, wait_s),
     )
+    gap = jnp.where(walks, gap_moved, gap_here)
+    return new, jnp.where(now_active, gap, jnp.inf)
 
 
 def velocity(peds: Pedestrians):
@@ -101,42 +221,3 @@ def velocity(peds: Pedestrians):
     dist = jnp.sqrt(jnp.sum(delta * delta, axis=-1, keepdims=True))
     v = delta / jnp.maximum(dist, 1e-6) * peds.speed[:, None]
     return jnp.where((peds.active & ~peds.waiting)[:, None] & (dist > 1e-6), v, 0.0)
-
-
-def yield_to_car(
-    old: Pedestrians, moved: Pedestrians, car_pos, car_yaw, zone, dt: float
-) -> Pedestrians:
-    """Pedestrians keep out of the space around and in front of the car.
-
-    zone = (behind_m, ahead_m, half_width_m, body_half_length_m): a rectangle in the car frame
-    (x forward, y left). A pedestrian whose move would take it into the zone waits where it is.
-    A pedestrian inside the zone (the zone moved onto it) steps sideways, at its walking speed,
-    out of the car's way: away from the car when beside its body, otherwise towards the side of
-    its destination. Nobody walks into the car; the car can still drive into somebody.
-    """
-    behind, ahead, half_w, body_half_len = zone
-    c, s = jnp.cos(car_yaw), jnp.sin(car_yaw)
-
-    def local(pos):
-        d = pos - car_pos
-        return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
-
-    def inside(x, y):
-        return (x >= -behind) & (x <= ahead) & (jnp.abs(y) <= half_w)
-
-    x_old, y_old = local(old.pos)
-    inside_old = inside(x_old, y_old) & old.active
-    wait = inside(*local(moved.pos)) & ~inside_old & old.active
-    _, y_dest = local(old.dest)
-    beside = jnp.abs(x_old) <= body_half_len
-    side = jnp.where(beside, jnp.sign(y_old), jnp.sign(y_dest))
-    side = jnp.where(side == 0, 1.0, side)
-    left = jnp.stack([-s, c])
-    escape = old.pos + (side * old.speed * dt)[:, None] * left
-    hold = (wait | inside_old)[:, None]
-    return moved.replace(
-        pos=jnp.where(inside_old[:, None], escape, jnp.where(wait[:, None], old.pos, moved.pos)),
-        dest=jnp.where(hold, old.dest, moved.dest),
-        leg=jnp.where(wait | inside_old, old.leg, moved.leg),
-        waiting=wait,
-    )

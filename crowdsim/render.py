@@ -79,13 +79,13 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float, every: 
     config = config or rollout.SimConfig()
     world = rollout.build_world(town, demand or load_demand(), config)
     p_i = town.path_names.index(path)
-    car, peds, route = rollout.init_run(key, p_i, day_index(day), time_index(time), world)
+    car, peds, scene = rollout.init_run(key, p_i, day_index(day), time_index(time), world)
     carry = rollout.start_carry(car, peds)
     driver = make_rule_based_driver(config.rule_driver, config.vehicle)
 
     def chunk(c, _):
         def frame(c, _):
-            return rollout.frame_step(c, route, world, driver, config), None
+            return rollout.frame_step(c, scene, driver, config), None
 
         c, _ = jax.lax.scan(frame, c, None, length=every)
         return c, (c.car.pos, c.car.yaw, c.car.speed, c.peds.pos)

@@ -26,10 +26,12 @@ from flax import struct
 
 from crowdsim import pedestrians as ped_lib
 from crowdsim import vehicle as veh_lib
+from crowdsim import world as world_lib
 from crowdsim.demand import DAYS, TIMES, Demand, day_index, load_demand, time_index
 from crowdsim.driver import Driver, DriverInput, RuleDriverParams, make_rule_based_driver
-from crowdsim.geometry import box_disc_distance, point_polyline_distance, to_local
+from crowdsim.geometry import point_polyline_distance
 from crowdsim.town import Town, TownError
+from crowdsim.world import DEMAND, Scene, segment_road, spawn
 
 
 @dataclass(frozen=True)
@@ -40,26 +42,9 @@ class SimConfig:
     near_radius_m: float = 20.0  # the paper counts pedestrians within 20 m
     horizon_factor: float = 3.0  # horizon = this x the longest free-flow travel time
     relevance_margin_m: float = 40.0  # > near radius and the driver's look-ahead
-    # Pedestrians wait rather than step beside the car (within the driver's corridor plus
-    # yield_margin_m) or in front of it (within yield_gap_m plus the distance it covers in
-    # yield_time_s). False: they walk on regardless of the car.
-    pedestrians_yield: bool = True
-    yield_margin_m: float = 0.3
-    yield_gap_m: float = 3.0
-    yield_time_s: float = 1.5
+    walkers: ped_lib.WalkerParams = field(default_factory=ped_lib.WalkerParams)
     vehicle: veh_lib.VehicleParams = field(default_factory=veh_lib.VehicleParams)
     rule_driver: RuleDriverParams = field(default_factory=RuleDriverParams)
-
-    def yield_zone(self, speed):
-        """(behind, ahead, half width, body half length) in metres of the space pedestrians
-        keep out of around a car moving at `speed` m/s (see pedestrians.yield_to_car)."""
-        vp = self.vehicle
-        return (
-            0.5 * vp.length_m + self.yield_margin_m,
-            0.5 * vp.length_m + self.yield_gap_m + speed * self.yield_time_s,
-            0.5 * vp.width_m + self.rule_driver.corridor_margin_m + self.yield_margin_m,
-            0.5 * vp.length_m,
-        )
 
     def __post_init__(self):
         checks = {
@@ -115,6 +100,29 @@ class World:
     points: jax.Array  # f32[L, K, 2]: spawn/destination points per landmark, padded
     n_points: jax.Array  # i32[L]
     presence: jax.Array  # f32[L, 7, 7]: P(visitor present) per landmark, day, time
+    roads: jax.Array  # f32[R, 6]: the town's carriageways (see pedestrians.on_carriageway)
+
+    def scene(self, path_i, day_i=0, time_i=0) -> Scene:
+        """The :class:`crowdsim.world.Scene` of traversal (path, day, time): its route, the
+        pedestrians of the landmarks relevant to the path, present by the demand profile (only
+        the spawn reads the presence: a frame step needs the path alone)."""
+        slot = self.slot_group[path_i]
+        presence = self.presence[jnp.maximum(slot, 0), day_i, time_i]
+        n_groups = self.points.shape[0]
+        return Scene(
+            route=jax.tree.map(lambda x: x[path_i], self.routes),
+            roads=self.roads,
+            points=self.points,
+            n_points=self.n_points,
+            n_spawn_points=self.n_points,  # town landmarks have no exits
+            spawn_mode=jnp.int32(DEMAND),
+            group_weight=jnp.full(n_groups, 1.0 / n_groups, jnp.float32),
+            slot_group=slot,
+            slot_presence=jnp.where(slot >= 0, presence, 0.0).astype(jnp.float32),
+            slot_arrival_step=jnp.zeros(slot.shape, jnp.int32),
+            n_initial_min=jnp.int32(0),
+            n_initial_max=jnp.int32(0),
+        )
 
 
 @dataclass(frozen=True)
@@ -179,7 +187,14 @@ def build_world(town: Town, demand: Demand, config: SimConfig) -> World:
         points=jnp.asarray(points),
         n_points=jnp.asarray(n_points),
         presence=jnp.asarray(demand.presence_probability(town), jnp.float32),
+        roads=jnp.asarray(town_roads(town)),
     )
+
+
+def town_roads(town: Town) -> np.ndarray:
+    """f32[R, 6]: the carriageway of every road of the town (two lanes of town.lane_width_m)."""
+    rows = [segment_road(a, b, town.lane_width_m) for a, b in town.roads]
+    return np.stack(rows) if rows else np.zeros((0, 6), np.float32)
 
 
 def horizon_seconds(town: Town, config: SimConfig) -> int:
@@ -200,15 +215,10 @@ class _Carry:
 
 
 def init_run(key, path_i, day_i, time_i, world: World):
-    """Draw one Monte Carlo run: (car, pedestrians, route) for traversal (path, day, time)."""
-    k_count, k_spawn = jax.random.split(key)
-    route = jax.tree.map(lambda x: x[path_i], world.routes)
-    slot = world.slot_group[path_i]
-    group = jnp.maximum(slot, 0)
-    presence = world.presence[group, day_i, time_i]
-    active = (slot >= 0) & (jax.random.uniform(k_count, slot.shape) < presence)
-    peds = ped_lib.spawn(k_spawn, group, active, world.points, world.n_points)
-    return veh_lib.start_on(route), peds, route
+    """Draw one Monte Carlo run: (car, pedestrians, scene) for traversal (path, day, time)."""
+    scene = world.scene(path_i, day_i, time_i)
+    car, peds = spawn(key, scene)
+    return car, peds, scene
 
 
 def start_carry(car: veh_lib.Vehicle, peds: ped_lib.Pedestrians) -> _Carry:
@@ -236,57 +246,47 @@ def frames_per_decision(driver: Driver, config: SimConfig) -> int:
     return k
 
 
-def frame_step(carry: _Carry, route, world: World, driver: Driver, config: SimConfig) -> _Carry:
+def frame_step(carry: _Carry, scene: Scene, driver: Driver, config: SimConfig) -> _Carry:
     """One frame: the driver acts, car and pedestrians move, contacts are counted."""
-    action = driver(DriverInput(car=carry.car, route=route, peds=carry.peds))
-    return frame_step_with_action(carry, action, route, world, config)
+    action = driver(DriverInput(car=carry.car, route=scene.route, peds=carry.peds))
+    return frame_step_with_action(carry, action, scene, config)
 
 
-def frame_step_with_action(carry: _Carry, action, route, world: World,
-                           config: SimConfig) -> _Carry:
-    """One frame with a given action (i32[]): car and pedestrians move, contacts are counted."""
-    vp = config.vehicle
-    dt = 1.0 / config.fps
-    was_arrived = carry.car.arrived
-    car = veh_lib.step(carry.car, veh_lib.throttle_of(action), route, vp, dt)
-    peds = ped_lib.step(carry.peds, world.points, world.n_points, dt)
-    if config.pedestrians_yield:
-        zone = config.yield_zone(car.speed)
-        peds = ped_lib.yield_to_car(carry.peds, peds, car.pos, car.yaw, zone, dt)
-    local = to_local(peds.pos, car.pos, car.yaw)
-    gap = box_disc_distance(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - ped_lib.RADIUS_M
-    touching = peds.active & (gap <= 0.0) & ~was_arrived
+def frame_step_with_action(carry: _Carry, action, scene: Scene, config: SimConfig) -> _Carry:
+    """One frame with a given action (i32[]): :func:`crowdsim.world.frame_step`, then the
+    run's contacts (pedestrians that start touching the car), closest gap and top speed."""
+    driving = ~carry.car.arrived
+    car, peds, gap = world_lib.frame_step(
+        carry.car, carry.peds, carry.frames, action, scene, config
+    )
+    touching = (gap <= 0.0) & driving
     new_contacts = jnp.sum(touching & ~carry.touching, dtype=jnp.int32)
-    driving = ~was_arrived
     return _Carry(
         car=car,
         peds=peds,
         touching=touching,
         collisions=carry.collisions + new_contacts,
         frames=carry.frames + driving.astype(jnp.int32),
-        min_gap=jnp.where(
-            driving, jnp.minimum(carry.min_gap, jnp.min(jnp.where(peds.active, gap, jnp.inf))),
-            carry.min_gap,
-        ),
+        min_gap=jnp.where(driving, jnp.minimum(carry.min_gap, jnp.min(gap)), carry.min_gap),
         max_speed=jnp.where(driving, jnp.maximum(carry.max_speed, car.speed), carry.max_speed),
     )
 
 
-def play_second(carry: _Carry, route, world: World, driver: Driver, config: SimConfig) -> _Carry:
+def play_second(carry: _Carry, scene: Scene, driver: Driver, config: SimConfig) -> _Carry:
     """`config.fps` frames; the driver decides every `frames_per_decision(driver)` frames and
     its action is held in between."""
     hold = frames_per_decision(driver, config)
     if hold == 1:
         def frame(c, _):
-            return frame_step(c, route, world, driver, config), None
+            return frame_step(c, scene, driver, config), None
 
         carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
         return carry
 
     def decision(c, _):  # one decision, then `hold` frames with that action
-        action = driver(DriverInput(car=c.car, route=route, peds=c.peds))
+        action = driver(DriverInput(car=c.car, route=scene.route, peds=c.peds))
         c, _ = jax.lax.scan(
-            lambda c2, _: (frame_step_with_action(c2, action, route, world, config), None),
+            lambda c2, _: (frame_step_with_action(c2, action, scene, config), None),
             c, None, length=hold)
         return c, None
 
@@ -332,6 +332,13 @@ def _init_lane(key, path_i, day_i, time_i, world: World, *, n_slots, n_seconds) 
     )
 
 
+def near_count(car: veh_lib.Vehicle, peds: ped_lib.Pedestrians, config: SimConfig):
+    """i32[]: pedestrians in the scene within ``config.near_radius_m`` of the car centre."""
+    d = peds.pos - car.pos
+    inside = peds.active & (jnp.sum(d * d, axis=-1) <= config.near_radius_m**2)
+    return jnp.sum(inside, dtype=jnp.int32)
+
+
 def advance_second(lane, world: World, driver: Driver, config: SimConfig):
     """Sample the pedestrians near the car at second `lane.sec`, then simulate `fps` frames.
 
@@ -339,12 +346,10 @@ def advance_second(lane, world: World, driver: Driver, config: SimConfig):
     returned with those advanced by one second, whether or not it is still live.
     """
     carry = lane.carry
-    route = jax.tree.map(lambda x: x[lane.path_i], world.routes)
-    d = carry.peds.pos - carry.car.pos
-    inside = carry.peds.active & (jnp.sum(d * d, axis=-1) <= config.near_radius_m**2)
-    near = lane.near.at[lane.sec].set(jnp.sum(inside, dtype=jnp.int32), mode="drop")
+    scene = world.scene(lane.path_i)
+    near = lane.near.at[lane.sec].set(near_count(carry.car, carry.peds, config), mode="drop")
     valid = lane.valid.at[lane.sec].set(True, mode="drop")
-    carry = play_second(carry, route, world, driver, config)
+    carry = play_second(carry, scene, driver, config)
     return lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
 
 

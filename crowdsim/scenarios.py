@@ -23,13 +23,10 @@ exit it leaves the scene, so the crowd thins out unless renewed. At reset 5 to 3
 (uniform) are present; 5 more appear every 10 s (pre-allocated padded slots switched on at
 their arrival step), so 50 slots cover the 45 s episode.
 
-They do not yield to the car: they walk in front of it whatever its speed. They only never walk
-into its body (:attr:`EnvParams.avoid_car`): once within ``avoid_margin_m`` of it they never step
-closer, whichever side of the car they are on. Without that, a car that stops for them gets
-walked into, and most of the rule-based driver's collisions would be with the car standing
-still, which no driver can avoid; the paper's DDQN reached 100 % collision-free episodes. A rule
-that only kept them out of a box around the car would not do either: one the car had stopped
-beside would walk on into its side.
+Pedestrians follow the walker model of :mod:`crowdsim.pedestrians`, the same in every
+scenario and in the Monte Carlo engine: where a leg enters the carriageway (the layout's
+``roads``, crosswalks included) they stop and check while the car is within 6 m, then walk on;
+on the carriageway they do not yield; nobody walks into the car's body.
 """
 
 from __future__ import annotations
@@ -46,8 +43,9 @@ from crowdsim import vehicle as veh_lib
 from crowdsim.demand import Demand, day_index, load_demand, time_index
 from crowdsim.observation import ObsConfig
 from crowdsim.reward import RewardParams
-from crowdsim.rollout import SimConfig, build_world
+from crowdsim.rollout import SimConfig, build_world, horizon_seconds
 from crowdsim.town import Town, TownError, load_town
+from crowdsim.world import UNIFORM, Scene, common_sizes, pad_scene, rectangle_road
 
 SCENARIOS = ("intersection-3way", "intersection-4way", "town")
 N_WAYPOINTS = 100
@@ -79,44 +77,29 @@ class Layout:
 
 @struct.dataclass
 class EnvParams:
-    """One scenario of the env. A pytree: params of the same scenario kind can be stacked, vmapped.
+    """One scenario of the env: its world (a :class:`crowdsim.world.Scene`) and the episode.
 
-    Pedestrians live in P padded slots. ``spawn_mode`` says how a slot takes part in an episode:
-    "uniform" (intersections): the slots with ``slot_arrival_step == 0`` come first; a number
-    drawn uniformly from [n_initial_min, n_initial_max] of them is present from the start, every
-    later slot appears at its arrival step; each slot joins a spawn group drawn by
-    ``group_weight``. "demand" (town): slot i belongs to ``slot_group[i]`` and is present with
-    probability ``slot_presence[i]``, from the start.
+    A pytree of arrays, but for ``sim`` and ``obs`` (static: the frame rate, vehicle, walkers
+    and grid are one for a whole batch): params of any scenarios stack with :func:`stack`
+    (padded to common shapes) and vmap with ``in_axes=0``, so one batch can hold 3-way
+    episodes, 4-way episodes and town traversals at once.
     """
 
-    route: veh_lib.Route  # the ego path resampled every metre, padded to W points
+    scene: Scene  # route, carriageways, spawn groups, crowd (see crowdsim.world)
     waypoints: jax.Array  # f32[100, 2] m: the 100 waypoints placed along the ego path
-    points: jax.Array  # f32[G, K, 2] m: candidate spawn/destination points per group, padded
-    n_points: jax.Array  # i32[G]: valid points of each group (destinations)
-    # i32[G]: pedestrians appear at one of the first n_spawn_points points of their group; the
-    # others are exits: a pedestrian that reaches one leaves the scene (town: no exits)
-    n_spawn_points: jax.Array
-    group_weight: jax.Array  # f32[G]: P(a slot joins group g) ("uniform" mode)
-    slot_group: jax.Array  # i32[P]: group of each slot, -1 for padding ("demand" mode)
-    slot_presence: jax.Array  # f32[P]: P(slot present in an episode) ("demand" mode)
-    slot_arrival_step: jax.Array  # i32[P]: step at which a present slot appears (0: at reset)
-    n_initial_min: jax.Array  # i32[]: fewest pedestrians present at reset ("uniform" mode)
-    n_initial_max: jax.Array  # i32[]: most, inclusive ("uniform" mode)
     max_steps_in_episode: jax.Array  # i32[]: truncation after this many steps
     path_i: jax.Array  # i32[]: town path index (-1 for an intersection)
     day_i: jax.Array  # i32[]: day index into crowdsim.DAYS (-1 for an intersection)
     time_i: jax.Array  # i32[]: time index into crowdsim.TIMES (-1 for an intersection)
     reward: RewardParams = field(default_factory=RewardParams)
-    scenario: str = struct.field(pytree_node=False, default="intersection-3way")
-    spawn_mode: str = struct.field(pytree_node=False, default="uniform")
-    # fps, vehicle geometry and limits, whether pedestrians yield to the car (and how).
+    # fps, vehicle geometry and limits, the walkers' rules (pedestrians.WalkerParams).
     sim: SimConfig = struct.field(pytree_node=False, default_factory=SimConfig)
     obs: ObsConfig = struct.field(pytree_node=False, default_factory=ObsConfig)
-    # Pedestrians never walk into the car (they do walk in front of it): one whose next move
-    # would bring its edge within avoid_margin_m of the car body, and closer than it was,
-    # stays where it is and turns to its next destination. The car can still drive into them.
-    avoid_car: bool = struct.field(pytree_node=False, default=True)
-    avoid_margin_m: float = struct.field(pytree_node=False, default=0.2)
+
+    @property
+    def route(self) -> veh_lib.Route:
+        """The ego path (``scene.route``)."""
+        return self.scene.route
 
     @property
     def dt(self) -> float:
@@ -126,7 +109,7 @@ class EnvParams:
     @property
     def n_slots(self) -> int:
         """P, the padded number of pedestrian slots."""
-        return int(self.slot_arrival_step.shape[-1])
+        return self.scene.n_slots
 
 
 def _strip(a, b, n: int) -> np.ndarray:
@@ -256,6 +239,11 @@ def _i32(x) -> jax.Array:
     return jnp.asarray(x, jnp.int32)
 
 
+def layout_roads(layout: Layout) -> np.ndarray:
+    """f32[R, 6]: the carriageways of an intersection layout (its road rectangles)."""
+    return np.stack([rectangle_road(*r) for r in layout.roads])
+
+
 def intersection_params(
     layout: Layout,
     *,
@@ -263,13 +251,12 @@ def intersection_params(
     initial_range: tuple[int, int] = INITIAL_RANGE,
     wave_size: int = WAVE_SIZE,
     wave_period_s: float = WAVE_PERIOD_S,
-    avoid_car: bool = True,
     sim: SimConfig | None = None,
     reward: RewardParams | None = None,
     obs: ObsConfig | None = None,
 ) -> EnvParams:
-    """EnvParams of an intersection layout (pedestrians do not yield to the car by default)."""
-    sim = sim or SimConfig(pedestrians_yield=False)
+    """EnvParams of an intersection layout."""
+    sim = sim or SimConfig()
     lo, hi = initial_range
     if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo <= hi):
         raise ValueError(f"initial_range: must be integers 0 <= min <= max (got {initial_range!r})")
@@ -293,28 +280,30 @@ def intersection_params(
         points[g, : len(p)] = p
     n_groups = len(layout.spawn_areas)
     n_slots = len(arrival)
-    return EnvParams(
+    scene = Scene(
         route=_route(layout.waypoints, sim.vehicle),
-        waypoints=jnp.asarray(layout.waypoints, jnp.float32),
+        roads=jnp.asarray(layout_roads(layout)),
         points=jnp.asarray(points),
         n_points=_i32([len(p) for p in groups]),
         n_spawn_points=_i32([len(sp) for _, sp, _ in layout.spawn_areas]),
+        spawn_mode=_i32(UNIFORM),
         group_weight=jnp.full(n_groups, 1.0 / n_groups, jnp.float32),
         slot_group=jnp.full(n_slots, -1, jnp.int32),
         slot_presence=jnp.zeros(n_slots, jnp.float32),
         slot_arrival_step=_i32(arrival),
         n_initial_min=_i32(lo),
         n_initial_max=_i32(hi),
+    )
+    return EnvParams(
+        scene=scene,
+        waypoints=jnp.asarray(layout.waypoints, jnp.float32),
         max_steps_in_episode=_i32(max_steps),
         path_i=_i32(-1),
         day_i=_i32(-1),
         time_i=_i32(-1),
         reward=reward or RewardParams(),
-        scenario=layout.name,
-        spawn_mode="uniform",
         sim=sim,
         obs=obs or ObsConfig(),
-        avoid_car=avoid_car,
     )
 
 
@@ -331,10 +320,10 @@ def town_params(
 ) -> EnvParams:
     """EnvParams of one town traversal (path, day, time).
 
-    Pedestrians are those of :func:`crowdsim.rollout.build_world` for the path (yielding to the
-    car as in the Monte Carlo engine, unless `sim` says otherwise). The episode lasts
-    ``sim.horizon_factor`` x the free-flow travel time of the path at the rule driver's cruise
-    speed. All traversals of one town have the same shapes, so their params stack.
+    The scene is the Monte Carlo engine's (:meth:`crowdsim.rollout.World.scene`): for the same
+    key, an episode is the engine's run. The episode lasts ``sim.horizon_factor`` x the
+    free-flow travel time of the path at the rule driver's cruise speed, as the engine's
+    horizon. All traversals of one town have the same shapes.
     """
     town = town or load_town()
     demand = demand or load_demand()
@@ -343,34 +332,16 @@ def town_params(
         raise TownError(f"path: unknown path {path!r}; this town has {list(town.path_names)}")
     p_i, d_i, t_i = town.path_names.index(path), day_index(day), time_index(time)
     world = build_world(town, demand, sim)
-    route = jax.tree.map(lambda x: x[p_i], world.routes)
-    slot_group = world.slot_group[p_i]
-    presence = jnp.where(slot_group >= 0, world.presence[jnp.maximum(slot_group, 0), d_i, t_i], 0)
-    length = town.path(path).length_m
-    max_steps = int(math.ceil(sim.horizon_factor * length / sim.rule_driver.cruise_speed)) * sim.fps
-    n_groups = world.points.shape[0]
     return EnvParams(
-        route=route,
+        scene=world.scene(p_i, d_i, t_i),
         waypoints=jnp.asarray(resample_n(town.path(path).waypoints, N_WAYPOINTS), jnp.float32),
-        points=world.points,
-        n_points=world.n_points,
-        n_spawn_points=world.n_points,
-        group_weight=jnp.full(n_groups, 1.0 / n_groups, jnp.float32),
-        slot_group=slot_group,
-        slot_presence=presence.astype(jnp.float32),
-        slot_arrival_step=jnp.zeros(slot_group.shape, jnp.int32),
-        n_initial_min=_i32(0),
-        n_initial_max=_i32(0),
-        max_steps_in_episode=_i32(max_steps),
+        max_steps_in_episode=_i32(horizon_seconds(town, sim) * sim.fps),
         path_i=_i32(p_i),
         day_i=_i32(d_i),
         time_i=_i32(t_i),
         reward=reward or RewardParams(),
-        scenario="town",
-        spawn_mode="demand",
         sim=sim,
         obs=obs or ObsConfig(),
-        avoid_car=False,  # they yield to the car as in the Monte Carlo engine (sim)
     )
 
 
@@ -387,5 +358,14 @@ def make_params(scenario: str = "intersection-3way", **kwargs) -> EnvParams:
 
 
 def stack(params: list[EnvParams]) -> EnvParams:
-    """Stack params of one scenario kind (e.g. town traversals) along a new leading axis."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *params)
+    """Params of any scenarios (one ``sim`` and ``obs``) padded to common shapes and stacked
+    along a new leading axis: vmap the env over it with ``in_axes=0``."""
+    sims = {(p.sim, p.obs) for p in params}
+    if len(sims) != 1:
+        raise ValueError(
+            "params: stacked params must share sim and obs (static for the whole batch); "
+            f"got {len(sims)} different (sim, obs) pairs"
+        )
+    sizes = common_sizes([p.scene for p in params])
+    padded = [p.replace(scene=pad_scene(p.scene, **sizes)) for p in params]
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *padded)

@@ -12,7 +12,8 @@ ego speed, and picks one of the same four throttle actions by the controller's o
 best; the argmax when that is 0); steering still follows the path's waypoints (pure pursuit).
 It knows nothing of the town's turns or speed advice. A controller with a shield
 (:mod:`train.shield`, as the shipped one has) reads the 7-layer grid and has each proposal
-checked by the shield's roll-outs along the traversal's own path, as on the intersections.
+checked by the shield's roll-outs along the traversal's own path, in the town's own world
+(its carriageways and landmarks), as on the intersections.
 
 ``make_driver("rule")`` / ``make_driver("dqn", checkpoint=None)``: the shipped controller by
 default, or a ``controller.msgpack`` file (or a folder holding one) written by ``python -m
@@ -45,8 +46,9 @@ class DqnDriver:
     controller: object  # train.controller.Controller
     obs_config: ObsConfig
     footprint: np.ndarray  # bool[rows, cols], the ego's cells of layer 0
-    # With a shield (train.shield): the intersection env whose transition plays its roll-outs
-    # and params holding the town's SimConfig and the 7-layer grid (the route is the view's).
+    # With a shield (train.shield): the env whose transition plays its roll-outs and the
+    # town's params (its carriageways, landmarks, SimConfig; the grid the shield reads); the
+    # route is the view's.
     shield_env: object = None
     shield_params: object = None
 
@@ -63,7 +65,8 @@ class DqnDriver:
             return proposed
         from train.shield import shielded_action
 
-        params = self.shield_params.replace(route=view.route)
+        scene = self.shield_params.scene.replace(route=view.route)
+        params = self.shield_params.replace(scene=scene)
         return shielded_action(shield, self.shield_env, obs, view.car, params, proposed)[0]
 
 
@@ -98,8 +101,7 @@ def make_dqn_driver(checkpoint=None, config: SimConfig | None = None,
     if controller.shield is not None:
         import crowdsim
 
-        shield_env, shield_params = crowdsim.make("intersection-3way")
-        shield_params = shield_params.replace(sim=config, obs=obs_config)
+        shield_env, shield_params = crowdsim.make("town", sim=config, obs=obs_config)
     return DqnDriver(controller=controller, obs_config=obs_config, footprint=footprint,
                      shield_env=shield_env, shield_params=shield_params)
 

@@ -214,7 +214,9 @@ def _draw(key, lay: _Layout, day, time, plant, world, max_peds):
         k_count, k_spawn = jax.random.split(jax.random.fold_in(jax.random.fold_in(key, g), r))
         drawn = (r < max_peds[g]) & (jax.random.uniform(k_count) < world.presence[g, day, time])
         active = jnp.where(plant[g] >= 0, r < plant[g], drawn)
-        return ped_lib.spawn(k_spawn, g, active, world.points, world.n_points)
+        seed = jax.random.bits(k_spawn, (2,), jnp.uint32)
+        return ped_lib.place(seed, jnp.uint32(0), g, active, jnp.int32(0), world.points,
+                             world.n_points, world.n_points)
 
     return jax.vmap(one)(jnp.asarray(lay.group), jnp.asarray(lay.rank))
 

@@ -13,9 +13,10 @@ from contact.
 "Clear" depends on ``model``:
 
 - ``"both"`` (default): no contact in the exact roll-out, and in a naive roll-out in which
-  pedestrians walk on as if the car were not there (the env's keep-off rule switched off) the
-  car, while faster than ``margin_above_mps``, keeps ``margin_m + margin_s x speed`` metres
-  from everybody ahead of its centre (frames with the car standing do not count there).
+  pedestrians walk on as if the car were not there (walkers that neither stop at the kerb nor
+  keep clear of the car) the car, while faster than ``margin_above_mps``, keeps
+  ``margin_m + margin_s x speed`` metres from everybody ahead of its centre (frames with the
+  car standing do not count there).
 - ``"exact"``: the exact roll-out only, keeping that clearance in it.
 
 The speed term ``margin_s x speed`` applies to pedestrians within ``corridor_m`` of the car's
@@ -43,9 +44,10 @@ where they will be ``predict_s`` later, so it brakes for gaps that stay open and
 that imitates it cannot drive better than it does. As a teacher, settings that keep a
 clearance at every speed (``margin_above_mps = 0``) and creep near pedestrians (``creep``
 > 0) are easier for a grid-only learner to follow than ones that pass walking pedestrians
-with centimetres to spare at low speed or count on the keep-off rule (``"exact"``, which drives
-through gaps that close as the car passes); the defaults here are not those of the shipped
-teacher. The settings compared, with their figures, are in docs/experiments.md.
+with centimetres to spare at low speed or count on the walkers keeping clear of the car
+(``"exact"``, which drives through gaps that close as the car passes); the defaults here are
+not those of the shipped teacher. The settings compared, with their figures, are in
+docs/experiments.md.
 
 With ``commit = 2`` a chosen action is clear even when the brake comes one decision late, the
 learner's typical error. Since a standing car is never walked into and the exact roll-out of
@@ -55,6 +57,7 @@ driving alone never collides (tests/train/test_lookahead.py).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -62,7 +65,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from crowdsim import pedestrians as ped_lib
-from crowdsim.geometry import box_disc_distance, to_local
+from crowdsim.geometry import to_local
 from train.guide import anyone_near, cruise_action
 
 N_ACTIONS = 4
@@ -88,8 +91,9 @@ class LookaheadParams:
     near_m: float = 6.0
     # "exact": the env's own roll-out (pedestrians never walk into the car), clearance kept
     # as above; "both": clear of contact in the exact roll-out and, with the clearance, in a
-    # naive one in which pedestrians walk on as if the car were not there (the keep-off rule
-    # off; only frames in which the car moves count).
+    # naive one in which pedestrians walk on as if the car were not there (walkers that
+    # neither stop at the kerb nor keep clear of the car; only frames in which the car moves
+    # count).
     model: str = struct.field(pytree_node=False, default="both")
 
 
@@ -108,7 +112,7 @@ def _slack(state, params, lp: LookaheadParams, keep_margin: bool = True):
     vp = params.sim.vehicle
     car = state.car
     local = to_local(state.peds.pos, car.pos, car.yaw)
-    gap = box_disc_distance(local, 0.5 * vp.length_m, 0.5 * vp.width_m) - ped_lib.RADIUS_M
+    gap = ped_lib.body_gap(state.peds.pos, car.pos, car.yaw, vp)
     moving = car.speed > lp.margin_above_mps
     in_corridor = jnp.abs(local[:, 1]) <= 0.5 * vp.width_m + lp.corridor_m
     margin = jnp.where(moving, lp.margin_m + jnp.where(in_corridor, lp.margin_s * car.speed, 0.0),
@@ -117,13 +121,20 @@ def _slack(state, params, lp: LookaheadParams, keep_margin: bool = True):
     return jnp.min(jnp.where(state.peds.active, gap - need, jnp.inf), initial=jnp.inf)
 
 
+def _heedless(sim):
+    """`sim` with walkers that neither stop at the kerb nor keep clear of the car (the naive
+    roll-out: pedestrians walk their legs whatever the car does)."""
+    walkers = ped_lib.WalkerParams(check_distance_m=0.0, body_clearance_m=0.0)
+    return dataclasses.replace(sim, walkers=walkers)
+
+
 def _rollout_slack(env, state, params, action, lp: LookaheadParams, naive: bool,
                    keep_margin: bool):
     """f32[]: the smallest slack of one roll-out (see :func:`clearance`)."""
     n = horizon_frames(lp, params.sim.vehicle, params.sim.fps)
     committed = lp.commit * lp.action_repeat
     actions = jnp.where(jnp.arange(n) < committed, action, FULL_BRAKE).astype(jnp.int32)
-    sim_params = params.replace(avoid_car=False) if naive else params
+    sim_params = params.replace(sim=_heedless(params.sim)) if naive else params
 
     def frame(carry, a):
         st, worst, done = carry

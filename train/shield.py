@@ -15,8 +15,8 @@ the rebuilt state holds
 
 What the grid cannot show is what the shield cannot know: where a pedestrian turns next, anybody
 outside the 20 m x 15 m ROI, later arrivals. The roll-out's pedestrians keep the simulator's
-yielding rules (they wait rather than step in front of a moving car or into a standing one),
-which a car can see pedestrians follow.
+walker rules (they stop and check at the kerb and never walk into the car's body), which a car
+can see pedestrians follow.
 
 Within the ROI the rebuilt world holds the pedestrians (one per cell, the ``n_slots`` nearest)
 at their true positions and walking velocities, so on it the look-ahead sees the present as the
@@ -119,10 +119,13 @@ def seen_as_pedestrians(seen: SeenPedestrians, car_pos, car_yaw, wait_speed: flo
         dest=pos + walk_m * to_world(direction),
         speed=jnp.where(walking, speed, jnp.float32(wait_speed)),
         active=seen.valid,
+        present=seen.valid,
+        appear_frame=jnp.zeros(k, jnp.int32),
         group=jnp.zeros(k, jnp.int32),
         leg=jnp.zeros(k, jnp.uint32),
         seed=jnp.arange(k, dtype=jnp.uint32) * jnp.uint32(0x9E3779B1),
         waiting=jnp.zeros(k, bool),
+        wait_s=jnp.zeros(k, jnp.float32),
     )
 
 
@@ -179,9 +182,11 @@ def rebuilt_state(shield: Shield, obs, car, env_params):
     footprint = footprint_mask(config, vp.length_m, vp.width_m)
     seen = decode_grid(obs.grid, config, footprint, shield.n_slots)
     peds = seen_as_pedestrians(seen, car.pos, car.yaw, shield.wait_speed)
-    params = env_params.replace(slot_arrival_step=jnp.zeros(shield.n_slots, jnp.int32))
+    scene = env_params.scene.replace(slot_arrival_step=jnp.zeros(shield.n_slots, jnp.int32))
+    params = env_params.replace(scene=scene)
     zero = jnp.asarray(0.0, jnp.float32)
-    state = EnvState(car=car, peds=peds, present=seen.valid, time=jnp.asarray(0, jnp.int32),
+    state = EnvState(car=car, peds=peds, touching=jnp.zeros(shield.n_slots, bool),
+                     time=jnp.asarray(0, jnp.int32),
                      speeding=jnp.asarray(False), min_gap_m=jnp.asarray(jnp.inf, jnp.float32),
                      gap_sum_m=zero, gap_steps=jnp.asarray(0, jnp.int32), speed_sum=zero,
                      episode_return=zero)

@@ -1,17 +1,63 @@
+import functools
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from crowdsim import pedestrians as P
+from crowdsim.vehicle import Vehicle, VehicleParams
+from crowdsim.world import rectangle_road
 
+VP = VehicleParams()
+DT = 1 / 15
 POINTS = jnp.array([[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]]], jnp.float32)
 N_POINTS = jnp.array([4], jnp.int32)
+NO_ROADS = jnp.asarray([rectangle_road(0.0, 0.0, 0.0, 0.0)]).at[:, 4:].set(-1.0)
+# One carriageway along x through the origin, 7 m wide (two 3.5 m lanes).
+ROAD = jnp.asarray([rectangle_road(-50.0, 50.0, -3.5, 3.5)])
 
 
-def _spawn(n=64, key=0, active=None):
+def _scene(roads=NO_ROADS, points=POINTS, n_points=N_POINTS):
+    return types.SimpleNamespace(roads=roads, points=points, n_points=n_points,
+                                 n_spawn_points=n_points)
+
+
+def _car(x, y, yaw=0.0):
+    return Vehicle(pos=jnp.array([x, y], jnp.float32), yaw=jnp.float32(yaw),
+                   speed=jnp.float32(0.0), seg=jnp.int32(0), progress_m=jnp.float32(0.0),
+                   arrived=jnp.asarray(False))
+
+
+FAR = _car(1e4, 1e4)
+
+
+@functools.cache
+def _stepper(roads_key: str, walkers: P.WalkerParams | None = None):
+    walkers = walkers or P.WalkerParams()
+    scene = _scene(ROAD if roads_key == "road" else NO_ROADS)
+    return jax.jit(lambda peds, car, frame: P.step(peds, car, scene, VP, walkers, frame, DT))
+
+
+def _spawn(n=64, key=0, present=None):
     group = jnp.zeros(n, jnp.int32)
-    active = jnp.ones(n, bool) if active is None else active
-    return P.spawn(jax.random.key(key), group, active, POINTS, N_POINTS)
+    present = jnp.ones(n, bool) if present is None else present
+    seed = jax.random.bits(jax.random.key(key), (2,), jnp.uint32)
+    return P.place(seed, jnp.arange(n, dtype=jnp.uint32), group, present,
+                   jnp.zeros(n, jnp.int32), POINTS, N_POINTS, N_POINTS)
+
+
+def _one(pos, dest, speed=1.5):
+    return P.Pedestrians(
+        pos=jnp.array([pos], jnp.float32), dest=jnp.array([dest], jnp.float32),
+        speed=jnp.array([speed], jnp.float32), active=jnp.array([True]),
+        present=jnp.array([True]), appear_frame=jnp.array([0], jnp.int32),
+        group=jnp.array([0]), leg=jnp.array([0], jnp.uint32), seed=jnp.array([1], jnp.uint32),
+        waiting=jnp.array([False]), wait_s=jnp.array([0.0], jnp.float32),
+    )
 
 
 def test_spawn_at_candidate_points_with_speeds_in_range():
@@ -26,39 +72,62 @@ def test_spawn_at_candidate_points_with_speeds_in_range():
 
 def test_pedestrians_reach_their_destinations_and_pick_new_ones():
     peds = _spawn(32)
-    step = jax.jit(lambda p: P.step(p, POINTS, N_POINTS, 1 / 15))
+    step = _stepper("none")
     first_dest = np.asarray(peds.dest)
     reached = np.zeros(32, bool)
-    for _ in range(15 * 40):  # 40 s; the longest leg, a diagonal, is 14.1 m
+    for f in range(15 * 40):  # 40 s; the longest leg, a diagonal, is 14.1 m
         before = peds
-        peds = step(peds)
+        peds, _ = step(peds, FAR, f + 1)
         hit = np.asarray(peds.leg) > np.asarray(before.leg)
         # On arrival the pedestrian stands exactly on its old destination.
         assert np.allclose(np.asarray(peds.pos)[hit], np.asarray(before.dest)[hit])
         reached |= np.asarray(peds.leg) > 0
     fast = np.asarray(peds.speed) > 0.36  # covers 14.2 m in 40 s
     assert reached[fast].all()
-    # Destinations are candidate points of the group.
     d = np.min(np.linalg.norm(np.asarray(peds.dest)[:, None] - np.asarray(POINTS[0]), axis=-1), 1)
     assert np.all(d == 0.0) and not np.array_equal(first_dest, np.asarray(peds.dest))
 
 
 def test_walking_speed_is_the_drawn_speed():
     peds = _spawn(16)
-    nxt = P.step(peds, POINTS, N_POINTS, 0.1)
+    nxt, _ = _stepper("none")(peds, FAR, 1)
     moved = np.linalg.norm(np.asarray(nxt.pos - peds.pos), axis=1)
     going = np.linalg.norm(np.asarray(peds.dest - peds.pos), axis=1) > 0.2
-    np.testing.assert_allclose(moved[going], 0.1 * np.asarray(peds.speed)[going], rtol=1e-4)
+    np.testing.assert_allclose(moved[going], DT * np.asarray(peds.speed)[going], rtol=1e-4)
     v = np.linalg.norm(np.asarray(P.velocity(peds)), axis=1)
     np.testing.assert_allclose(v[going], np.asarray(peds.speed)[going], rtol=1e-5)
 
 
-def test_inactive_pedestrians_stay_put():
-    active = jnp.arange(8) < 4
-    peds = _spawn(8, active=active)
-    nxt = P.step(peds, POINTS, N_POINTS, 1.0)
-    assert np.array_equal(np.asarray(nxt.pos)[4:], np.asarray(peds.pos)[4:])
-    assert np.all(np.asarray(P.velocity(peds))[4:] == 0.0)
+def test_absent_pedestrians_stay_put_and_late_ones_appear_at_their_frame():
+    peds = _spawn(8, present=jnp.arange(8) < 6)
+    peds = peds.replace(appear_frame=jnp.array([0, 0, 0, 0, 3, 3, 0, 0], jnp.int32))
+    peds = peds.replace(active=peds.present & (peds.appear_frame <= 0))
+    step = _stepper("none")
+    for f in range(1, 4):
+        nxt, gap = step(peds, FAR, f)
+        assert np.array_equal(np.asarray(nxt.pos)[4:], np.asarray(peds.pos)[4:])
+        assert list(np.asarray(nxt.active)) == [True] * 4 + [f >= 3] * 2 + [False] * 2
+        assert np.all(np.isinf(np.asarray(gap)[~np.asarray(nxt.active)]))
+        peds = nxt
+    assert np.all(np.asarray(P.velocity(peds))[6:] == 0.0)
+
+
+def test_pedestrians_leave_at_exit_points():
+    # Group of 2 spawn points and 1 exit (index 2); the walker heads to the exit, 0.05 m away.
+    peds = _one([10.0, 9.95], [10.0, 10.0])
+    peds = peds.replace(seed=jnp.array([_seed_heading_to(2)], jnp.uint32))
+    scene = types.SimpleNamespace(roads=NO_ROADS, points=POINTS[:, :3], n_points=jnp.array([3]),
+                                  n_spawn_points=jnp.array([2]))
+    out, gap = P.step(peds, FAR, scene, VP, P.WalkerParams(), 1, DT)
+    assert not bool(out.active[0]) and not bool(out.present[0]) and np.isinf(float(gap[0]))
+
+
+def _seed_heading_to(index, n=3):
+    """A destination-hash seed whose first destination is `index` of n points."""
+    for s in range(1000):
+        if int(P.destination_index(jnp.uint32(s), jnp.uint32(0), jnp.int32(n))) == index:
+            return s
+    raise AssertionError
 
 
 def test_destination_hash_is_uniform():
@@ -70,35 +139,118 @@ def test_destination_hash_is_uniform():
     assert chi2 < 22.5  # chi-square, 6 dof, p = 0.001
 
 
-def _one(pos, dest, speed=1.5):
-    return P.Pedestrians(
-        pos=jnp.array([pos], jnp.float32),
-        dest=jnp.array([dest], jnp.float32),
-        speed=jnp.array([speed], jnp.float32),
-        active=jnp.array([True]),
-        group=jnp.array([0]),
-        leg=jnp.array([0], jnp.uint32),
-        seed=jnp.array([1], jnp.uint32),
-        waiting=jnp.array([False]),
-    )
+def test_on_carriageway_of_rectangles_and_segments():
+    from crowdsim.world import segment_road
+
+    roads = jnp.asarray([rectangle_road(-5.0, 5.0, -1.0, 1.0),
+                         segment_road([20.0, 0.0], [20.0, 10.0], 2.0)])
+    pts = jnp.array([[0.0, 0.0], [5.0, 1.0], [5.1, 0.0], [20.0, -1.9], [21.9, 12.0],
+                     [22.1, 5.0], [20.0, 12.1]])
+    assert list(np.asarray(P.on_carriageway(pts, roads))) == [
+        True, True, False, True, True, False, False]
 
 
-ZONE = (2.75, 5.0, 2.5, 2.25)  # behind, ahead, half width, body half length
+# A walker on the sidewalk 0.05 m short of the kerb (y = -3.5), crossing north at 1.5 m/s: its
+# next step (0.1 m) enters the carriageway.
+KERB = ([0.0, -3.55], [0.0, 10.0])
 
 
-def test_pedestrian_waits_at_the_edge_of_the_cars_zone():
-    car_pos, yaw = jnp.array([0.0, 0.0]), jnp.float32(0.0)
-    old = _one([3.0, 2.55], [3.0, -8.0])  # about to step in front of the car
-    moved = P.step(old, POINTS, N_POINTS, 1 / 15)
-    out = P.yield_to_car(old, moved, car_pos, yaw, ZONE, 1 / 15)
-    assert np.allclose(np.asarray(out.pos), np.asarray(old.pos)) and bool(out.waiting[0])
+def test_walker_at_the_kerb_waits_while_the_car_is_within_the_check_distance():
+    # Car heading east in the far lane, its front 3.75 m west of the walker: the walker's edge
+    # is sqrt(3.75^2 + 4.3^2) - 0.3 = 5.41 m from the body (< 6 m).
+    near = _car(-6.0, 1.75)
+    peds = _one(*KERB)
+    out, gap = _stepper("road")(peds, near, 1)
+    assert np.allclose(np.asarray(out.pos), np.asarray(peds.pos)) and bool(out.waiting[0])
+    np.testing.assert_allclose(float(gap[0]), np.hypot(3.75, 4.3) - 0.3, rtol=1e-6)
+    assert float(out.wait_s[0]) == pytest.approx(DT)
     assert np.all(np.asarray(P.velocity(out)) == 0.0)
 
 
-def test_pedestrian_inside_the_zone_steps_out_sideways():
-    car_pos, yaw = jnp.array([0.0, 0.0]), jnp.float32(np.pi / 2)  # car heading +y
-    old = _one([0.5, 0.0], [-0.5, 0.0])  # beside the body on the right, walking into it
-    moved = P.step(old, POINTS, N_POINTS, 1 / 15)
-    out = P.yield_to_car(old, moved, car_pos, yaw, ZONE, 1 / 15)
-    # The car's right is +x here: the pedestrian moves further right by speed * dt.
-    np.testing.assert_allclose(np.asarray(out.pos[0]), [0.5 + 1.5 / 15, 0.0], atol=1e-6)
+def test_walker_at_the_kerb_walks_on_when_the_car_is_beyond_the_check_distance():
+    # Front 7.75 m west: sqrt(7.75^2 + 4.3^2) - 0.3 = 8.56 m > 6 m.
+    peds = _one(*KERB)
+    out, _ = _stepper("road")(peds, _car(-10.0, 1.75), 1)
+    np.testing.assert_allclose(np.asarray(out.pos[0]), [0.0, -3.55 + 1.5 * DT], atol=1e-6)
+    assert not bool(out.waiting[0]) and float(out.wait_s[0]) == 0.0
+
+
+def test_walker_gives_up_after_the_timeout_and_takes_its_next_destination():
+    walkers = P.WalkerParams(timeout_s=0.5)
+    step = _stepper("road", walkers)
+    near = _car(-6.0, 1.75)
+    peds = _one(*KERB)
+    waited = []
+    for f in range(1, 9):
+        peds, _ = step(peds, near, f)
+        waited.append(float(peds.wait_s[0]))
+    # Frames of 1/15 s: it waited 7 frames (0.47 s), gave up at the 8th (0.53 s >= 0.5 s):
+    # the wait is reset and it takes its next leg.
+    np.testing.assert_allclose(waited[:7], DT * np.arange(1, 8), rtol=1e-5)
+    assert waited[7] == 0.0 and int(peds.leg[0]) == 1
+    assert max(waited) < walkers.timeout_s
+    expected = np.asarray(POINTS[0, int(P.destination_index(jnp.uint32(1), jnp.uint32(1), 4))])
+    assert np.array_equal(np.asarray(peds.dest[0]), expected)
+
+
+def test_walker_on_the_carriageway_keeps_walking_while_the_car_approaches():
+    # Mid-road, crossing north, with the car 3 m away and closing: it does not yield.
+    peds = _one([0.0, -1.0], [0.0, 10.0])
+    out, _ = _stepper("road")(peds, _car(-5.5, -1.75), 1)
+    np.testing.assert_allclose(np.asarray(out.pos[0]), [0.0, -1.0 + 1.5 * DT], atol=1e-6)
+    assert not bool(out.waiting[0])
+
+
+def test_a_car_driving_into_a_walker_is_a_contact():
+    from crowdsim import world
+    from crowdsim.rollout import SimConfig
+    from crowdsim.scenarios import make_params
+
+    params = make_params("intersection-3way")
+    scene = params.scene
+    # A walker standing still on the ego's lane 4 m ahead of the car's front, the car at 8 m/s.
+    car = world.spawn(jax.random.key(0), scene)[0].replace(speed=jnp.float32(8.0))
+    ahead = car.pos + jnp.array([0.0, 2.25 + 4.0])
+    peds = _one(np.asarray(ahead), np.asarray(ahead), speed=0.2)
+    step = jax.jit(lambda c, p, f: world.frame_step(c, p, f, 3, scene, SimConfig()))
+    gaps = []
+    for f in range(15):
+        car, peds, gap = step(car, peds, f)
+        gaps.append(float(gap[0]))
+    assert gaps[0] > 0.0 and min(gaps) <= 0.0  # the car reaches it: a contact
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    x=st.floats(-8.0, 8.0, allow_subnormal=False), y=st.floats(-8.0, 8.0, allow_subnormal=False),
+    dx=st.floats(-12.0, 12.0, allow_subnormal=False),
+    dy=st.floats(-12.0, 12.0, allow_subnormal=False),
+    yaw=st.floats(-3.2, 3.2, allow_subnormal=False), speed=st.floats(0.2, 1.8),
+    on_road=st.booleans(),
+)
+def test_nobody_walks_into_a_standing_car(x, y, dx, dy, yaw, speed, on_road):
+    """Whatever its heading and speed, a walker never steps to within the body clearance of a
+    standing car closer than it was, so one that starts clear never touches it."""
+    car = _car(0.0, 0.0, yaw)
+    peds = _one([x, y], [x + dx, y + dy], speed)
+    gap0 = float(P.body_gap(peds.pos, car.pos, car.yaw, VP)[0])
+    if gap0 <= 0.0:
+        return  # starts in contact: nothing to prove
+    clearance = P.WalkerParams().body_clearance_m
+    step = _stepper("road" if on_road else "none")
+    before = gap0
+    for f in range(1, 60):
+        peds, gap = step(peds, car, f)
+        after = float(gap[0])
+        assert after > 0.0
+        assert after >= min(before, clearance) - 1e-5
+        before = after
+
+
+@pytest.mark.parametrize("field,value", [
+    ("check_distance_m", -1.0), ("timeout_s", 0.0), ("timeout_s", float("inf")),
+    ("body_clearance_m", -0.1), ("check_distance_m", float("nan")), ("timeout_s", True),
+])
+def test_bad_walker_parameters_name_the_field(field, value):
+    with pytest.raises(ValueError, match=f"WalkerParams.{field}"):
+        P.WalkerParams(**{field: value})

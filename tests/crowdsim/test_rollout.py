@@ -110,7 +110,7 @@ def test_numpy_baseline_agrees_with_the_jax_engine(town):
     n_seconds = 40
     grid = crowdsim.traversal_grid(town, paths=["A"], days=["Mon"], times=["17:00"])
     key = rollout.run_keys(jax.random.key(3), np.array([0]), np.array([0]))[0]
-    car, peds, route = rollout.init_run(key, 0, 0, 5, world)
+    car, peds, scene = rollout.init_run(key, 0, 0, 5, world)
     n_slots = rollout.slot_bucket(int(peds.active.sum()))
     jax_out = jax.jit(
         lambda k: rollout.simulate_one(
@@ -118,17 +118,11 @@ def test_numpy_baseline_agrees_with_the_jax_engine(town):
             n_seconds=n_seconds, n_slots=n_slots,
         )
     )(key)
-    np_route = {k: np.asarray(v) for k, v in dataclasses.asdict(route).items()}
-    run = numpy_baseline.NumpyRun(
-        car_pos=np.asarray(car.pos), car_yaw=np.float32(car.yaw),
-        car_speed=np.float32(car.speed), car_seg=0, car_progress=np.float32(0.0),
-        arrived=False, ped_pos=np.asarray(peds.pos), ped_dest=np.asarray(peds.dest),
-        ped_speed=np.asarray(peds.speed), ped_active=np.asarray(peds.active),
-        ped_group=np.asarray(peds.group).astype(np.int64), ped_leg=np.asarray(peds.leg),
-        ped_seed=np.asarray(peds.seed), ped_waiting=np.asarray(peds.waiting),
-    )
+    np_route = {k: np.asarray(v) for k, v in dataclasses.asdict(scene.route).items()}
+    run = numpy_baseline.run_from(car, peds)
     np_out = numpy_baseline.run_traversal(
-        run, np_route, np.asarray(world.points), np.asarray(world.n_points), config, n_seconds
+        run, np_route, np.asarray(world.points), np.asarray(world.n_points),
+        np.asarray(world.roads), config, n_seconds,
     )
     assert grid.label(0) == "A Mon 17:00"
     assert np.array_equal(np_out["near_counts"], np.asarray(jax_out["near_counts"]))
