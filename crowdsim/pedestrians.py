@@ -88,6 +88,28 @@ class Pedestrians:
     wait_s: jax.Array  # f32[P]: seconds waited so far at the kerb it stands at
 
 
+def walking(pos, dest, speed, active=None, group=None, seed=None) -> Pedestrians:
+    """Pedestrians f32[P, 2] at `pos` walking to `dest` at `speed` f32[P] m/s, in the scene
+    (``active``, default all), of group 0 unless `group` says otherwise, nobody waiting."""
+    pos = jnp.asarray(pos, jnp.float32)
+    n = pos.shape[0]
+    active = jnp.ones(n, bool) if active is None else jnp.asarray(active, bool)
+    return Pedestrians(
+        pos=pos,
+        dest=jnp.asarray(dest, jnp.float32),
+        speed=jnp.broadcast_to(jnp.asarray(speed, jnp.float32), (n,)),
+        active=active,
+        present=active,
+        appear_frame=jnp.zeros(n, jnp.int32),
+        group=jnp.zeros(n, jnp.int32) if group is None else jnp.asarray(group, jnp.int32),
+        leg=jnp.zeros(n, jnp.uint32),
+        seed=(jnp.arange(n, dtype=jnp.uint32) * jnp.uint32(0x9E3779B1) if seed is None
+              else jnp.asarray(seed, jnp.uint32)),
+        waiting=jnp.zeros(n, bool),
+        wait_s=jnp.zeros(n, jnp.float32),
+    )
+
+
 def hash_u32(x):
     """A 32-bit integer mix (Wellons' lowbias32); u32[...] -> u32[...]."""
     x = x.astype(jnp.uint32)

@@ -113,20 +113,8 @@ def seen_as_pedestrians(seen: SeenPedestrians, car_pos, car_yaw, wait_speed: flo
     direction = jnp.where(walking[:, None], seen.vel / jnp.maximum(speed, 1e-6)[:, None],
                           seen.heading)
     pos = car_pos + to_world(seen.pos)
-    k = seen.valid.shape[0]
-    return ped_lib.Pedestrians(
-        pos=pos,
-        dest=pos + walk_m * to_world(direction),
-        speed=jnp.where(walking, speed, jnp.float32(wait_speed)),
-        active=seen.valid,
-        present=seen.valid,
-        appear_frame=jnp.zeros(k, jnp.int32),
-        group=jnp.zeros(k, jnp.int32),
-        leg=jnp.zeros(k, jnp.uint32),
-        seed=jnp.arange(k, dtype=jnp.uint32) * jnp.uint32(0x9E3779B1),
-        waiting=jnp.zeros(k, bool),
-        wait_s=jnp.zeros(k, jnp.float32),
-    )
+    return ped_lib.walking(pos, pos + walk_m * to_world(direction),
+                           jnp.where(walking, speed, jnp.float32(wait_speed)), seen.valid)
 
 
 @struct.dataclass

@@ -36,8 +36,8 @@ def _close(a, b):
 
 def _alone(state: EnvState) -> EnvState:
     """The same state with every pedestrian gone for good."""
-    none = jnp.zeros_like(state.present)
-    return state.replace(present=none, peds=state.peds.replace(active=none))
+    none = jnp.zeros_like(state.peds.present)
+    return state.replace(peds=state.peds.replace(active=none, present=none))
 
 
 def _with_pedestrian(state: EnvState, local_xy, params=PARAMS) -> EnvState:
@@ -48,9 +48,9 @@ def _with_pedestrian(state: EnvState, local_xy, params=PARAMS) -> EnvState:
     pos = st.car.pos + jnp.array([c * x - s * y, s * x + c * y])
     peds = st.peds.replace(
         pos=st.peds.pos.at[0].set(pos), dest=st.peds.dest.at[0].set(pos),
-        active=st.peds.active.at[0].set(True),
+        active=st.peds.active.at[0].set(True), present=st.peds.present.at[0].set(True),
     )
-    return st.replace(peds=peds, present=st.present.at[0].set(True))
+    return st.replace(peds=peds)
 
 
 def _drive(state, policy, n, params=PARAMS, key=0):
@@ -191,7 +191,7 @@ def test_late_pedestrians_appear_every_10_seconds():
     act = np.asarray(st2.peds.active)
     assert act[30:35].all() and not act[35:].any() and int(st2.time) == 150
     # they appear on spawn points of their groups
-    pts, n_spawn = np.asarray(PARAMS.points), np.asarray(PARAMS.n_spawn_points)
+    pts, n_spawn = np.asarray(PARAMS.scene.points), np.asarray(PARAMS.scene.n_spawn_points)
     for i in range(30, 35):
         g = int(st2.peds.group[i])
         d = np.linalg.norm(pts[g, : n_spawn[g]] - np.asarray(st2.peds.pos[i]), axis=1)
@@ -205,11 +205,11 @@ def test_pedestrians_never_walk_into_a_standing_car_and_leave_at_exits():
     s = s.replace(car=s.car.replace(pos=mouth, seg=jnp.int32(40)))
     st, (r, te, tr, info) = _drive(s, lambda x: jnp.int32(0), 600)
     assert not np.asarray(info["collision"]).any()
-    assert float(info["min_distance_m"][-1]) > 0.2 - 1e-4  # the avoidance margin
+    assert float(info["min_distance_m"][-1]) > 0.2 - 1e-4  # the body clearance
     # standing still is never penalised
     assert np.all(np.asarray(r) >= 0.0)
     # some have left by an exit (those are inactive for good); late ones have come
-    left = np.asarray(s.present) & ~np.asarray(st.present)
+    left = np.asarray(s.peds.present) & ~np.asarray(st.peds.present)
     assert left.any() and not np.asarray(st.peds.active)[left].any()
     assert np.asarray(st.peds.active)[30:50].any()
 

@@ -169,11 +169,7 @@ def test_matches_a_per_pedestrian_loop_on_random_crowds():
 def test_observe_reads_walking_direction_from_the_state():
     car = Vehicle(pos=jnp.zeros(2), yaw=jnp.float32(0.0), speed=jnp.float32(0.0),
                   seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
-    peds = P.Pedestrians(
-        pos=jnp.array([[4.2, 0.2]]), dest=jnp.array([[4.2, -9.8]]), speed=jnp.array([1.0]),
-        active=jnp.array([True]), group=jnp.zeros(1, jnp.int32), leg=jnp.zeros(1, jnp.uint32),
-        seed=jnp.zeros(1, jnp.uint32), waiting=jnp.array([True]),
-    )
+    peds = P.walking([[4.2, 0.2]], [[4.2, -9.8]], [1.0]).replace(waiting=jnp.array([True]))
     g = np.asarray(observe(car, peds, CFG, FOOT).grid)
     # Waiting: no velocity, but it faces its destination (-90 degrees). Cell (23, 14).
     assert g[0, 23, 14] == 1.0 and g[1, 23, 14] == 0.0
@@ -273,11 +269,8 @@ def test_velocity_layers_read_zero_for_waiting_pedestrians():
     cfg = ObsConfig(velocity=True)
     car = Vehicle(pos=jnp.zeros(2), yaw=jnp.float32(0.0), speed=jnp.float32(4.0),
                   seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
-    peds = P.Pedestrians(
-        pos=jnp.array([[5.0, 0.0], [6.0, 2.0]]), dest=jnp.array([[5.0, 8.0], [6.0, 12.0]]),
-        speed=jnp.array([1.5, 1.0]), active=jnp.ones(2, bool), group=jnp.zeros(2, jnp.int32),
-        leg=jnp.zeros(2, jnp.uint32), seed=jnp.zeros(2, jnp.uint32),
-        waiting=jnp.array([False, True]))
+    peds = P.walking([[5.0, 0.0], [6.0, 2.0]], [[5.0, 8.0], [6.0, 12.0]], [1.5, 1.0])
+    peds = peds.replace(waiting=jnp.array([False, True]))
     g = np.asarray(observe(car, peds, cfg, footprint_mask(cfg, 4.5, 2.0)).grid)
     r0, c0 = 22, 15  # (5, 0): x in (4.5, 5], y in (-0.5, 0]
     r1, c1 = 20, 11  # (6, 2): x in (5.5, 6], y in (1.5, 2]

@@ -51,13 +51,7 @@ def _spawn(n=64, key=0, present=None):
 
 
 def _one(pos, dest, speed=1.5):
-    return P.Pedestrians(
-        pos=jnp.array([pos], jnp.float32), dest=jnp.array([dest], jnp.float32),
-        speed=jnp.array([speed], jnp.float32), active=jnp.array([True]),
-        present=jnp.array([True]), appear_frame=jnp.array([0], jnp.int32),
-        group=jnp.array([0]), leg=jnp.array([0], jnp.uint32), seed=jnp.array([1], jnp.uint32),
-        waiting=jnp.array([False]), wait_s=jnp.array([0.0], jnp.float32),
-    )
+    return P.walking([pos], [dest], [speed], seed=[1])
 
 
 def test_spawn_at_candidate_points_with_speeds_in_range():

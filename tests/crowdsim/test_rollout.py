@@ -189,11 +189,12 @@ def test_a_decision_interval_holds_each_action_for_its_frames(town):
     world = rollout.build_world(town, crowdsim.load_demand(), config)
     held = _HeldDriver(3)
     key = rollout.run_keys(jax.random.key(4), np.array([0]), np.array([0]))[0]
-    car, peds, route = rollout.init_run(key, 0, 4, 5, world)  # A Fri 17:00: crowds
+    car, peds, scene = rollout.init_run(key, 0, 4, 5, world)  # A Fri 17:00: crowds
     lane = rollout._init_lane(key, 0, 4, 5, world, n_slots=288, n_seconds=400)
     engine = jax.jit(lambda ln: rollout._lane_second(ln, world, driver=held, config=config))
-    step = jax.jit(lambda c, a: rollout.frame_step_with_action(c, a, route, world, config))
-    decide = jax.jit(lambda c: held(crowdsim.DriverInput(car=c.car, route=route, peds=c.peds)))
+    step = jax.jit(lambda c, a: rollout.frame_step_with_action(c, a, scene, config))
+    decide = jax.jit(
+        lambda c: held(crowdsim.DriverInput(car=c.car, route=scene.route, peds=c.peds)))
     carry = lane.carry
     for _ in range(4):  # four seconds
         lane = engine(lane)

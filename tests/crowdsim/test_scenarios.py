@@ -11,6 +11,8 @@ import crowdsim
 from crowdsim import scenarios as S
 from crowdsim.demand import DemandError
 from crowdsim.town import TownError
+from crowdsim.pedestrians import WalkerParams
+from crowdsim.world import DEMAND, UNIFORM
 
 
 @pytest.fixture(scope="module")
@@ -105,19 +107,19 @@ def test_pedestrians_spawn_on_sidewalks_and_many_legs_cross_the_ego_path(layout)
 def test_three_way_params(three):
     p = three
     assert p.n_slots == 50  # 30 at most at the start, 5 more at 10, 20, 30, 40 s
-    arrival = np.asarray(p.slot_arrival_step)
+    arrival = np.asarray(p.scene.slot_arrival_step)
     np.testing.assert_array_equal(arrival[:30], 0)
     np.testing.assert_array_equal(arrival[30:], np.repeat([150, 300, 450, 600], 5))
     assert int(p.max_steps_in_episode) == 45 * 15 and p.dt == pytest.approx(1 / 15)
-    assert p.sim.vehicle.speed_limit == 10.0 and not p.sim.pedestrians_yield
-    assert (int(p.n_initial_min), int(p.n_initial_max)) == (5, 30)
+    assert p.sim.vehicle.speed_limit == 10.0 and p.sim.walkers == WalkerParams()
+    assert (int(p.scene.n_initial_min), int(p.scene.n_initial_max)) == (5, 30)
     assert p.waypoints.shape == (100, 2)
     assert float(p.route.length_m) == pytest.approx(101.25, abs=0.1)
-    assert p.points.shape[0] == 4 and p.scenario == "intersection-3way"
+    assert p.scene.points.shape[0] == 4 and int(p.scene.spawn_mode) == UNIFORM
 
 
 def test_four_way_differs_in_topology(three, four):
-    assert four.points.shape[0] == 5  # four crosswalks and the diagonals
+    assert four.scene.points.shape[0] == 5  # four crosswalks and the diagonals
     assert len(S.layout_4way().crosswalks) == 4 and len(S.layout_3way().crosswalks) == 3
     assert four.n_slots == three.n_slots
 
@@ -137,14 +139,14 @@ def test_initial_crowd_is_uniform_5_to_30_on_spawn_points(three):
     assert abs(n0.mean() - 17.5) < 0.4
     # late slots are present (they appear later) but not yet active
     act = np.asarray(st.peds.active)
-    assert not act[:, 30:].any() and np.asarray(st.present)[:, 30:].all()
+    assert not act[:, 30:].any() and np.asarray(st.peds.present)[:, 30:].all()
     speed = np.asarray(st.peds.speed)[act]
     assert speed.min() >= 0.2 and speed.max() <= 1.8 and abs(speed.mean() - 1.0) < 0.03
     group = np.asarray(st.peds.group)
     np.testing.assert_allclose(np.bincount(group.ravel(), minlength=4) / group.size, 0.25,
                                atol=0.01)
     # every pedestrian stands on a spawn point of its group, not on an exit
-    pts, n_spawn = np.asarray(three.points), np.asarray(three.n_spawn_points)
+    pts, n_spawn = np.asarray(three.scene.points), np.asarray(three.scene.n_spawn_points)
     pos = np.asarray(st.peds.pos)
     d = np.linalg.norm(pos[:, :, None, :] - pts[group], axis=-1)  # [N, P, K]
     nearest = d.argmin(-1)
@@ -154,7 +156,7 @@ def test_initial_crowd_is_uniform_5_to_30_on_spawn_points(three):
 def test_town_traversal_params():
     town = crowdsim.load_town()
     p = S.make_params("town", path="B", day="Sat", time="19:00", town=town)
-    assert p.scenario == "town" and p.spawn_mode == "demand" and p.sim.pedestrians_yield
+    assert int(p.scene.spawn_mode) == DEMAND and p.sim.walkers == WalkerParams()
     assert (int(p.path_i), int(p.day_i), int(p.time_i)) == (1, 5, 6)
     # 3 x 717 m / 8 m/s = 268.9 s -> 269 s, at 15 FPS
     assert int(p.max_steps_in_episode) == 269 * 15
@@ -173,6 +175,6 @@ def test_town_traversals_stack_and_vmap():
     assert obs.grid.shape == (2, 3, 40, 30)
     # each starts at its own path's start, with only its own landmarks' pedestrians
     np.testing.assert_allclose(np.asarray(st.car.pos), np.asarray(ps.route.xy[:, 0]))
-    assert np.all(~np.asarray(st.present) | (np.asarray(ps.slot_group) >= 0))
-    assert np.asarray(st.present).sum() > 0
+    assert np.all(~np.asarray(st.peds.present) | (np.asarray(ps.scene.slot_group) >= 0))
+    assert np.asarray(st.peds.present).sum() > 0
     np.testing.assert_array_equal(np.asarray(jnp.stack([ps.path_i, ps.day_i])), [[0, 2], [5, 5]])

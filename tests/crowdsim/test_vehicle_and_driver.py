@@ -36,25 +36,16 @@ def test_throttle_of_the_papers_actions():
 
 def _standing(xy):
     """Pedestrians that stand still at the given points f[N, 2]."""
-    n = len(xy)
-    return P.Pedestrians(
-        pos=jnp.asarray(xy, jnp.float32),
-        dest=jnp.asarray(xy, jnp.float32) + 1e-3,
-        speed=jnp.zeros(n, jnp.float32),
-        active=jnp.ones(n, bool),
-        group=jnp.zeros(n, jnp.int32),
-        leg=jnp.zeros(n, jnp.uint32),
-        seed=jnp.zeros(n, jnp.uint32),
-        waiting=jnp.zeros(n, bool),
-    )
+    xy = jnp.asarray(xy, jnp.float32)
+    return P.walking(xy, xy + 1e-3, 0.0)
 
 
 def _drive(world, path_i, peds, driver, config, n_frames):
-    car, _, route = rollout.init_run(jax.random.key(0), path_i, 0, 0, world)
+    car, _, scene = rollout.init_run(jax.random.key(0), path_i, 0, 0, world)
     carry = rollout.start_carry(car, peds)
 
     def frame(c, _):
-        c = rollout.frame_step(c, route, world, driver, config)
+        c = rollout.frame_step(c, scene, driver, config)
         return c, (c.car.progress_m, c.car.pos, c.car.speed)
 
     return jax.jit(lambda c: jax.lax.scan(frame, c, None, length=n_frames))(carry)
@@ -77,7 +68,8 @@ def test_vehicle_reaches_the_end_of_each_path_monotonically(town, world, path_i)
 
 
 def test_rule_driver_brakes_for_a_pedestrian_ahead(world):
-    car, _, route = rollout.init_run(jax.random.key(0), 0, 0, 0, world)
+    car, _, scene = rollout.init_run(jax.random.key(0), 0, 0, 0, world)
+    route = scene.route
     car = car.replace(speed=jnp.float32(8.0))
     ahead = car.pos + 15.0 * jnp.array([jnp.cos(car.yaw), jnp.sin(car.yaw)])
     far = car.pos + 30.0 * jnp.array([jnp.cos(car.yaw), jnp.sin(car.yaw)])
@@ -97,9 +89,8 @@ def test_collision_is_detected_and_the_rule_driver_avoids_it(world):
     car, _, _ = rollout.init_run(jax.random.key(0), 0, 0, 0, world)
     in_the_way = _standing([car.pos + 25.0 * jnp.array([jnp.cos(car.yaw), jnp.sin(car.yaw)])])
     reckless = lambda view: jnp.int32(ACCELERATE_2)  # noqa: E731
-    blind = dataclasses.replace(CFG, pedestrians_yield=False)
-    hit, _ = _drive(world, 0, in_the_way, reckless, blind, 15 * 8)
+    hit, _ = _drive(world, 0, in_the_way, reckless, CFG, 15 * 8)
     assert int(hit.collisions) == 1 and float(hit.min_gap) <= 0.0
-    safe, _ = _drive(world, 0, in_the_way, make_rule_based_driver(), blind, 15 * 8)
+    safe, _ = _drive(world, 0, in_the_way, make_rule_based_driver(), CFG, 15 * 8)
     assert int(safe.collisions) == 0 and float(safe.min_gap) > 0.5
     assert float(safe.car.speed) < 2.0  # creeping up behind the pedestrian, not past it

@@ -45,8 +45,8 @@ def batch_view():
     config = SimConfig()
     world = build_world(town, crowdsim.load_demand(), config)
     keys = jax.random.split(jax.random.key(3), 8)
-    car, peds, route = jax.vmap(lambda k: init_run(k, 0, 4, 5, world))(keys)  # A Fri 17:00
-    return DriverInput(car=car, route=route, peds=peds)
+    car, peds, scene = jax.vmap(lambda k: init_run(k, 0, 4, 5, world))(keys)  # A Fri 17:00
+    return DriverInput(car=car, route=scene.route, peds=peds)
 
 
 @pytest.mark.parametrize("name", ["rule", "dqn"])

@@ -1,11 +1,14 @@
 """The look-ahead guide: exact roll-outs of the env, the fastest clear action, never a collision."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import crowdsim
+from crowdsim.pedestrians import WalkerParams
 from train.lookahead import LookaheadParams, clearance, horizon_frames, lookahead_action
 
 ENV, PARAMS = crowdsim.make("intersection-3way")
@@ -26,8 +29,8 @@ def _standing_ped_ahead(gap_m, speed_mps):
     only = jnp.zeros_like(st.peds.active).at[0].set(True)
     peds = st.peds.replace(pos=st.peds.pos.at[0].set(world),
                            dest=st.peds.dest.at[0].set(world + 5.0),
-                           speed=st.peds.speed.at[0].set(0.0), active=only)
-    return st.replace(car=car, peds=peds, present=only)
+                           speed=st.peds.speed.at[0].set(0.0), active=only, present=only)
+    return st.replace(car=car, peds=peds)
 
 
 def _box_gap(local, half_l, half_w):
@@ -38,12 +41,14 @@ def _box_gap(local, half_l, half_w):
 
 def _reference_slack(state, action, naive, keep_margin, lp=LP):
     """One roll-out played one env.step_env at a time, slack computed in NumPy: the exact
-    roll-out (naive False) or the one without the keep-off rule, counting frames in which the
+    roll-out (naive False) or the one with walkers that ignore the car, counting frames in which the
     car moves (naive True); the clearance ahead kept or not (contact only); the speed term
     only within ``lp.corridor_m`` of the car's sides."""
     LP = lp
     vp = PARAMS.sim.vehicle
-    params = PARAMS.replace(avoid_car=False) if naive else PARAMS
+    heedless = WalkerParams(check_distance_m=0.0, body_clearance_m=0.0)
+    params = PARAMS.replace(sim=dataclasses.replace(PARAMS.sim, walkers=heedless)) if naive \
+        else PARAMS
     n = horizon_frames(LP, vp, PARAMS.sim.fps)
     step = STEP_ENV
     worst, st = np.inf, state

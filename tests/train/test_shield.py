@@ -92,8 +92,8 @@ def _scene(gap_m, speed_mps, lateral_m=0.0):
     only = jnp.zeros_like(s.peds.active).at[0].set(True)
     peds = s.peds.replace(pos=s.peds.pos.at[0].set(where),
                           dest=s.peds.dest.at[0].set(where + 5.0 * left),
-                          speed=s.peds.speed.at[0].set(0.0), active=only)
-    return s.replace(car=car, peds=peds, present=only)
+                          speed=s.peds.speed.at[0].set(0.0), active=only, present=only)
+    return s.replace(car=car, peds=peds)
 
 
 shielded = jax.jit(shielded_action, static_argnums=(0, 1))
@@ -158,7 +158,7 @@ def test_the_rebuilt_world_holds_the_grid_s_pedestrians_at_their_places():
     rebuilt, params = rebuilt_state(SHIELD, ENV.get_obs(s, PARAMS), s.car, PARAMS)
     got = np.asarray(rebuilt.peds.pos)[np.asarray(rebuilt.peds.active)]
     true = np.asarray(s.peds.pos)[np.asarray(s.peds.active)]
-    assert params.slot_arrival_step.shape == (SHIELD.n_slots,)
+    assert params.scene.slot_arrival_step.shape == (SHIELD.n_slots,)
     assert len(got) >= 3
     for p in got:  # every rebuilt pedestrian is one of the true ones
         assert np.min(np.hypot(*(true - p).T)) < 1e-3
