@@ -11,6 +11,8 @@ Monte Carlo runs of every traversal (path x day x time) of the shipped town::
     town = crowdsim.load_town(); grid = crowdsim.traversal_grid(town)   # 147 traversals
     res = crowdsim.simulate_traversals(jax.random.key(0), town, grid, n_runs=100)
 
+On a CPU with several cores, call ``crowdsim.use_all_cpu_cores()`` first (before any JAX
+computation): the runs are then split over one JAX device per core (a warning says so otherwise).
 ``res`` is a :class:`TraversalResult` of NumPy arrays over traversals x runs
 (``res.collisions`` i32[T, R], ``res.near_counts`` i32[T, R, S] pedestrians near the car at
 each second, ``res.duration_s``, ...), driven by the rule-based driver unless ``driver=`` names
@@ -25,6 +27,7 @@ from crowdsim.rollout import (
     TraversalResult,
     simulate_traversals,
     traversal_grid,
+    use_all_cpu_cores,
 )
 from crowdsim.town import Town, TownError, load_town
 from crowdsim.vehicle import ACTION_THROTTLE, VehicleParams
@@ -48,6 +51,7 @@ __all__ = [
     "make_rule_based_driver",
     "simulate_traversals",
     "traversal_grid",
+    "use_all_cpu_cores",
 ]
 
 from crowdsim.observation import Observation  # noqa: E402

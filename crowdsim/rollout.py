@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -460,9 +462,30 @@ def slot_bucket(n_active: int) -> int:
     return SLOT_QUANTUM * max(1, -(-int(n_active) // SLOT_QUANTUM))
 
 
+_warned_one_device = False
+
+
+def _warn_if_one_cpu_device(devices) -> None:
+    """Say once, when the runs would go to one CPU device of a machine with several cores, how
+    to use them all (XLA runs one device's program on one core)."""
+    global _warned_one_device
+    cores = os.cpu_count() or 1
+    if _warned_one_device or len(devices) > 1 or devices[0].platform != "cpu" or cores < 2:
+        return
+    _warned_one_device = True
+    warnings.warn(
+        f"crowdsim: the Monte Carlo runs go to 1 CPU device, i.e. 1 of this machine's {cores} "
+        "cores. For one device per core (about that many times faster), call "
+        "crowdsim.use_all_cpu_cores() before JAX starts (before any JAX computation), or set "
+        f"XLA_FLAGS=--xla_force_host_platform_device_count={cores}.",
+        RuntimeWarning, stacklevel=4,
+    )
+
+
 def _run_sharding():
     """Sharding of the run axis over all local devices, or None with a single device."""
     devices = jax.local_devices()
+    _warn_if_one_cpu_device(devices)
     if len(devices) < 2:
         return None
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -471,13 +494,12 @@ def _run_sharding():
 
 
 def use_all_cpu_cores() -> None:
-    """Expose every CPU core as a JAX host device (call before JAX is imported).
+    """Expose every CPU core as a JAX host device (call before JAX starts its backend, i.e.
+    before the first JAX computation; importing jax or crowdsim is fine).
 
     XLA runs one program per device on one core; with the run axis sharded over one device per
     core, the Monte Carlo engine uses them all. Does nothing if XLA_FLAGS already sets it.
     """
-    import os
-
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         n = os.cpu_count() or 1

@@ -3,6 +3,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import jax
 import numpy as np
@@ -212,3 +213,17 @@ def test_a_decision_interval_holds_each_action_for_its_frames(town):
     assert not np.array_equal(np.asarray(lane1.carry.car.pos), np.asarray(lane.carry.car.pos))
     with pytest.raises(ValueError, match="frames_per_decision"):
         rollout.frames_per_decision(_HeldDriver(4), config)
+
+
+def test_one_cpu_device_on_a_multicore_machine_is_warned_about_once(monkeypatch):
+    monkeypatch.setattr(rollout, "_warned_one_device", False)
+    monkeypatch.setattr(rollout.os, "cpu_count", lambda: 4)
+    cpu = jax.local_devices()[:1]
+    assert cpu[0].platform == "cpu"
+    with pytest.warns(RuntimeWarning, match=r"use_all_cpu_cores\(\).*device_count=4"):
+        rollout._warn_if_one_cpu_device(cpu)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rollout._warn_if_one_cpu_device(cpu)  # once only
+        monkeypatch.setattr(rollout, "_warned_one_device", False)
+        rollout._warn_if_one_cpu_device(cpu * 2)  # several devices: nothing to say

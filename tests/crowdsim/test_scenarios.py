@@ -10,8 +10,8 @@ import pytest
 import crowdsim
 from crowdsim import scenarios as S
 from crowdsim.demand import DemandError
-from crowdsim.town import TownError
 from crowdsim.pedestrians import WalkerParams
+from crowdsim.town import TownError
 from crowdsim.world import DEMAND, UNIFORM
 
 
