@@ -89,8 +89,8 @@ def run_traversal(
     """Simulate one run to arrival or `n_seconds`; returns the same per-run outputs as JAX.
 
     route: dict of NumPy arrays xy f32[W, 2], n, spacing_m, length_m, advisory_speed f32[W];
-    points f32[G, K, 2], n_points i32[G]: the town's landmarks (no exits); roads f32[R, 6]:
-    its carriageways (see crowdsim.pedestrians.on_carriageway).
+    points f32[G, K, 2], n_points i32[G]: the town's landmarks (no exits); roads f32[G, R, 6]:
+    the carriageways of each landmark (crowdsim.world.roads_by_group).
     """
     vp = config.vehicle
     dt = F32(1.0 / config.fps)
@@ -192,10 +192,10 @@ def _body_gap(pos, run: NumpyRun, vp) -> np.ndarray:
 
 
 def _on_road(pos, roads) -> np.ndarray:
-    d = pos[:, None, :] - roads[None, :, 0:2]
-    along = d[..., 0] * roads[None, :, 2] + d[..., 1] * roads[None, :, 3]
-    across = d[..., 1] * roads[None, :, 2] - d[..., 0] * roads[None, :, 3]
-    inside = (np.abs(along) <= roads[None, :, 4]) & (np.abs(across) <= roads[None, :, 5])
+    d = pos[:, None, :] - roads[..., 0:2]
+    along = d[..., 0] * roads[..., 2] + d[..., 1] * roads[..., 3]
+    across = d[..., 1] * roads[..., 2] - d[..., 0] * roads[..., 3]
+    inside = (np.abs(along) <= roads[..., 4]) & (np.abs(across) <= roads[..., 5])
     return inside.any(axis=-1)
 
 
@@ -213,7 +213,8 @@ def pedestrian_step(run: NumpyRun, points, n_points, n_spawn_points, roads, dt,
     frac = np.where(arrives, F32(1.0), reach / np.maximum(dist, F32(1e-6)))
     moved = (pos + delta * frac[:, None]).astype(F32)
     gap_here, gap_moved = _body_gap(pos, run, vp), _body_gap(moved, run, vp)
-    entering = ~_on_road(pos, roads) & _on_road(moved, roads)
+    mine = roads[group]  # f32[P, R, 6]: the carriageways of each one's group
+    entering = ~_on_road(pos, mine) & _on_road(moved, mine)
     at_kerb = act & entering & (gap_here <= F32(wp.check_distance_m))
     kept_off = act & (gap_moved < F32(wp.body_clearance_m)) & (gap_moved < gap_here)
     wait_s = np.where(at_kerb, run.ped_wait_s + dt, F32(0)).astype(F32)

@@ -167,15 +167,16 @@ def place(seed, slot, group, present, appear_frame, points, n_points, n_spawn_po
 
 
 def on_carriageway(pos, roads):
-    """bool[P]: whether points f32[P, 2] lie on any carriageway of ``roads`` f32[R, 6].
+    """bool[P]: whether points f32[P, 2] lie on any carriageway of ``roads``, f32[R, 6] (the
+    same for every point) or f32[P, R, 6] (each point's own).
 
     A carriageway is a rectangle (centre x, centre y, unit direction x, y, half length, half
     width), metres; padding rows have a negative half length and hold nothing.
     """
-    d = pos[:, None, :] - roads[None, :, 0:2]
-    along = d[..., 0] * roads[None, :, 2] + d[..., 1] * roads[None, :, 3]
-    across = d[..., 1] * roads[None, :, 2] - d[..., 0] * roads[None, :, 3]
-    inside = (jnp.abs(along) <= roads[None, :, 4]) & (jnp.abs(across) <= roads[None, :, 5])
+    d = pos[:, None, :] - roads[..., 0:2]
+    along = d[..., 0] * roads[..., 2] + d[..., 1] * roads[..., 3]
+    across = d[..., 1] * roads[..., 2] - d[..., 0] * roads[..., 3]
+    inside = (jnp.abs(along) <= roads[..., 4]) & (jnp.abs(across) <= roads[..., 5])
     return jnp.any(inside, axis=-1)
 
 
@@ -191,9 +192,10 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
     """Advance every pedestrian by one frame of `dt` seconds around the car where it now is.
 
     car: the :class:`crowdsim.vehicle.Vehicle` after its own move this frame; scene: anything
-    with ``roads`` f32[R, 6], ``points`` f32[G, K, 2], ``n_points`` and ``n_spawn_points``
-    i32[G] (a :class:`crowdsim.world.Scene`); frame: i32[], the number of this frame (frames
-    played once it is done: slots whose ``appear_frame`` it reaches enter the scene).
+    with ``roads`` f32[G, R, 6] (the carriageways of each group), ``points`` f32[G, K, 2],
+    ``n_points`` and ``n_spawn_points`` i32[G] (a :class:`crowdsim.world.Scene`); frame: i32[],
+    the number of this frame (frames played once it is done: slots whose ``appear_frame`` it
+    reaches enter the scene).
     Returns (pedestrians, gap f32[P]): the gap of :func:`body_gap` after the move, inf for the
     slots not in the scene.
     """
@@ -207,7 +209,8 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
 
     gap_here = body_gap(peds.pos, car.pos, car.yaw, vehicle)
     gap_moved = body_gap(moved, car.pos, car.yaw, vehicle)
-    entering = ~on_carriageway(peds.pos, scene.roads) & on_carriageway(moved, scene.roads)
+    roads = scene.roads[peds.group]  # f32[P, R, 6]
+    entering = ~on_carriageway(peds.pos, roads) & on_carriageway(moved, roads)
     at_kerb = active & entering & (gap_here <= walkers.check_distance_m)
     kept_off = active & (gap_moved < walkers.body_clearance_m) & (gap_moved < gap_here)
     wait_s = jnp.where(at_kerb, peds.wait_s + jnp.float32(dt), 0.0)

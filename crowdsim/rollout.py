@@ -33,7 +33,7 @@ from crowdsim.demand import DAYS, TIMES, Demand, day_index, load_demand, time_in
 from crowdsim.driver import Driver, DriverInput, RuleDriverParams, make_rule_based_driver
 from crowdsim.geometry import point_polyline_distance
 from crowdsim.town import Town, TownError
-from crowdsim.world import DEMAND, Scene, segment_road, spawn
+from crowdsim.world import DEMAND, Scene, roads_by_group, segment_road, spawn
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ class World:
     points: jax.Array  # f32[L, K, 2]: spawn/destination points per landmark, padded
     n_points: jax.Array  # i32[L]
     presence: jax.Array  # f32[L, 7, 7]: P(visitor present) per landmark, day, time
-    roads: jax.Array  # f32[R, 6]: the town's carriageways (see pedestrians.on_carriageway)
+    roads: jax.Array  # f32[L, R, 6]: the carriageways of each landmark (world.roads_by_group)
 
     def scene(self, path_i, day_i=0, time_i=0) -> Scene:
         """The :class:`crowdsim.world.Scene` of traversal (path, day, time): its route, the
@@ -189,7 +189,7 @@ def build_world(town: Town, demand: Demand, config: SimConfig) -> World:
         points=jnp.asarray(points),
         n_points=jnp.asarray(n_points),
         presence=jnp.asarray(demand.presence_probability(town), jnp.float32),
-        roads=jnp.asarray(town_roads(town)),
+        roads=jnp.asarray(roads_by_group(points, n_points, town_roads(town))),
     )
 
 

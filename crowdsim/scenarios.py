@@ -45,7 +45,14 @@ from crowdsim.observation import ObsConfig
 from crowdsim.reward import RewardParams
 from crowdsim.rollout import SimConfig, build_world, horizon_seconds
 from crowdsim.town import Town, TownError, load_town
-from crowdsim.world import UNIFORM, Scene, common_sizes, pad_scene, rectangle_road
+from crowdsim.world import (
+    UNIFORM,
+    Scene,
+    common_sizes,
+    pad_scene,
+    rectangle_road,
+    roads_by_group,
+)
 
 SCENARIOS = ("intersection-3way", "intersection-4way", "town")
 N_WAYPOINTS = 100
@@ -282,7 +289,8 @@ def intersection_params(
     n_slots = len(arrival)
     scene = Scene(
         route=_route(layout.waypoints, sim.vehicle),
-        roads=jnp.asarray(layout_roads(layout)),
+        roads=jnp.asarray(roads_by_group(points, [len(p) for p in groups],
+                                         layout_roads(layout))),
         points=jnp.asarray(points),
         n_points=_i32([len(p) for p in groups]),
         n_spawn_points=_i32([len(sp) for _, sp, _ in layout.spawn_areas]),

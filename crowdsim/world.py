@@ -32,6 +32,7 @@ from crowdsim import vehicle as veh_lib
 
 UNIFORM, DEMAND = 0, 1
 NEVER = np.iinfo(np.int32).max  # arrival frame of a padding slot
+EMPTY_ROAD = np.array([0.0, 0.0, 1.0, 0.0, -1.0, -1.0], np.float32)  # holds no point
 
 
 @struct.dataclass
@@ -39,7 +40,10 @@ class Scene:
     """The world of one run: its path, carriageways, spawn groups and crowd (arrays only)."""
 
     route: veh_lib.Route  # the ego path resampled every metre, padded to W points
-    roads: jax.Array  # f32[R, 6]: carriageway rectangles (see pedestrians.on_carriageway)
+    # f32[G, R, 6]: the carriageways each group's pedestrians can reach (rectangles, see
+    # pedestrians.on_carriageway; padded with empty ones): they walk straight between the
+    # group's points, so never leave their hull (see :func:`roads_by_group`).
+    roads: jax.Array
     points: jax.Array  # f32[G, K, 2] m: candidate spawn/destination points per group, padded
     n_points: jax.Array  # i32[G]: valid points of each group (destinations)
     # i32[G]: pedestrians appear at one of the first n_spawn_points points of their group; the
@@ -73,6 +77,39 @@ def segment_road(a, b, half_width: float) -> np.ndarray:
     u = (b - a) / max(length, 1e-9)
     c = 0.5 * (a + b)
     return np.array([c[0], c[1], u[0], u[1], 0.5 * length + half_width, half_width], np.float32)
+
+
+def _road_reaches_box(road: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether a carriageway row f32[6] may overlap the box [lo, hi] (x, y): no separating
+    axis among the road's own two (a conservative test: it may say yes when they do not)."""
+    c, u, half = road[0:2], road[2:4], road[4:6]
+    v = np.array([-u[1], u[0]])
+    corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])]) - c
+    for axis, h in ((u, half[0]), (v, half[1])):
+        proj = corners @ axis
+        if proj.min() > h or proj.max() < -h:
+            return False
+    return True
+
+
+def roads_by_group(points: np.ndarray, n_points: np.ndarray, roads: np.ndarray) -> np.ndarray:
+    """f32[G, R, 6]: for each group, the carriageways of `roads` f32[N, 6] that may overlap the
+    bounding box of its points (f32[G, K, 2], the first n_points[g] valid), padded with empty
+    rows to the largest count R (at least 1). A pedestrian never leaves its group's hull, so it
+    is on a carriageway of `roads` exactly when it is on one of its group's: the frame step
+    tests R rectangles per pedestrian instead of N."""
+    points, n_points, roads = np.asarray(points), np.asarray(n_points), np.asarray(roads)
+    keep = []
+    for g in range(points.shape[0]):
+        pts = points[g, : max(int(n_points[g]), 1)]
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        keep.append([r for r in roads if _road_reaches_box(r, lo, hi)])
+    width = max(1, max(len(k) for k in keep))
+    out = np.tile(EMPTY_ROAD, (points.shape[0], width, 1))
+    for g, rows in enumerate(keep):
+        if rows:
+            out[g, : len(rows)] = rows
+    return out
 
 
 def spawn(key, scene: Scene) -> tuple[veh_lib.Vehicle, ped_lib.Pedestrians]:
@@ -139,10 +176,11 @@ def pad_scene(scene: Scene, *, n_route: int, n_roads: int, n_groups: int, n_grou
     adv = jnp.concatenate(
         [r.advisory_speed, jnp.broadcast_to(r.advisory_speed[-1], (n_route - r.xy.shape[0],))]
     )
-    empty_road = jnp.asarray([0.0, 0.0, 1.0, 0.0, -1.0, -1.0], jnp.float32)
     roads = jnp.concatenate(
-        [scene.roads, jnp.broadcast_to(empty_road, (n_roads - scene.roads.shape[0], 6))]
-    )
+        [scene.roads, jnp.broadcast_to(EMPTY_ROAD, scene.roads.shape[:1] + (
+            n_roads - scene.roads.shape[1], 6))], axis=1)
+    roads = jnp.concatenate(
+        [roads, jnp.broadcast_to(EMPTY_ROAD, (n_groups - roads.shape[0], n_roads, 6))])
     return scene.replace(
         route=r.replace(xy=xy, advisory_speed=adv),
         roads=roads,
@@ -160,7 +198,7 @@ def common_sizes(scenes) -> dict:
     """The smallest sizes that every scene of `scenes` pads to (see :func:`pad_scene`)."""
     return {
         "n_route": max(s.route.xy.shape[0] for s in scenes),
-        "n_roads": max(s.roads.shape[0] for s in scenes),
+        "n_roads": max(s.roads.shape[1] for s in scenes),
         "n_groups": max(s.points.shape[0] for s in scenes),
         "n_group_points": max(s.points.shape[1] for s in scenes),
         "n_slots": max(s.slot_arrival_step.shape[0] for s in scenes),

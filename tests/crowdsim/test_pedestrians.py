@@ -8,17 +8,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import crowdsim
 from crowdsim import pedestrians as P
 from crowdsim.vehicle import Vehicle, VehicleParams
-from crowdsim.world import rectangle_road
+from crowdsim.world import EMPTY_ROAD, rectangle_road
 
 VP = VehicleParams()
 DT = 1 / 15
 POINTS = jnp.array([[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]]], jnp.float32)
 N_POINTS = jnp.array([4], jnp.int32)
-NO_ROADS = jnp.asarray([rectangle_road(0.0, 0.0, 0.0, 0.0)]).at[:, 4:].set(-1.0)
-# One carriageway along x through the origin, 7 m wide (two 3.5 m lanes).
-ROAD = jnp.asarray([rectangle_road(-50.0, 50.0, -3.5, 3.5)])
+# The carriageways of each group (one group here): none, or one along x through the origin,
+# 7 m wide (two 3.5 m lanes).
+NO_ROADS = jnp.asarray([[EMPTY_ROAD]])
+ROAD = jnp.asarray([[rectangle_road(-50.0, 50.0, -3.5, 3.5)]])
 
 
 def _scene(roads=NO_ROADS, points=POINTS, n_points=N_POINTS):
@@ -248,3 +250,24 @@ def test_nobody_walks_into_a_standing_car(x, y, dx, dy, yaw, speed, on_road):
 def test_bad_walker_parameters_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"WalkerParams.{field}"):
         P.WalkerParams(**{field: value})
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1),
+       scenario=st.sampled_from(["intersection-3way", "intersection-4way", "town"]))
+def test_a_groups_carriageways_are_all_its_pedestrians_can_reach(seed, scenario):
+    """Anywhere in the hull of a group's points (where its pedestrians walk), being on one of
+    the group's carriageways is being on one of the world's."""
+    from crowdsim.rollout import town_roads
+    from crowdsim.scenarios import LAYOUTS, layout_roads, make_params
+
+    scene = make_params(scenario).scene
+    every = jnp.asarray(town_roads(crowdsim.load_town()) if scenario == "town"
+                        else layout_roads(LAYOUTS[scenario]()))
+    rng = np.random.default_rng(seed)
+    for g in range(scene.points.shape[0]):
+        pts = np.asarray(scene.points[g, : int(scene.n_points[g])], np.float64)
+        w = rng.dirichlet(np.full(len(pts), 0.3), size=256)  # convex combinations
+        probe = jnp.asarray(np.concatenate([w @ pts, pts]), jnp.float32)
+        np.testing.assert_array_equal(np.asarray(P.on_carriageway(probe, scene.roads[g])),
+                                      np.asarray(P.on_carriageway(probe, every)))
