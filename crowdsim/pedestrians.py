@@ -86,14 +86,21 @@ class Pedestrians:
     seed: jax.Array  # u32[P], per-pedestrian seed of the destination hash
     waiting: jax.Array  # bool[P]: stood still this frame (at the kerb, or kept off the car)
     wait_s: jax.Array  # f32[P]: seconds waited so far at the kerb it stands at
+    exit_dest: jax.Array  # bool[P]: its destination is an exit (it leaves on arrival)
+    # Its group's, copied per slot at spawn so the frame step gathers nothing but points:
+    n_dest: jax.Array  # i32[P]: points of its group (destinations)
+    first_exit: jax.Array  # i32[P]: index of its group's first exit point (= n_dest: none)
+    roads: jax.Array  # f32[P, R, 6]: the carriageways its group can reach
 
 
-def walking(pos, dest, speed, active=None, group=None, seed=None) -> Pedestrians:
-    """Pedestrians f32[P, 2] at `pos` walking to `dest` at `speed` f32[P] m/s, in the scene
-    (``active``, default all), of group 0 unless `group` says otherwise, nobody waiting."""
+def walking(pos, dest, speed, scene, active=None, group=None, seed=None) -> Pedestrians:
+    """Pedestrians f32[P, 2] at `pos` walking to `dest` at `speed` f32[P] m/s in `scene` (its
+    ``points``, ``n_points``, ``n_spawn_points``, ``roads``), in it now (``active``, default
+    all), of group 0 unless `group` says otherwise, nobody waiting."""
     pos = jnp.asarray(pos, jnp.float32)
     n = pos.shape[0]
     active = jnp.ones(n, bool) if active is None else jnp.asarray(active, bool)
+    group = jnp.zeros(n, jnp.int32) if group is None else jnp.asarray(group, jnp.int32)
     return Pedestrians(
         pos=pos,
         dest=jnp.asarray(dest, jnp.float32),
@@ -101,12 +108,16 @@ def walking(pos, dest, speed, active=None, group=None, seed=None) -> Pedestrians
         active=active,
         present=active,
         appear_frame=jnp.zeros(n, jnp.int32),
-        group=jnp.zeros(n, jnp.int32) if group is None else jnp.asarray(group, jnp.int32),
+        group=group,
         leg=jnp.zeros(n, jnp.uint32),
         seed=(jnp.arange(n, dtype=jnp.uint32) * jnp.uint32(0x9E3779B1) if seed is None
               else jnp.asarray(seed, jnp.uint32)),
         waiting=jnp.zeros(n, bool),
         wait_s=jnp.zeros(n, jnp.float32),
+        exit_dest=jnp.zeros(n, bool),
+        n_dest=scene.n_points[group],
+        first_exit=scene.n_spawn_points[group],
+        roads=scene.roads[group],
     )
 
 
@@ -139,21 +150,24 @@ def unit_float(bits):
     return (bits >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
 
 
-def place(seed, slot, group, present, appear_frame, points, n_points, n_spawn_points):
+def place(seed, slot, group, present, appear_frame, scene):
     """The pedestrians of one run: where they appear, how fast and where they walk.
 
     seed: u32[2] the run's seed; slot: u32[P] slot numbers (the streams); group: i32[P];
     present: bool[P]; appear_frame: i32[P] (those at 0 are in the scene from the start);
-    points: f32[G, K, 2]; n_points, n_spawn_points: i32[G]. Each appears at one of the first
+    scene: anything with ``points`` f32[G, K, 2], ``n_points``, ``n_spawn_points`` i32[G] and
+    ``roads`` f32[G, R, 6] (a :class:`crowdsim.world.Scene`). Each appears at one of the first
     n_spawn_points of its group and walks to its points in the order of its destination hash.
     """
-    start = slot_bits(seed, slot, 3) % jnp.maximum(n_spawn_points[group], 1).astype(jnp.uint32)
+    n_dest, first_exit = scene.n_points[group], scene.n_spawn_points[group]
+    start = slot_bits(seed, slot, 3) % jnp.maximum(first_exit, 1).astype(jnp.uint32)
     lo, hi = SPEED_RANGE_MPS
     ped_seed = slot_bits(seed, slot, 5)
     leg = jnp.zeros(slot.shape, jnp.uint32)
+    first = destination_index(ped_seed, leg, n_dest)
     return Pedestrians(
-        pos=points[group, start.astype(jnp.int32)],
-        dest=points[group, destination_index(ped_seed, leg, n_points[group])],
+        pos=scene.points[group, start.astype(jnp.int32)],
+        dest=scene.points[group, first],
         speed=jnp.float32(lo) + jnp.float32(hi - lo) * unit_float(slot_bits(seed, slot, 4)),
         active=present & (appear_frame <= 0),
         present=present,
@@ -163,6 +177,10 @@ def place(seed, slot, group, present, appear_frame, points, n_points, n_spawn_po
         seed=ped_seed,
         waiting=jnp.zeros(slot.shape, bool),
         wait_s=jnp.zeros(slot.shape, jnp.float32),
+        exit_dest=first >= first_exit,
+        n_dest=n_dest,
+        first_exit=first_exit,
+        roads=scene.roads[group],
     )
 
 
@@ -192,8 +210,8 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
     """Advance every pedestrian by one frame of `dt` seconds around the car where it now is.
 
     car: the :class:`crowdsim.vehicle.Vehicle` after its own move this frame; scene: anything
-    with ``roads`` f32[G, R, 6] (the carriageways of each group), ``points`` f32[G, K, 2],
-    ``n_points`` and ``n_spawn_points`` i32[G] (a :class:`crowdsim.world.Scene`); frame: i32[],
+    with ``points`` f32[G, K, 2] (a :class:`crowdsim.world.Scene`; the rest of the group's
+    data travels with each pedestrian); frame: i32[],
     the number of this frame (frames played once it is done: slots whose ``appear_frame`` it
     reaches enter the scene).
     Returns (pedestrians, gap f32[P]): the gap of :func:`body_gap` after the move, inf for the
@@ -209,8 +227,7 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
 
     gap_here = body_gap(peds.pos, car.pos, car.yaw, vehicle)
     gap_moved = body_gap(moved, car.pos, car.yaw, vehicle)
-    roads = scene.roads[peds.group]  # f32[P, R, 6]
-    entering = ~on_carriageway(peds.pos, roads) & on_carriageway(moved, roads)
+    entering = ~on_carriageway(peds.pos, peds.roads) & on_carriageway(moved, peds.roads)
     at_kerb = active & entering & (gap_here <= walkers.check_distance_m)
     kept_off = active & (gap_moved < walkers.body_clearance_m) & (gap_moved < gap_here)
     wait_s = jnp.where(at_kerb, peds.wait_s + jnp.float32(dt), 0.0)
@@ -219,12 +236,11 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
     walks = active & ~hold
 
     arrived = walks & arrives
-    reached = destination_index(peds.seed, peds.leg, scene.n_points[peds.group])
-    leaves = arrived & (reached >= scene.n_spawn_points[peds.group])
-    leg = peds.leg + (arrived | kept_off | gives_up).astype(jnp.uint32)
-    n_points = scene.n_points[peds.group]
-    next_dest = scene.points[peds.group, destination_index(peds.seed, leg, n_points)]
+    leaves = arrived & peds.exit_dest
     new_dest = arrived | kept_off | gives_up
+    leg = peds.leg + new_dest.astype(jnp.uint32)
+    next_i = destination_index(peds.seed, leg, peds.n_dest)
+    next_dest = scene.points[peds.group, next_i]
     present = peds.present & ~leaves
     now_active = present & (peds.appear_frame <= frame)
     new = peds.replace(
@@ -235,6 +251,7 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
         leg=leg,
         waiting=hold,
         wait_s=jnp.where(gives_up, 0.0, wait_s),
+        exit_dest=jnp.where(new_dest, next_i >= peds.first_exit, peds.exit_dest),
     )
     gap = jnp.where(walks, gap_moved, gap_here)
     return new, jnp.where(now_active, gap, jnp.inf)

@@ -139,7 +139,7 @@ def spawn(key, scene: Scene) -> tuple[veh_lib.Vehicle, ped_lib.Pedestrians]:
         jnp.where(demand, group_d, group_u),
         jnp.where(demand, present_d, present_u),
         scene.slot_arrival_step,
-        scene.points, scene.n_points, scene.n_spawn_points,
+        scene,
     )
     return veh_lib.start_on(scene.route), peds
 

@@ -215,8 +215,7 @@ def _draw(key, lay: _Layout, day, time, plant, world, max_peds):
         drawn = (r < max_peds[g]) & (jax.random.uniform(k_count) < world.presence[g, day, time])
         active = jnp.where(plant[g] >= 0, r < plant[g], drawn)
         seed = jax.random.bits(k_spawn, (2,), jnp.uint32)
-        return ped_lib.place(seed, jnp.uint32(0), g, active, jnp.int32(0), world.points,
-                             world.n_points, world.n_points)
+        return ped_lib.place(seed, jnp.uint32(0), g, active, jnp.int32(0), world.scene(0))
 
     return jax.vmap(one)(jnp.asarray(lay.group), jnp.asarray(lay.rank))
 

@@ -99,7 +99,7 @@ def decode_grid(grid, config: ObsConfig, footprint: np.ndarray, n_slots: int) ->
     )
 
 
-def seen_as_pedestrians(seen: SeenPedestrians, car_pos, car_yaw, wait_speed: float,
+def seen_as_pedestrians(seen: SeenPedestrians, car_pos, car_yaw, wait_speed: float, scene,
                         walk_m: float = 60.0) -> ped_lib.Pedestrians:
     """World-frame :class:`Pedestrians` (K slots) walking straight on from what was seen: each
     towards a point `walk_m` metres along its velocity (its heading while it waits)."""
@@ -114,7 +114,7 @@ def seen_as_pedestrians(seen: SeenPedestrians, car_pos, car_yaw, wait_speed: flo
                           seen.heading)
     pos = car_pos + to_world(seen.pos)
     return ped_lib.walking(pos, pos + walk_m * to_world(direction),
-                           jnp.where(walking, speed, jnp.float32(wait_speed)), seen.valid)
+                           jnp.where(walking, speed, jnp.float32(wait_speed)), scene, seen.valid)
 
 
 @struct.dataclass
@@ -169,7 +169,7 @@ def rebuilt_state(shield: Shield, obs, car, env_params):
     vp = env_params.sim.vehicle
     footprint = footprint_mask(config, vp.length_m, vp.width_m)
     seen = decode_grid(obs.grid, config, footprint, shield.n_slots)
-    peds = seen_as_pedestrians(seen, car.pos, car.yaw, shield.wait_speed)
+    peds = seen_as_pedestrians(seen, car.pos, car.yaw, shield.wait_speed, env_params.scene)
     scene = env_params.scene.replace(slot_arrival_step=jnp.zeros(shield.n_slots, jnp.int32))
     params = env_params.replace(scene=scene)
     zero = jnp.asarray(0.0, jnp.float32)

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from crowdsim import pedestrians as P
 from crowdsim.observation import ObsConfig, atan2, ego_grid, footprint_mask, observe
+from crowdsim.scenarios import make_params
 from crowdsim.vehicle import Vehicle
 
 CFG = ObsConfig()
@@ -166,10 +167,14 @@ def test_matches_a_per_pedestrian_loop_on_random_crowds():
         assert not mismatch.any(), np.argwhere(mismatch)[:5]
 
 
+_NO_SCENE = make_params("intersection-3way").scene  # group 0 of a scene, for walking()
+
+
 def test_observe_reads_walking_direction_from_the_state():
     car = Vehicle(pos=jnp.zeros(2), yaw=jnp.float32(0.0), speed=jnp.float32(0.0),
                   seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
-    peds = P.walking([[4.2, 0.2]], [[4.2, -9.8]], [1.0]).replace(waiting=jnp.array([True]))
+    peds = P.walking([[4.2, 0.2]], [[4.2, -9.8]], [1.0], _NO_SCENE)
+    peds = peds.replace(waiting=jnp.array([True]))
     g = np.asarray(observe(car, peds, CFG, FOOT).grid)
     # Waiting: no velocity, but it faces its destination (-90 degrees). Cell (23, 14).
     assert g[0, 23, 14] == 1.0 and g[1, 23, 14] == 0.0
@@ -269,7 +274,8 @@ def test_velocity_layers_read_zero_for_waiting_pedestrians():
     cfg = ObsConfig(velocity=True)
     car = Vehicle(pos=jnp.zeros(2), yaw=jnp.float32(0.0), speed=jnp.float32(4.0),
                   seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
-    peds = P.walking([[5.0, 0.0], [6.0, 2.0]], [[5.0, 8.0], [6.0, 12.0]], [1.5, 1.0])
+    peds = P.walking([[5.0, 0.0], [6.0, 2.0]], [[5.0, 8.0], [6.0, 12.0]], [1.5, 1.0],
+                     _NO_SCENE)
     peds = peds.replace(waiting=jnp.array([False, True]))
     g = np.asarray(observe(car, peds, cfg, footprint_mask(cfg, 4.5, 2.0)).grid)
     r0, c0 = 22, 15  # (5, 0): x in (4.5, 5], y in (-0.5, 0]

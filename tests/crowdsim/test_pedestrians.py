@@ -38,9 +38,9 @@ FAR = _car(1e4, 1e4)
 
 
 @functools.cache
-def _stepper(roads_key: str, walkers: P.WalkerParams | None = None):
+def _stepper(walkers: P.WalkerParams | None = None):
     walkers = walkers or P.WalkerParams()
-    scene = _scene(ROAD if roads_key == "road" else NO_ROADS)
+    scene = _scene()  # the walkers carry their group's carriageways; the step reads points
     return jax.jit(lambda peds, car, frame: P.step(peds, car, scene, VP, walkers, frame, DT))
 
 
@@ -49,11 +49,12 @@ def _spawn(n=64, key=0, present=None):
     present = jnp.ones(n, bool) if present is None else present
     seed = jax.random.bits(jax.random.key(key), (2,), jnp.uint32)
     return P.place(seed, jnp.arange(n, dtype=jnp.uint32), group, present,
-                   jnp.zeros(n, jnp.int32), POINTS, N_POINTS, N_POINTS)
+                   jnp.zeros(n, jnp.int32), _scene())
 
 
-def _one(pos, dest, speed=1.5):
-    return P.walking([pos], [dest], [speed], seed=[1])
+def _one(pos, dest, speed=1.5, roads=ROAD, scene=None):
+    """One walker (seed 1) of group 0 of `scene` (default: POINTS with `roads`)."""
+    return P.walking([pos], [dest], [speed], scene or _scene(roads), seed=[1])
 
 
 def test_spawn_at_candidate_points_with_speeds_in_range():
@@ -68,7 +69,7 @@ def test_spawn_at_candidate_points_with_speeds_in_range():
 
 def test_pedestrians_reach_their_destinations_and_pick_new_ones():
     peds = _spawn(32)
-    step = _stepper("none")
+    step = _stepper()
     first_dest = np.asarray(peds.dest)
     reached = np.zeros(32, bool)
     for f in range(15 * 40):  # 40 s; the longest leg, a diagonal, is 14.1 m
@@ -86,7 +87,7 @@ def test_pedestrians_reach_their_destinations_and_pick_new_ones():
 
 def test_walking_speed_is_the_drawn_speed():
     peds = _spawn(16)
-    nxt, _ = _stepper("none")(peds, FAR, 1)
+    nxt, _ = _stepper()(peds, FAR, 1)
     moved = np.linalg.norm(np.asarray(nxt.pos - peds.pos), axis=1)
     going = np.linalg.norm(np.asarray(peds.dest - peds.pos), axis=1) > 0.2
     np.testing.assert_allclose(moved[going], DT * np.asarray(peds.speed)[going], rtol=1e-4)
@@ -98,7 +99,7 @@ def test_absent_pedestrians_stay_put_and_late_ones_appear_at_their_frame():
     peds = _spawn(8, present=jnp.arange(8) < 6)
     peds = peds.replace(appear_frame=jnp.array([0, 0, 0, 0, 3, 3, 0, 0], jnp.int32))
     peds = peds.replace(active=peds.present & (peds.appear_frame <= 0))
-    step = _stepper("none")
+    step = _stepper()
     for f in range(1, 4):
         nxt, gap = step(peds, FAR, f)
         assert np.array_equal(np.asarray(nxt.pos)[4:], np.asarray(peds.pos)[4:])
@@ -110,10 +111,11 @@ def test_absent_pedestrians_stay_put_and_late_ones_appear_at_their_frame():
 
 def test_pedestrians_leave_at_exit_points():
     # Group of 2 spawn points and 1 exit (index 2); the walker heads to the exit, 0.05 m away.
-    peds = _one([10.0, 9.95], [10.0, 10.0])
-    peds = peds.replace(seed=jnp.array([_seed_heading_to(2)], jnp.uint32))
     scene = types.SimpleNamespace(roads=NO_ROADS, points=POINTS[:, :3], n_points=jnp.array([3]),
                                   n_spawn_points=jnp.array([2]))
+    peds = _one([10.0, 9.95], [10.0, 10.0], scene=scene)
+    peds = peds.replace(seed=jnp.array([_seed_heading_to(2)], jnp.uint32),
+                        exit_dest=jnp.array([True]))
     out, gap = P.step(peds, FAR, scene, VP, P.WalkerParams(), 1, DT)
     assert not bool(out.active[0]) and not bool(out.present[0]) and np.isinf(float(gap[0]))
 
@@ -156,7 +158,7 @@ def test_walker_at_the_kerb_waits_while_the_car_is_within_the_check_distance():
     # is sqrt(3.75^2 + 4.3^2) - 0.3 = 5.41 m from the body (< 6 m).
     near = _car(-6.0, 1.75)
     peds = _one(*KERB)
-    out, gap = _stepper("road")(peds, near, 1)
+    out, gap = _stepper()(peds, near, 1)
     assert np.allclose(np.asarray(out.pos), np.asarray(peds.pos)) and bool(out.waiting[0])
     np.testing.assert_allclose(float(gap[0]), np.hypot(3.75, 4.3) - 0.3, rtol=1e-6)
     assert float(out.wait_s[0]) == pytest.approx(DT)
@@ -166,14 +168,14 @@ def test_walker_at_the_kerb_waits_while_the_car_is_within_the_check_distance():
 def test_walker_at_the_kerb_walks_on_when_the_car_is_beyond_the_check_distance():
     # Front 7.75 m west: sqrt(7.75^2 + 4.3^2) - 0.3 = 8.56 m > 6 m.
     peds = _one(*KERB)
-    out, _ = _stepper("road")(peds, _car(-10.0, 1.75), 1)
+    out, _ = _stepper()(peds, _car(-10.0, 1.75), 1)
     np.testing.assert_allclose(np.asarray(out.pos[0]), [0.0, -3.55 + 1.5 * DT], atol=1e-6)
     assert not bool(out.waiting[0]) and float(out.wait_s[0]) == 0.0
 
 
 def test_walker_gives_up_after_the_timeout_and_takes_its_next_destination():
     walkers = P.WalkerParams(timeout_s=0.5)
-    step = _stepper("road", walkers)
+    step = _stepper(walkers)
     near = _car(-6.0, 1.75)
     peds = _one(*KERB)
     waited = []
@@ -192,7 +194,7 @@ def test_walker_gives_up_after_the_timeout_and_takes_its_next_destination():
 def test_walker_on_the_carriageway_keeps_walking_while_the_car_approaches():
     # Mid-road, crossing north, with the car 3 m away and closing: it does not yield.
     peds = _one([0.0, -1.0], [0.0, 10.0])
-    out, _ = _stepper("road")(peds, _car(-5.5, -1.75), 1)
+    out, _ = _stepper()(peds, _car(-5.5, -1.75), 1)
     np.testing.assert_allclose(np.asarray(out.pos[0]), [0.0, -1.0 + 1.5 * DT], atol=1e-6)
     assert not bool(out.waiting[0])
 
@@ -207,7 +209,7 @@ def test_a_car_driving_into_a_walker_is_a_contact():
     # A walker standing still on the ego's lane 4 m ahead of the car's front, the car at 8 m/s.
     car = world.spawn(jax.random.key(0), scene)[0].replace(speed=jnp.float32(8.0))
     ahead = car.pos + jnp.array([0.0, 2.25 + 4.0])
-    peds = _one(np.asarray(ahead), np.asarray(ahead), speed=0.2)
+    peds = _one(np.asarray(ahead), np.asarray(ahead), speed=0.2, scene=scene)
     step = jax.jit(lambda c, p, f: world.frame_step(c, p, f, 3, scene, SimConfig()))
     gaps = []
     for f in range(15):
@@ -228,12 +230,12 @@ def test_nobody_walks_into_a_standing_car(x, y, dx, dy, yaw, speed, on_road):
     """Whatever its heading and speed, a walker never steps to within the body clearance of a
     standing car closer than it was, so one that starts clear never touches it."""
     car = _car(0.0, 0.0, yaw)
-    peds = _one([x, y], [x + dx, y + dy], speed)
+    peds = _one([x, y], [x + dx, y + dy], speed, roads=ROAD if on_road else NO_ROADS)
     gap0 = float(P.body_gap(peds.pos, car.pos, car.yaw, VP)[0])
     if gap0 <= 0.0:
         return  # starts in contact: nothing to prove
     clearance = P.WalkerParams().body_clearance_m
-    step = _stepper("road" if on_road else "none")
+    step = _stepper()
     before = gap0
     for f in range(1, 60):
         peds, gap = step(peds, car, f)

@@ -15,6 +15,7 @@ from crowdsim.driver import (
     make_rule_based_driver,
 )
 from crowdsim.geometry import point_polyline_distance
+from crowdsim.scenarios import make_params
 
 CFG = rollout.SimConfig()
 
@@ -36,7 +37,7 @@ def test_throttle_of_the_papers_actions():
 def _standing(xy):
     """Pedestrians that stand still at the given points f[N, 2]."""
     xy = jnp.asarray(xy, jnp.float32)
-    return P.walking(xy, xy + 1e-3, 0.0)
+    return P.walking(xy, xy + 1e-3, 0.0, make_params("town").scene)
 
 
 def _drive(world, path_i, peds, driver, config, n_frames):
