@@ -29,6 +29,16 @@ from crowdsim.scenarios import SCENARIOS, EnvParams
 from crowdsim.vehicle import VehicleParams
 
 Policy = Callable[..., jax.Array]
+RATES = ("collision_free", "success", "timeout", "speeding")  # percentages with intervals
+
+
+def wilson_interval_pct(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """(low, high) percent: the Wilson score interval of k successes in n trials
+    (scipy.stats.binomtest's ``proportion_ci(method="wilson")``)."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=level, method="wilson")
+    return 100.0 * float(ci.low), 100.0 * float(ci.high)
 OUTCOMES = ("collision", "goal", "success", "timeout", "speeding", "crossing_time_s",
             "mean_speed", "min_distance_m", "mean_closest_distance_m", "episode_return",
             "episode_length")
@@ -88,7 +98,7 @@ class EvalResult:
         return len(self.collision)
 
     def summary(self) -> dict[str, float]:
-        """Table V: percentages, and means (crossing time over episodes that reached the goal;
+        """Table V: percentages (each with its Wilson 95% interval, ``*_pct_low``/``_high``), and means (crossing time over episodes that reached the goal;
         distances over episodes that met a pedestrian). nan where no episode qualifies."""
 
         def mean(x, keep=None):
@@ -96,12 +106,18 @@ class EvalResult:
             keep = np.isfinite(x) if keep is None else keep & np.isfinite(x)
             return float(x[keep].mean()) if keep.any() else math.nan
 
+        n = self.n_episodes
+        counts = {"collision_free": int(np.sum(~self.collision)),
+                  "success": int(np.sum(self.success)), "timeout": int(np.sum(self.timeout)),
+                  "speeding": int(np.sum(self.speeding))}
+        rates = {}
+        for name in RATES:
+            lo, hi = wilson_interval_pct(counts[name], n)
+            rates |= {f"{name}_pct": 100.0 * counts[name] / n, f"{name}_pct_low": lo,
+                      f"{name}_pct_high": hi}
         return {
-            "episodes": float(self.n_episodes),
-            "collision_free_pct": 100.0 * float(np.mean(~self.collision)),
-            "success_pct": 100.0 * float(np.mean(self.success)),
-            "timeout_pct": 100.0 * float(np.mean(self.timeout)),
-            "speeding_pct": 100.0 * float(np.mean(self.speeding)),
+            "episodes": float(n),
+            **rates,
             "mean_crossing_time_s": mean(self.crossing_time_s, self.goal),
             "mean_speed_mps": mean(self.mean_speed),
             "mean_min_distance_m": mean(self.min_distance_m),
@@ -171,7 +187,13 @@ def evaluate(env, params: EnvParams, policy: Policy, key, n_episodes: int = 250,
 def format_summary(name: str, summary: dict[str, float]) -> str:
     """One line per figure, for the command line."""
     rows = [f"{name}: {int(summary['episodes'])} episodes"]
-    rows += [f"  {k:26s} {v:8.2f}" for k, v in summary.items() if k != "episodes"]
+    for k, v in summary.items():
+        if k == "episodes" or k.endswith(("_pct_low", "_pct_high")):
+            continue
+        line = f"  {k:26s} {v:8.2f}"
+        if f"{k}_low" in summary:
+            line += f"   (95% Wilson {summary[k + '_low']:.2f}-{summary[k + '_high']:.2f})"
+        rows.append(line)
     return "\n".join(rows)
 
 

@@ -337,3 +337,16 @@ def test_evaluate_summary_matches_the_episodes():
     assert np.all(res.min_distance_m <= res.mean_closest_distance_m + 1e-6)
     if res.goal.any():
         assert s["mean_crossing_time_s"] == pytest.approx(res.crossing_time_s[res.goal].mean())
+
+
+@pytest.mark.parametrize("k,n", [(38, 100), (250, 250), (0, 1000), (996, 1000)])
+def test_wilson_intervals_against_the_formula(k, n):
+    z = 1.959963984540054  # the 97.5% normal quantile
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    lo, hi = ev.wilson_interval_pct(k, n)
+    assert lo == pytest.approx(100 * (centre - half), abs=1e-9)
+    assert hi == pytest.approx(100 * (centre + half), abs=1e-9)
+    if k == n == 250:
+        assert lo < 99.6  # 250 clean episodes cannot show 99.6%
