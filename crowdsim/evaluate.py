@@ -98,8 +98,9 @@ class EvalResult:
         return len(self.collision)
 
     def summary(self) -> dict[str, float]:
-        """Table V: percentages (each with its Wilson 95% interval, ``*_pct_low``/``_high``), and means (crossing time over episodes that reached the goal;
-        distances over episodes that met a pedestrian). nan where no episode qualifies."""
+        """Table V: percentages, each with its Wilson 95% interval (``<rate>_pct_low`` and
+        ``_high``), and means (crossing time over episodes that reached the goal; distances
+        over episodes that met a pedestrian). nan where no episode qualifies."""
 
         def mean(x, keep=None):
             x = np.asarray(x, np.float64)
