@@ -153,7 +153,7 @@ def clearance(env, state, params, action, lp: LookaheadParams):
     brake, from `state`; > 0 (or inf) means clear.
 
     exact: the env's own roll-out, with the clearance for ``model == "exact"``, contact only
-    for "both"; naive: the roll-out without the keep-off rule ("both"; inf for "exact").
+    for "both"; naive: the roll-out with walkers that ignore the car ("both"; inf for "exact").
     env: a crowdsim intersection env (its ``_transition``); state: its EnvState; action: i32[].
     Frames after the car reached its goal do not count.
     """

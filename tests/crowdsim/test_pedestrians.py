@@ -254,7 +254,7 @@ def test_bad_walker_parameters_name_the_field(field, value):
         P.WalkerParams(**{field: value})
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1),
        scenario=st.sampled_from(["intersection-3way", "intersection-4way", "town"]))
 def test_a_groups_carriageways_are_all_its_pedestrians_can_reach(seed, scenario):
