@@ -475,7 +475,7 @@ def _warn_if_one_cpu_device(devices) -> None:
     _warned_one_device = True
     warnings.warn(
         f"crowdsim: the Monte Carlo runs go to 1 CPU device, i.e. 1 of this machine's {cores} "
-        "cores. For one device per core (about that many times faster), call "
+        "cores. For one device per core (the runs then split over the cores), call "
         "crowdsim.use_all_cpu_cores() before JAX starts (before any JAX computation), or set "
         f"XLA_FLAGS=--xla_force_host_platform_device_count={cores}.",
         RuntimeWarning, stacklevel=4,
