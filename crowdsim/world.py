@@ -3,7 +3,8 @@ frame step (car, pedestrians, contacts) under the Monte Carlo engine, the env an
 
 A :class:`Scene` is a pytree of arrays only, so scenes of different kinds (the 3-way and 4-way
 intersections, town traversals of any path, day and time) pad to common shapes and stack along a
-leading axis (:func:`stack_scenes`); one vmapped batch can then hold all of them at once.
+leading axis (:func:`pad_scene`, :func:`common_sizes`; :func:`crowdsim.scenarios.stack` does it
+for env params); one vmapped batch can then hold all of them at once.
 
 Crowds come in two spawn modes (``Scene.spawn_mode``):
 
@@ -203,10 +204,3 @@ def common_sizes(scenes) -> dict:
         "n_group_points": max(s.points.shape[1] for s in scenes),
         "n_slots": max(s.slot_arrival_step.shape[0] for s in scenes),
     }
-
-
-def stack_scenes(scenes) -> Scene:
-    """Scenes of any kinds padded to common sizes and stacked along a new leading axis."""
-    sizes = common_sizes(scenes)
-    padded = [pad_scene(s, **sizes) for s in scenes]
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
