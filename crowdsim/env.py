@@ -92,13 +92,15 @@ def grid_bounds(obs: ObsConfig, max_car_speed: float) -> tuple[np.ndarray, np.nd
 
     occupancy in [0, 1]; |v_ped - v_ego| in [0, v_ped_max + v_car_max] m/s; relative heading in
     [-180, 180] degrees; sub-cell offsets in [-0.5, 0.5] cells; own velocity components in
-    [-v_ped_max, v_ped_max] m/s (see :mod:`crowdsim.observation`).
+    [-v_ped_max, v_ped_max] m/s; path in [0, 1] (see :mod:`crowdsim.observation`).
     """
     bounds = [(0.0, 1.0), (0.0, MAX_PED_SPEED + max_car_speed), (-180.0, 180.0)]
     if obs.subcell:
         bounds += [(-0.5, 0.5)] * 2
     if obs.velocity:
         bounds += [(-MAX_PED_SPEED, MAX_PED_SPEED)] * 2
+    if obs.path:
+        bounds += [(0.0, 1.0)]
     low = np.empty(obs.shape, np.float32)
     high = np.empty(obs.shape, np.float32)
     for layer, (lo, hi) in enumerate(bounds):
@@ -209,7 +211,7 @@ class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
     def get_obs(self, state: EnvState, params: EnvParams) -> Observation:
         vp = params.sim.vehicle
         footprint = footprint_mask(params.obs, vp.length_m, vp.width_m)
-        return observe(state.car, state.peds, params.obs, footprint)
+        return observe(state.car, state.peds, params.obs, footprint, params.route)
 
     def _initial_state(self, key, params: EnvParams) -> EnvState:
         # The spawn routine of every world (crowdsim.world.spawn): one threefry draw per

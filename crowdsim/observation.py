@@ -36,6 +36,13 @@ mixes it with the ego speed (|v_ped - v_ego| is about the ego speed whenever the
 5 (or 3 without offsets). along: v_ped . heading, positive walking the way the car drives;
 6 (or 4). across: v_ped . left, positive walking to the car's left.
 
+With ``ObsConfig(path=True)`` (not the paper's) one more layer, the last, shows the car's own
+path ahead, which the car knows (it is the traversal it drives):
+
+last. path: 1 in each cell holding one of the route's next :data:`PATH_POINTS` points (from the
+      car's route segment on, every half metre), else 0; it is written by the route, never by
+      a pedestrian, so a pedestrian on the path keeps it.
+
 A pedestrian is marked in the one cell holding its centre (a pedestrian is about one cell wide).
 When several pedestrians share a cell the one in the lowest slot gives layers 1 and 2, so the
 grid is a deterministic function of the state. Everything is vectorised over pedestrians: two
@@ -56,6 +63,8 @@ from crowdsim.geometry import to_local
 
 N_LAYERS = 3  # the paper's layers; ObsConfig.n_layers adds 2 for offsets, 2 for velocities
 OCCUPANCY, REL_SPEED, REL_HEADING, OFFSET_ALONG, OFFSET_ACROSS = 0, 1, 2, 3, 4
+PATH_WAYPOINTS = 20  # route points ahead of the car's segment shown by the path layer (1 m apart)
+PATH_POINTS = 2 * PATH_WAYPOINTS + 1  # with the midpoints: every half metre, 20 m of path
 
 
 @dataclass(frozen=True)
@@ -68,9 +77,10 @@ class ObsConfig:
     ahead_m: float = 16.0  # of the ROI length, how much lies ahead of the ego's centre
     subcell: bool = False  # True: layers 3 and 4, the centre's offset within its cell
     velocity: bool = False  # True: two layers of the pedestrian's own velocity (ego frame)
+    path: bool = False  # True: a last layer marking the car's own path ahead
 
     def __post_init__(self):
-        for name in ("subcell", "velocity"):
+        for name in ("subcell", "velocity", "path"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ObsConfig.{name}: must be True or False "
                                  f"(got {getattr(self, name)!r})")
@@ -97,8 +107,14 @@ class ObsConfig:
 
     @property
     def n_layers(self) -> int:
-        """3 (the paper's layers), + 2 with the sub-cell offsets, + 2 with the velocities."""
-        return N_LAYERS + 2 * self.subcell + 2 * self.velocity
+        """3 (the paper's layers), + 2 with the sub-cell offsets, + 2 with the velocities, + 1
+        with the path."""
+        return N_LAYERS + 2 * self.subcell + 2 * self.velocity + self.path
+
+    @property
+    def n_pedestrian_layers(self) -> int:
+        """The layers a pedestrian writes: all but the path's."""
+        return self.n_layers - self.path
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -165,28 +181,22 @@ def atan2(y, x):
     return jnp.where(y < 0, -r, r)
 
 
-def ego_grid(
-    car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_dir, ped_active,
-    config: ObsConfig, footprint: np.ndarray,
-) -> Observation:
-    """The grid observation of one ego among P pedestrians.
+def pedestrian_cells(
+    car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_dir, ped_active, config: ObsConfig,
+):
+    """What each pedestrian writes into the grid of one ego: (cell i32[P], values f32[L, P]),
+    L the layers a pedestrian writes (``config.n_pedestrian_layers``).
 
-    car_pos f32[2] m, car_yaw f32[] rad, car_speed f32[] m/s; ped_pos f32[P, 2] m, ped_vel
-    f32[P, 2] m/s (world frame), ped_dir f32[P, 2] walking direction (world frame, any length;
-    zero reads as the ego heading), ped_active bool[P]; footprint bool[rows, cols] from
-    :func:`footprint_mask`. Returns an :class:`Observation`.
+    ``cell`` is the flat index ``row * n_cols + col`` of the cell a pedestrian writes, or
+    ``n_rows * n_cols`` where it writes nothing (outside the ROI, inactive, or a lower slot
+    already holds its cell); ``values`` are its layer values there. Arguments as
+    :func:`ego_grid`. At most one pedestrian writes any cell.
     """
-    n_rows, n_cols = config.n_rows, config.n_cols
-    n_cells = n_rows * n_cols
-    n_peds = ped_pos.shape[0]
     local = to_local(ped_pos, car_pos, car_yaw)
-    row, col, inside = cell_index(local, config)
-    ok = inside & ped_active
-    # Out-of-ROI and inactive pedestrians get an out-of-bounds cell: their updates are dropped.
-    flat = jnp.where(ok, row * n_cols + col, n_cells)
-    slot = jnp.arange(n_peds, dtype=jnp.int32)
-    winner = jnp.full(n_cells, n_peds, jnp.int32).at[flat].min(slot, mode="drop")
-    wins = ok & (jnp.take(winner, flat, mode="fill", fill_value=-1) == slot)
+    row, col, _ = cell_index(local, config)
+    # Inactive pedestrians and those outside the ROI write nothing; of several in one cell,
+    # the lowest slot writes.
+    cell = distinct_cells(local, config, ped_active)
     c, s = jnp.cos(car_yaw), jnp.sin(car_yaw)
     rel = ped_vel - car_speed * jnp.stack([c, s])
     rel_speed = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
@@ -202,22 +212,93 @@ def ego_grid(
     if config.velocity:
         layers.append(c * ped_vel[:, 0] + s * ped_vel[:, 1])
         layers.append(-s * ped_vel[:, 0] + c * ped_vel[:, 1])
-    values = jnp.stack(layers)  # [layers, P]
+    return cell, jnp.stack(layers)
+
+
+def background(config: ObsConfig, footprint: np.ndarray) -> np.ndarray:
+    """f32[L, rows * cols]: the grid with nobody in it (the ego footprint in layer 0)."""
+    base = np.zeros((config.n_layers, config.n_rows * config.n_cols), np.float32)
+    base[OCCUPANCY] = footprint.reshape(-1)
+    return base
+
+
+def distinct_cells(local_xy, config: ObsConfig, valid=None):
+    """i32[K]: the flat cell of each ego-frame point f32[K, 2] (m), or ``n_rows * n_cols``
+    where it is outside the ROI, not `valid` (bool[K], default all), or an earlier point
+    already holds its cell."""
+    n_cells = config.n_rows * config.n_cols
+    row, col, inside = cell_index(local_xy, config)
+    if valid is not None:
+        inside = inside & valid
+    flat = jnp.where(inside, row * config.n_cols + col, n_cells)
+    slot = jnp.arange(flat.shape[0], dtype=jnp.int32)
+    winner = jnp.full(n_cells, flat.shape[0], jnp.int32).at[flat].min(slot, mode="drop")
+    first = inside & (jnp.take(winner, flat, mode="fill", fill_value=-1) == slot)
+    return jnp.where(first, flat, n_cells)
+
+
+def path_cells(car_pos, car_yaw, car_seg, route, config: ObsConfig):
+    """i32[PATH_POINTS]: the distinct cells (flat index; ``n_rows * n_cols`` for none) of the
+    route's next points, from segment `car_seg` on, every half metre (the path layer).
+    route: :class:`crowdsim.vehicle.Route`."""
+    idx = jnp.minimum(car_seg + jnp.arange(PATH_WAYPOINTS + 1), route.n - 1)
+    pts = route.xy[idx]  # f32[W + 1, 2]
+    mid = 0.5 * (pts[:-1] + pts[1:])
+    both = jnp.stack([pts[:-1], mid], axis=1).reshape(-1, 2)
+    points = jnp.concatenate([both, pts[-1:]])  # f32[PATH_POINTS, 2], in path order
+    return distinct_cells(to_local(points, car_pos, car_yaw), config)
+
+
+def ego_grid(
+    car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_dir, ped_active,
+    config: ObsConfig, footprint: np.ndarray, path_cell=None,
+) -> Observation:
+    """The grid observation of one ego among P pedestrians.
+
+    car_pos f32[2] m, car_yaw f32[] rad, car_speed f32[] m/s; ped_pos f32[P, 2] m, ped_vel
+    f32[P, 2] m/s (world frame), ped_dir f32[P, 2] walking direction (world frame, any length;
+    zero reads as the ego heading), ped_active bool[P]; footprint bool[rows, cols] from
+    :func:`footprint_mask`; path_cell i32[K] (:func:`path_cells`), needed with
+    ``config.path``. Returns an :class:`Observation`.
+    """
+    if config.path and path_cell is None:
+        raise ValueError("ObsConfig.path: the path layer needs the route (path_cell)")
+    cell, values = pedestrian_cells(car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_dir,
+                                    ped_active, config)
     # The ego footprint is the background of layer 0; a pedestrian's cell is overwritten with
     # its values. Only winners write, at most one per cell, so the "set" is deterministic.
-    base = np.zeros((config.n_layers, n_cells), np.float32)
-    base[OCCUPANCY] = footprint.reshape(-1)
-    target = jnp.where(wins, flat, n_cells)
-    grid = jnp.asarray(base).at[:, target].set(values, mode="drop")
+    n_ped = config.n_pedestrian_layers
+    grid = jnp.asarray(background(config, footprint))
+    grid = grid.at[:n_ped, cell].set(values, mode="drop")
+    if config.path:
+        grid = grid.at[n_ped, path_cell].set(1.0, mode="drop")
     return Observation(
-        grid=grid.reshape(config.n_layers, n_rows, n_cols),
+        grid=grid.reshape(config.n_layers, config.n_rows, config.n_cols),
         speed=jnp.asarray(car_speed, jnp.float32),
     )
 
 
-def observe(car, peds, config: ObsConfig, footprint: np.ndarray) -> Observation:
-    """:func:`ego_grid` of a :class:`~crowdsim.vehicle.Vehicle` among :class:`Pedestrians`."""
+def observe_cells(car, peds, config: ObsConfig, route=None):
+    """What :func:`observe` writes, without the grid: (cell i32[P], values f32[L, P]) of
+    :func:`pedestrian_cells` for a :class:`~crowdsim.vehicle.Vehicle` among
+    :class:`Pedestrians`, and the :func:`path_cells` of its `route` (None without the path
+    layer)."""
+    cell, values = pedestrian_cells(car.pos, car.yaw, car.speed, peds.pos,
+                                    ped_lib.velocity(peds), peds.dest - peds.pos, peds.active,
+                                    config)
+    path_cell = None
+    if config.path:
+        if route is None:
+            raise ValueError("ObsConfig.path: the path layer needs the car's route")
+        path_cell = path_cells(car.pos, car.yaw, car.seg, route, config)
+    return cell, values, path_cell
+
+
+def observe(car, peds, config: ObsConfig, footprint: np.ndarray, route=None) -> Observation:
+    """:func:`ego_grid` of a :class:`~crowdsim.vehicle.Vehicle` among :class:`Pedestrians`
+    (`route`, the car's :class:`~crowdsim.vehicle.Route`, for the path layer)."""
+    path_cell = observe_cells(car, peds, config, route)[2] if config.path else None
     return ego_grid(
         car.pos, car.yaw, car.speed, peds.pos, ped_lib.velocity(peds), peds.dest - peds.pos,
-        peds.active, config, footprint,
+        peds.active, config, footprint, path_cell,
     )

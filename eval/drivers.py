@@ -7,13 +7,11 @@ driver, which holds each action in between. The DQN driver sees the
 town exactly as the controller saw its intersections: the ego-centric 40 x 30 grid of
 :mod:`crowdsim.observation` (occupancy, relative speed, relative heading of the pedestrians,
 plus the layers its ``grid_config`` names: sub-cell offsets and/or walking velocities) and the
-ego speed, and picks one of the same four throttle actions by the controller's own rule
-(``Controller.act``: the fastest action whose Q-value is within its ``q_tolerance`` of the
-best; the argmax when that is 0); steering still follows the path's waypoints (pure pursuit).
-It knows nothing of the town's turns or speed advice. A controller with a shield
-(:mod:`train.shield`, as the shipped one has) reads the 7-layer grid and has each proposal
-checked by the shield's roll-outs along the traversal's own path, in the town's own world
-(its carriageways and landmarks), as on the intersections.
+ego speed, and picks one of the same four throttle actions greedily (``Controller.act_among``:
+for the ``small`` network without building the grid, its patch layer summed from the
+pedestrians);
+steering still follows the path's waypoints (pure pursuit). It knows nothing of the town's
+turns or speed advice.
 
 ``make_driver("rule")`` / ``make_driver("dqn", checkpoint=None)``: the shipped controller by
 default, or a ``controller.msgpack`` file (or a folder holding one) written by ``python -m
@@ -37,8 +35,8 @@ DRIVERS = ("rule", "dqn")
 
 @dataclass(frozen=True, eq=False)
 class DqnDriver:
-    """A trained controller's action on the town's ego-centric grid: its network's proposal
-    (``Controller.act``, by its ``q_tolerance`` rule), put through its shield when it has one.
+    """A trained controller's greedy action on the town's ego-centric grid
+    (``Controller.act``).
 
     Hashed by identity: the engine compiles once per driver object, with the weights baked in.
     """
@@ -46,11 +44,6 @@ class DqnDriver:
     controller: object  # train.controller.Controller
     obs_config: ObsConfig
     footprint: np.ndarray  # bool[rows, cols], the ego's cells of layer 0
-    # With a shield (train.shield): the env whose transition plays its roll-outs and the
-    # town's params (its carriageways, landmarks, SimConfig; the grid the shield reads); the
-    # route is the view's.
-    shield_env: object = None
-    shield_params: object = None
 
     @property
     def frames_per_decision(self) -> int:
@@ -58,16 +51,10 @@ class DqnDriver:
         return int(getattr(self.controller, "action_repeat", 1))
 
     def __call__(self, view: DriverInput) -> jax.Array:
-        obs = observe(view.car, view.peds, self.obs_config, self.footprint)
-        proposed = self.controller.act(obs)
-        shield = self.controller.shield
-        if shield is None:
-            return proposed
-        from train.shield import shielded_action
-
-        scene = self.shield_params.scene.replace(route=view.route)
-        params = self.shield_params.replace(scene=scene)
-        return shielded_action(shield, self.shield_env, obs, view.car, params, proposed)[0]
+        if self.obs_config == self.controller.grid_config:
+            return self.controller.act_among(view.car, view.peds, self.footprint, view.route)
+        return self.controller.act(observe(view.car, view.peds, self.obs_config, self.footprint,
+                                           view.route))
 
 
 def resolve_checkpoint(checkpoint: str | Path | None) -> Path | None:
@@ -97,13 +84,7 @@ def make_dqn_driver(checkpoint=None, config: SimConfig | None = None,
     controller = load_controller(resolve_checkpoint(checkpoint))
     obs_config = obs_config or controller.grid_config
     footprint = footprint_mask(obs_config, config.vehicle.length_m, config.vehicle.width_m)
-    shield_env = shield_params = None
-    if controller.shield is not None:
-        import crowdsim
-
-        shield_env, shield_params = crowdsim.make("town", sim=config, obs=obs_config)
-    return DqnDriver(controller=controller, obs_config=obs_config, footprint=footprint,
-                     shield_env=shield_env, shield_params=shield_params)
+    return DqnDriver(controller=controller, obs_config=obs_config, footprint=footprint)
 
 
 def make_driver(name: str, checkpoint=None, config: SimConfig | None = None):

@@ -1,8 +1,12 @@
 """Command line: ``python -m train [--config FILE.json] [--out DIR] [--resume] [--FIELD VALUE]...``
 
-Every field of :class:`train.config.TrainConfig` is an option (``--num-envs 16`` or
-``--num_envs 16``); a config file gives defaults that options override. The resolved config is
-written to ``DIR/config.json``; progress is shown per chunk and a summary at the end.
+With no options it trains the shipped recipe (``train/configs/shipped.json``, the defaults of
+:class:`train.config.TrainConfig`); ``--config train/configs/paper.json`` trains the paper's
+network and hyper-parameters. Every field is also an option (``--num-envs 16`` or
+``--num_envs 16``) that overrides the file. The resolved config is written to
+``DIR/config.json``; ``--out DIR --resume`` continues DIR from its latest checkpoint with that
+saved config (options may repeat it, not change it). Progress is shown per chunk and a summary
+at the end.
 """
 
 from __future__ import annotations
@@ -19,11 +23,13 @@ from train.config import TrainConfig, load_config
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", help="JSON file with any subset of the config fields")
+    ap.add_argument("--config", help="JSON file with any subset of the config fields "
+                    "(default: the shipped recipe, train/configs/shipped.json)")
     ap.add_argument("--out", default="results/train", help="run folder (default results/train)")
-    ap.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue --out from its latest checkpoint, with its saved config")
     ap.add_argument("--export", help="also copy the final controller to this .msgpack path")
-    group = ap.add_argument_group("config fields (defaults: the paper's)")
+    group = ap.add_argument_group("config fields (defaults: the shipped recipe)")
     for f in fields(TrainConfig):
         group.add_argument(f"--{f.name.replace('_', '-')}", f"--{f.name}", dest=f.name,
                            default=None, metavar=f.type.upper(),
@@ -36,8 +42,19 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     overrides = {f.name: getattr(args, f.name) for f in fields(TrainConfig)
                  if getattr(args, f.name) is not None}
+    from pathlib import Path
+
+    saved = Path(args.out) / "config.json"
+    if args.resume and saved.exists():
+        if args.config is not None:
+            print("error: --config: a resumed run uses its saved config "
+                  f"({saved}); leave --config out", file=sys.stderr)
+            return 2
+        source = saved
+    else:
+        source = args.config
     try:
-        config = load_config(args.config, overrides)
+        config = load_config(source, overrides)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -56,8 +73,13 @@ def main(argv=None) -> int:
                         succ=f"{r['success_rate']:.2f}", coll=f"{r['collision_rate']:.2f}",
                         eps=f"{r['epsilon']:.2f}")
 
-    state, records = run(config, args.out, resume=args.resume, progress=progress,
-                         command=command)
+    try:
+        state, records = run(config, args.out, resume=args.resume, progress=progress,
+                             command=command)
+    except ValueError as e:  # a resumed run whose options change its saved config
+        bar.close()
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     bar.close()
     elapsed = time.time() - t0
     last = [r for r in records if r["chunk"] == records[-1]["chunk"]] if records else []
@@ -68,16 +90,9 @@ def main(argv=None) -> int:
               f"mean return {r['mean_return']:.3f}, success {r['success_rate']:.3f}, "
               f"collisions {r['collision_rate']:.3f}, updates {r['updates']}")
     if args.export:
-        import shutil
-        from pathlib import Path
+        from train.controller import copy_controller
 
-        from crowdsim.atomic import atomic_path
-
-        src = Path(args.out) / "controller.msgpack"
-        for s, d in ((src, Path(args.export)),
-                     (src.with_suffix(".json"), Path(args.export).with_suffix(".json"))):
-            with atomic_path(d) as tmp:
-                shutil.copyfile(s, tmp)
+        copy_controller(Path(args.out) / "controller.msgpack", args.export)
         print(f"controller exported to {args.export}")
     return 0
 

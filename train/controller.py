@@ -2,17 +2,14 @@
 
 ``controller.msgpack`` holds the online parameters (``flax.serialization``, no orbax needed to
 load); ``controller.json`` names the network and keeps the training config and the command that
-produced it, and may name an action rule (``"q_tolerance"``) and a shield (``"shield"``,
-:mod:`train.shield`). :func:`load_controller` with no argument loads the one shipped in
-``train/data``: weights trained by Double DQN with imitation of a look-ahead teacher, acting by
-the fastest action within ``q_tolerance`` = 0.8 of the best Q-value, behind an exact-model
-shield.
+produced it. A controller acts greedily on its Q-values: the network is the whole driver.
+:func:`load_controller` with no argument loads the one shipped in ``train/data``, trained by
+``python -m train --config train/configs/shipped.json``.
 """
 
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,12 +27,9 @@ DEFAULT_CONTROLLER = DATA_DIR / "controller.msgpack"
 
 @dataclass(frozen=True)
 class Controller:
-    """A Q-network driver, optionally behind a shield.
+    """A Q-network driver.
 
-    ``act(obs)``: i32[...] actions for observations with any batch shape [...], the network's
-    proposal alone: the fastest action whose Q-value is within ``q_tolerance`` of the best
-    (:func:`fastest_within`; the greedy argmax when ``q_tolerance`` is 0). ``policy(env)``: the
-    driver as it is meant to drive, each proposal put through its ``shield`` when it has one.
+    ``act(obs)``: i32[...] greedy actions for observations with any batch shape [...].
     ``action_repeat``: each action is meant to be held for that many simulator frames (the
     decision interval it was trained with; 1 for controllers that record none).
     """
@@ -54,126 +48,77 @@ class Controller:
         return int(self.meta.get("action_repeat", 1))
 
     @property
-    def obs_config(self):
+    def grid_config(self):
         """The :class:`crowdsim.observation.ObsConfig` of the grid it was trained on: the
-        paper's 3 layers, with the sub-cell offsets and/or velocities its training config's
-        ``obs_subcell`` / ``obs_velocity`` name (controllers that record neither: 5 layers
-        mean the offsets), checked against its ``grid_shape``."""
+        paper's 3 layers, with the sub-cell offsets, velocities and path layer its training
+        config's ``obs_subcell`` / ``obs_velocity`` / ``obs_path`` name, checked against its
+        ``grid_shape``."""
         from crowdsim.observation import N_LAYERS, ObsConfig
 
         shape = self.meta.get("grid_shape", (N_LAYERS,))
         layers = int(shape[0])
         cfg = self.meta.get("config", {})
-        config = ObsConfig(subcell=bool(cfg.get("obs_subcell", layers == N_LAYERS + 2)),
-                           velocity=bool(cfg.get("obs_velocity", False)))
+        config = ObsConfig(subcell=bool(cfg.get("obs_subcell", False)),
+                           velocity=bool(cfg.get("obs_velocity", False)),
+                           path=bool(cfg.get("obs_path", False)))
         if config.n_layers != layers:
             raise ValueError(f"controller: grid_shape {shape!r} has {layers} layers; its config "
-                             f"(obs_subcell={config.subcell}, obs_velocity={config.velocity}) "
-                             f"makes {config.n_layers}")
+                             f"(obs_subcell={config.subcell}, obs_velocity={config.velocity}, "
+                             f"obs_path={config.path}) makes {config.n_layers}")
         return config
 
-    @property
-    def shield(self):
-        """The :class:`train.shield.Shield` its description names (``"shield"``), or None."""
-        if "shield" not in self.meta:
-            return None
-        from train.shield import Shield
-
-        return Shield.from_meta(dict(self.meta["shield"]), self.action_repeat)
-
-    @property
-    def grid_config(self):
-        """The grid it reads: ``obs_config``'s, or the shield's 7 layers when it has one (the
-        network then reads their first ``obs_config.n_layers``)."""
-        if self.shield is None:
-            return self.obs_config
-        from train.shield import SHIELD_GRID
-
-        net = self.obs_config
-        if net.velocity and not net.subcell:
-            raise ValueError("controller: a shield's 7-layer grid starts with the offsets; a "
-                             "network trained on velocities without offsets cannot read it")
-        return SHIELD_GRID
-
     def q_values(self, obs) -> jax.Array:
-        """f32[..., 4]: Q-values (obs: ``grid f32[..., L, 40, 30]`` with L >= ``obs_config``'s
-        layers, of which the network reads the first ones; ``speed f32[...]`` m/s)."""
-        n = self.obs_config.n_layers
-        if obs.grid.shape[-3] != n:
-            obs = obs.replace(grid=obs.grid[..., :n, :, :])
+        """f32[..., 4]: Q-values (obs: ``grid f32[..., L, 40, 30]`` on ``grid_config``,
+        ``speed f32[...]`` m/s)."""
         return self.network.apply(self.params, obs)
 
-    @property
-    def q_tolerance(self) -> float:
-        """Q-value slack of its action rule (``"q_tolerance"`` in its description; 0: greedy):
-        it takes the fastest action whose Q-value is within this of the best one."""
-        return check_q_tolerance(self.meta.get("q_tolerance", 0.0))
-
     def act(self, obs) -> jax.Array:
-        """i32[...]: the network's action (0: full brake ... 3: full throttle), without the
-        shield: the fastest one whose Q-value is within ``q_tolerance`` of the best
-        (:func:`fastest_within`; with ``q_tolerance`` 0 the argmax). Jittable, vmappable."""
-        return fastest_within(self.q_values(obs), self.q_tolerance)
+        """i32[...]: the greedy action (0: full brake ... 3: full throttle). Jittable,
+        vmappable."""
+        return jnp.argmax(self.q_values(obs), axis=-1).astype(jnp.int32)
 
-    def policy(self, env=None):
+    def act_among(self, car, peds, footprint, route=None) -> jax.Array:
+        """i32[]: the greedy action of one ego `car` among `peds` (a crowdsim ``Vehicle`` and
+        ``Pedestrians``) on its grid, `footprint` bool[rows, cols] the ego's cells, `route` the
+        car's ``Route`` (for a grid with the path layer). Equal to ``act(observe(car, peds,
+        grid_config, footprint, route))``; the ``small`` network computes it from the
+        pedestrians without building the grid (:func:`train.networks.small_q_from_cells`)."""
+        from crowdsim.observation import background, observe, observe_cells
+        from train.networks import SmallQNetwork, small_q_from_cells
+
+        config = self.grid_config
+        network = self.network
+        if not isinstance(network, SmallQNetwork):
+            return self.act(observe(car, peds, config, footprint, route))
+        cell, values, path_cell = observe_cells(car, peds, config, route)
+        q = small_q_from_cells(network, self.params, cell, values, car.speed,
+                               background(config, footprint), config.n_rows, config.n_cols,
+                               path_cell)
+        return jnp.argmax(q, axis=-1).astype(jnp.int32)
+
+    def policy(self):
         """As a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]`` (one decision
         per call: with ``action_repeat > 1`` the caller holds it for that many frames, as
-        :func:`train.evaluate.evaluate_all` does). With a shield, `env` (the intersection env
-        whose ``_transition`` plays its roll-outs) is needed and the observations must be
-        ``grid_config``'s."""
-        shield = self.shield
-        if shield is not None and env is None:
-            raise ValueError("controller: its shield needs the env (policy(env))")
+        :func:`train.evaluate.evaluate_all` does)."""
 
         def policy(key, obs, state, env_params):
-            del key
-            proposed = self.act(obs)
-            if shield is None:
-                return proposed
-            from train.shield import shielded_action
-
-            car = getattr(state, "inner", state).car
-            return shielded_action(shield, env, obs, car, env_params, proposed)[0]
+            del key, state, env_params
+            return self.act(obs)
 
         return policy
 
 
-def check_q_tolerance(value) -> float:
-    """`value` as a float, or ValueError naming ``q_tolerance`` unless it is finite and >= 0."""
-    try:
-        tol = float(value)
-    except (TypeError, ValueError):
-        tol = math.nan
-    if not (math.isfinite(tol) and tol >= 0.0):
-        raise ValueError(f"controller: q_tolerance must be a finite number >= 0 (got {value!r})")
-    return tol
-
-
-def fastest_within(q, tolerance: float) -> jax.Array:
-    """i32[...]: for Q-values f32[..., A] (actions ordered from full brake to full throttle),
-    the highest action index whose Q-value is at least ``max(q) - tolerance``; tolerance 0 is
-    the plain argmax (the first of equal maxima)."""
-    if tolerance == 0.0:
-        return jnp.argmax(q, axis=-1).astype(jnp.int32)
-    near_best = q >= jnp.max(q, axis=-1, keepdims=True) - tolerance
-    index = jnp.arange(q.shape[-1], dtype=jnp.int32)
-    return jnp.max(jnp.where(near_best, index, -1), axis=-1).astype(jnp.int32)
-
-
-def copy_controller(src: str | Path, dst: str | Path, **meta_updates) -> None:
-    """Copy the controller at `src` (``.msgpack`` + ``.json``) to `dst` with `meta_updates`
-    merged into its description (the weights are unchanged). Each file is written atomically."""
+def copy_controller(src: str | Path, dst: str | Path) -> None:
+    """Copy the controller at `src` (``.msgpack`` + ``.json``) to `dst`, each file atomically."""
     import shutil
 
     src, dst = Path(src), Path(dst)
     if not src.exists():
         raise FileNotFoundError(f"controller: no weights at {src}")
-    meta = json.loads(src.with_suffix(".json").read_text())
-    meta.update(meta_updates)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(dst) as tmp:
-        shutil.copyfile(src, tmp)
-    write_text(dst.with_suffix(".json"), json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    for s, d in ((src, dst), (src.with_suffix(".json"), dst.with_suffix(".json"))):
+        with atomic_path(d) as tmp:
+            shutil.copyfile(s, tmp)
 
 
 def save_controller(path: str | Path, network_name: str, params, meta: dict) -> None:

@@ -4,8 +4,8 @@
 
 - ``init(key) -> TrainState``: networks, optimiser, empty replay, ``num_envs`` fresh episodes;
 - ``run_chunk(state) -> (state, ChunkMetrics)``: ``iterations_per_chunk`` iterations as one
-  ``lax.scan``; an iteration steps every env once (epsilon-greedy, the network's action taken
-  by ``act_q_tolerance``'s rule, and put through the shield with ``shield``), adds the ``num_envs``
+  ``lax.scan``; an iteration steps every env once (epsilon-greedy: an exploratory action is the
+  creeping guide's with probability ``guide_prob``, else uniform), adds the ``num_envs``
   transitions to the replay, then (once it holds ``learning_starts`` of them) does
   ``updates_per_iteration`` prioritized Double DQN updates and the target syncs they call for;
 - ``train(key) -> (TrainState, ChunkMetrics[num_chunks])``: the whole run, one scan over chunks.
@@ -28,8 +28,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from train.config import TrainConfig, explore_probabilities
-from train.controller import fastest_within
+from train.config import TrainConfig
 from train.networks import make_network
 from train.replay import PrioritizedReplay, ReplayState
 
@@ -43,9 +42,6 @@ class Transition:
     reward: jax.Array  # f32[]
     next_obs: Any  # observation after the step (the terminal one if the episode ended)
     terminated: jax.Array  # bool[]: no bootstrap (collision / goal); truncation bootstraps
-    # i32[]: the privileged guide's action in `obs`'s state (train.guide), -1 where no guide ran;
-    # the large-margin imitation loss (TrainConfig.imitation_weight) pulls the greedy action to it
-    guide_action: jax.Array
 
 
 @struct.dataclass
@@ -109,32 +105,6 @@ def td_loss(q_taken, targets, weights, kind: str = "huber"):
     return jnp.mean(weights * per), td
 
 
-def margin_loss(q, expert, margin):
-    """f32[B]: the large-margin imitation loss of DQfD (Hester et al. 2018),
-    ``max_a [Q(s, a) + margin * (a != a_E)] - Q(s, a_E)``, zero where ``expert < 0`` (no label).
-
-    q f32[B, A]; expert i32[B] (the labelled action a_E, or -1); margin f32 (Q units). It is zero
-    exactly when a_E is greedy by at least `margin`, so it cannot push Q(s, a_E) above the rest
-    by more than that: the TD loss still sets the values.
-    """
-    has = expert >= 0
-    a_e = jnp.where(has, expert, 0)
-    other = jnp.arange(q.shape[-1])[None, :] != a_e[:, None]
-    q_e = jnp.take_along_axis(q, a_e[:, None], axis=-1)[:, 0]
-    per = jnp.max(q + margin * other.astype(q.dtype), axis=-1) - q_e
-    return jnp.where(has, per, 0.0)
-
-
-def label_weights(expert, brake_weight):
-    """f32[B]: `brake_weight` where the label is the full brake (action 0), else 1.
-
-    Missing the guide's full brake is what collides (traced on a trained controller: the guide
-    brakes and the learner decelerates or keeps going for 1-3 decisions), so those labels may
-    weigh more than the others in the imitation loss.
-    """
-    return jnp.where(expert == 0, jnp.float32(brake_weight), jnp.float32(1.0))
-
-
 def linear_schedule(start, end, steps, t):
     """f32[]: start -> end linearly over `steps` (then end); `t` in the same units."""
     if steps == 0:
@@ -144,15 +114,8 @@ def linear_schedule(start, end, steps, t):
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """The optax optimiser of `config` (RMSprop 2.5e-4 by default), with gradient clipping.
-
-    With ``learning_rate_end > 0`` the rate falls linearly from ``learning_rate`` to it over the
-    run's updates (``total_iterations * updates_per_iteration``), then stays.
-    """
+    """The optax optimiser of `config` (RMSprop 2.5e-4 by default), with gradient clipping."""
     lr = config.learning_rate
-    if config.learning_rate_end > 0:
-        lr = optax.linear_schedule(config.learning_rate, config.learning_rate_end,
-                                   config.total_iterations * config.updates_per_iteration)
     if config.optimizer == "rmsprop":
         opt = optax.rmsprop(lr, decay=config.rmsprop_decay, eps=config.optimizer_eps)
     else:
@@ -177,7 +140,7 @@ class Trainer(NamedTuple):
     init: Callable  # key -> TrainState
     run_chunk: Callable  # TrainState -> (TrainState, ChunkMetrics)
     train: Callable  # key -> (TrainState, ChunkMetrics[num_chunks])
-    # (Learner, ReplayState, key, beta, imitation=None) -> (Learner, ReplayState, metrics)
+    # (Learner, ReplayState, key, beta) -> (Learner, ReplayState, (loss, mean Q))
     update: Callable
     act: Callable  # (params, obs[B], key, epsilon) -> i32[B]
     network: Any  # the flax module
@@ -187,13 +150,11 @@ class Trainer(NamedTuple):
 def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedReplay):
     """One prioritized Double DQN update on a sampled batch, and the target sync it calls for.
 
-    ``update(learner, replay_state, key, beta, imitation=None) -> (learner, replay_state,
-    (loss f32[], q f32[]))``; `imitation` f32[] (None: ``config.imitation_weight``; the trainer
-    passes its decayed weight) weighs :func:`margin_loss` on the guide's labels (batch mean, not
-    importance-weighted: it is a supervised term, not a biased TD estimate).
+    ``update(learner, replay_state, key, beta) -> (learner, replay_state, (loss f32[],
+    q f32[]))``.
     """
 
-    def loss_fn(params, target_params, batch, weights, imitation):
+    def loss_fn(params, target_params, batch, weights):
         q = network.apply(params, batch.obs)
         q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
         q_next_online = network.apply(params, batch.next_obs)
@@ -201,32 +162,20 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
         targets = double_dqn_targets(jax.lax.stop_gradient(q_next_online), q_next_target,
                                      batch.reward, batch.terminated, config.gamma, config.double)
         loss, td = td_loss(q_taken, targets, weights, config.loss)
-        if config.imitation_weight > 0:
-            imitate = margin_loss(q, batch.guide_action, config.imitation_margin)
-            imitate = imitate * label_weights(batch.guide_action, config.imitation_brake_weight)
-            loss = loss + imitation * jnp.mean(imitate)
         return loss, (td, jnp.mean(q_taken))
 
-    def update(learner: Learner, rstate: ReplayState, key, beta, imitation=None):
-        if imitation is None:
-            imitation = config.imitation_weight
+    def update(learner: Learner, rstate: ReplayState, key, beta):
         sample = replay.sample(rstate, key, config.batch_size, beta)
         weights = sample.weights if config.prioritized else jnp.ones_like(sample.weights)
         (loss, (td, q_mean)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            learner.params, learner.target_params, sample.items, weights,
-            jnp.asarray(imitation, jnp.float32),
-        )
+            learner.params, learner.target_params, sample.items, weights)
         upd, opt_state = optimizer.update(grads, learner.opt_state, learner.params)
         params = optax.apply_updates(learner.params, upd)
         if config.prioritized:
             rstate = replay.update(rstate, sample.indices, jnp.abs(td))
         updates = learner.updates + 1
         sync = (updates % config.target_update_every) == 0
-        tau = config.tau
-        target = jax.tree.map(
-            lambda t, p: jnp.where(sync, tau * p + (1.0 - tau) * t, t),
-            learner.target_params, params,
-        )
+        target = jax.tree.map(lambda t, p: jnp.where(sync, p, t), learner.target_params, params)
         learner = Learner(params=params, target_params=target, opt_state=opt_state,
                           updates=updates)
         return learner, rstate, (loss, q_mean)
@@ -236,84 +185,37 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
 
 def make_env(config: TrainConfig, env=None, env_params=None):
     """(env, env_params) the learner sees: `env` (default ``crowdsim.make(config.scenario)``,
-    its grid with the sub-cell and velocity layers of ``config.obs_subcell`` and
-    ``config.obs_velocity``) with the training-side reward
-    and decision interval of `config` (:mod:`train.shaping`)."""
+    its grid with the sub-cell, velocity and path layers of ``config.obs_subcell``,
+    ``config.obs_velocity`` and ``config.obs_path``) with the training-side reward and
+    decision interval of `config` (:class:`train.shaping.TrainingEnv`; the env as it is for
+    the env's reward at one frame per decision)."""
     if env is None:
         import crowdsim
         from crowdsim.observation import ObsConfig
 
-        env, default = crowdsim.make(config.scenario, obs=ObsConfig(subcell=config.obs_subcell,
-                                                              velocity=config.obs_velocity))
+        obs = ObsConfig(subcell=config.obs_subcell, velocity=config.obs_velocity,
+                        path=config.obs_path)
+        env, default = crowdsim.make(config.scenario, obs=obs)
         env_params = default if env_params is None else env_params
     elif env_params is None:
         env_params = env.default_params
-    if (config.slowdown_reward_scale, config.progress_reward_scale) != (1.0, 1.0):
-        from train.shaping import shape_params
-
-        env_params = shape_params(env_params, config.slowdown_reward_scale,
-                                  config.progress_reward_scale)
     if config.reward == "progress" or config.action_repeat > 1:
         from train.shaping import ProgressReward, TrainingEnv
 
         env = TrainingEnv(env, config.action_repeat, config.reward,
                           ProgressReward(config.progress_per_m, config.time_cost,
                                          config.finish_bonus, config.near_penalty_scale,
-                                         config.collision_scale),
-                          config.goal_bonus, config.step_penalty)
-    elif (config.goal_bonus, config.step_penalty) != (0.0, 0.0):
-        from train.shaping import ShapedEnv
-
-        env = ShapedEnv(env, config.goal_bonus, config.step_penalty)
+                                         config.collision_scale))
     return env, env_params
 
 
-def guide_params(config: TrainConfig):
-    """The :class:`train.guide.GuideParams` of `config` (its ``guide_*`` fields)."""
-    from train.guide import GuideParams
+def make_guide(config: TrainConfig):
+    """``guide(env_state, env_params) -> i32[]``: the creeping guide's action (:mod:`train.guide`)
+    in one env state."""
+    from train.guide import GuideParams, env_guide
 
-    return GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s)
-
-
-def lookahead_params(config: TrainConfig):
-    """The :class:`train.lookahead.LookaheadParams` of `config`."""
-    from train.lookahead import LookaheadParams
-
-    return LookaheadParams(commit=config.guide_commit, action_repeat=config.action_repeat,
-                           margin_m=config.guide_margin_m, margin_s=config.guide_margin_s,
-                           margin_above_mps=config.guide_margin_above_mps,
-                           corridor_m=config.guide_corridor_m,
-                           creep=config.guide_creep_mps, model=config.guide_model)
-
-
-def make_guide(config: TrainConfig, env):
-    """``guide(env_state, env_params) -> i32[]``: the privileged guide of ``config.guide_kind``
-    for one env state of `env` (the learner's env of :func:`make_env`)."""
-    if config.guide_kind == "lookahead":
-        from train.lookahead import lookahead_action
-
-        if not hasattr(env, "_transition"):
-            raise ValueError("guide_kind: 'lookahead' needs a crowdsim intersection env "
-                             f"(got {type(env).__name__})")
-        lp = lookahead_params(config)
-        return lambda st, p: lookahead_action(env, st, p, lp)
-    from train.guide import env_guide
-
-    g_params = guide_params(config)
+    g_params = GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s)
     return lambda st, p: env_guide(st, p, g_params)
-
-
-def shield_of(config: TrainConfig):
-    """The :class:`train.shield.Shield` of `config` (its ``shield_*`` fields), or None."""
-    if not config.shield:
-        return None
-    from train.lookahead import LookaheadParams
-    from train.shield import Shield
-
-    return Shield(lookahead=LookaheadParams(
-        action_repeat=config.action_repeat, margin_m=config.shield_margin_m,
-        margin_s=config.shield_margin_s, margin_above_mps=config.shield_margin_above_mps,
-        creep=config.shield_creep_mps))
 
 
 def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
@@ -335,40 +237,20 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     total_iters = config.total_iterations
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-    use_guide = config.guide_prob > 0 or config.imitation_weight > 0
+    use_guide = config.guide_prob > 0
     if use_guide:
-        v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
-
-    shield = shield_of(config)
-    if shield is not None:
-        from train.shield import shielded_action
-
-        if not hasattr(env, "_transition"):
-            raise ValueError("shield: needs a crowdsim intersection env (got "
-                             f"{type(env).__name__})")
-        v_shield = jax.vmap(lambda o, st, a: shielded_action(
-            shield, env, o, getattr(st, "inner", st).car, env_params, a)[0])
-
-    probs = explore_probabilities(config.explore_probs)
-    if probs is not None and len(probs) != env.num_actions:
-        raise ValueError(f"explore_probs: needs {env.num_actions} probabilities "
-                         f"(got {config.explore_probs!r})")
+        v_guide = jax.vmap(make_guide(config), in_axes=(0, None))
 
     def act(params, obs, key, epsilon, guide=None):
         """Actions i32[B] for a batch of observations: with probability epsilon an exploratory
-        one, otherwise the network's by ``config.act_q_tolerance`` (the fastest action within
-        it of the best Q-value, :func:`train.controller.fastest_within`; the argmax at 0).
-        `guide` i32[B]: actions an exploratory step takes with probability
-        ``config.guide_prob`` (the privileged guide of ``config.guide_kind``)."""
-        greedy = fastest_within(network.apply(params, obs), config.act_q_tolerance)
+        one, otherwise the network's greedy one. `guide` i32[B]: the actions an exploratory
+        step takes with probability ``config.guide_prob`` (the creeping guide's), else a
+        uniformly random one."""
+        greedy = greedy_actions(network, params, obs)
         k_u, k_a, k_g = jax.random.split(key, 3)
         b = greedy.shape[0]
         explore = jax.random.uniform(k_u, (b,)) < epsilon
-        if probs is None:
-            rand = jax.random.randint(k_a, (b,), 0, env.num_actions, jnp.int32)
-        else:
-            rand = jax.random.choice(k_a, env.num_actions, (b,), p=jnp.asarray(probs))
-            rand = rand.astype(jnp.int32)
+        rand = jax.random.randint(k_a, (b,), 0, env.num_actions, jnp.int32)
         if guide is not None:
             rand = jnp.where(jax.random.uniform(k_g, (b,)) < config.guide_prob, guide, rand)
         return jnp.where(explore, rand, greedy)
@@ -381,8 +263,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         example = Transition(obs=_store(one_obs, store_dtype), action=jnp.zeros((), jnp.int32),
                              reward=jnp.zeros((), jnp.float32),
                              next_obs=_store(one_obs, store_dtype),
-                             terminated=jnp.zeros((), bool),
-                             guide_action=jnp.zeros((), jnp.int32))
+                             terminated=jnp.zeros((), bool))
         learner = Learner(params=params, target_params=params,
                           opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32))
         return TrainState(learner=learner, replay=replay.init(example), env_state=env_state,
@@ -395,24 +276,15 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         epsilon = linear_schedule(config.eps_start, config.eps_end, config.eps_decay_steps,
                                   env_steps)
         beta = linear_schedule(config.beta_start, config.beta_end, total_iters, state.iteration)
-        if config.imitation_decay_steps:  # (linear_schedule over 0 steps gives its end, 0)
-            imitation = linear_schedule(config.imitation_weight, 0.0,
-                                        config.imitation_decay_steps, env_steps)
-        else:
-            imitation = jnp.float32(config.imitation_weight)
         guide = v_guide(state.env_state, env_params) if use_guide else None
-        action = act(state.learner.params, state.obs, k_act, epsilon,
-                     guide if config.guide_prob > 0 else None)
-        if shield is not None:  # the action played (and stored) is the shield's answer
-            action = v_shield(state.obs, state.env_state, action)
+        action = act(state.learner.params, state.obs, k_act, epsilon, guide)
         obs, env_state, reward, terminated, truncated, info = v_step(
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
         )
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),
-                           terminated=terminated,
-                           guide_action=guide if use_guide else jnp.full(n_envs, -1, jnp.int32))
+                           terminated=terminated)
         rstate = replay.add(state.replay, trans)
         done = terminated | truncated
         ep_ret = state.episode_return + reward
@@ -428,7 +300,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         def one(c, k):
             lrn, nodes, maxp = c
             rs = rstate.replace(nodes=nodes, max_priority=maxp)
-            lrn, rs, (loss, q) = update(lrn, rs, k, beta, imitation)
+            lrn, rs, (loss, q) = update(lrn, rs, k, beta)
             return (lrn, rs.nodes, rs.max_priority), (loss, q)
 
         (learner, nodes, maxp), (loss, q) = jax.lax.scan(

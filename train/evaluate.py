@@ -8,8 +8,9 @@ evaluation one. Both policies see the same episodes (same keys) on each scenario
 
 Figures per (scenario, policy):
 
-- ``collision_free``, ``success`` fractions of episodes (success: goal, no collision, speed
-  limit never exceeded);
+- ``collision_free``, ``success``, ``timeout`` fractions of episodes (success: goal, no
+  collision, speed limit never exceeded), each with its Wilson 95% interval
+  (``<rate>_low``, ``<rate>_high``; :func:`crowdsim.evaluate.wilson_interval_pct`);
 - ``crossing_time_s`` mean episode duration of the episodes that reached the goal (s);
 - ``mean_speed`` mean ego speed over each episode's steps, averaged over episodes (m/s);
 - ``min_distance_m`` closest approach of a pedestrian to the car body per episode, averaged (m);
@@ -18,7 +19,7 @@ Figures per (scenario, policy):
 
 Command line::
 
-    python -m train.evaluate --episodes 250 [--json] [--controller PATH.msgpack]
+    python -m train.evaluate [--episodes 1000] [--json] [--controller PATH.msgpack]
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import jax
 
 SCENARIOS = ("intersection-3way", "intersection-4way")
 POLICIES = ("dqn", "rule")
-EVAL_SEED = 1_000_003
+EVAL_SEED = 3_000_017  # the test episodes: looked at once, for the shipped controller
 
 # The controller paper's Table V (250 episodes each): DDQN/PER and the rule-based baseline.
 PAPER = {
@@ -54,9 +55,12 @@ FIELDS = ("collision_free", "success", "crossing_time_s", "mean_speed", "min_dis
 def figures(result) -> dict[str, float]:
     """The Table V figures of a :class:`crowdsim.evaluate.EvalResult` (fractions, s, m/s, m)."""
     s = result.summary()
+    intervals = {f"{rate}_{end}": s[f"{rate}_pct_{end}"] / 100.0
+                 for rate in ("collision_free", "success", "timeout") for end in ("low", "high")}
     return {
         "collision_free": s["collision_free_pct"] / 100.0,
         "success": s["success_pct"] / 100.0,
+        **intervals,
         "crossing_time_s": s["mean_crossing_time_s"],
         "mean_speed": s["mean_speed_mps"],
         "min_distance_m": s["mean_min_distance_m"],
@@ -90,14 +94,14 @@ def evaluate_held(env, params, policy, key, episodes: int, action_repeat: int,
 
 def evaluate_controller(ctrl, env, params, key, episodes: int = 250, chunk_size: int = 256):
     """:class:`crowdsim.evaluate.EvalResult` of a controller, each decision held for
-    ``ctrl.action_repeat`` frames, on the grid it reads (``ctrl.grid_config``: the one it was
-    trained on, or its shield's); the outcomes are the env's own (never a shaped reward)."""
+    ``ctrl.action_repeat`` frames, on the grid it was trained on (``ctrl.grid_config``); the
+    outcomes are the env's own (never a shaped reward)."""
     params = params.replace(obs=ctrl.grid_config)
-    return evaluate_held(env, params, ctrl.policy(env), key, episodes, ctrl.action_repeat,
+    return evaluate_held(env, params, ctrl.policy(), key, episodes, ctrl.action_repeat,
                          chunk_size)
 
 
-def evaluate_all(controller=None, episodes: int = 250, seed: int = EVAL_SEED,
+def evaluate_all(controller=None, episodes: int = 1000, seed: int = EVAL_SEED,
                  scenarios=SCENARIOS, policies=POLICIES, chunk_size: int = 256) -> dict:
     """{scenario: {policy: figures}} for the controller (default: the shipped one) and rule."""
     import crowdsim
@@ -125,10 +129,14 @@ def evaluate_all(controller=None, episodes: int = 250, seed: int = EVAL_SEED,
     return out
 
 
-def _fmt(v, pct: bool) -> str:
+def _fmt(v, pct: bool, low=None, high=None) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "-"
-    return f"{100 * v:.1f}%" if pct else f"{v:.2f}"
+    if not pct:
+        return f"{v:.2f}"
+    if low is None:
+        return f"{100 * v:.1f}%"
+    return f"{100 * v:.1f}% ({100 * low:.1f}-{100 * high:.1f})"
 
 
 def table(results: dict) -> str:
@@ -142,22 +150,26 @@ def table(results: dict) -> str:
     for scen, by_policy in results.items():
         n = next(iter(by_policy.values()))["episodes"]
         rows.append(f"{scen} ({n} episodes)")
-        header = f"  {'':28s}{'DDQN/PER ours':>15s}{'paper':>9s}{'rule ours':>12s}{'paper':>9s}"
+        header = (f"  {'':28s}{'DDQN/PER ours':>22s}{'paper':>9s}{'rule ours':>22s}"
+                  f"{'paper':>9s}")
         rows.append(header)
         for key, label, pct in names:
-            ours = by_policy.get("dqn", {}).get(key)
-            rule = by_policy.get("rule", {}).get(key)
+            cells = []
+            for policy in ("dqn", "rule"):
+                f = by_policy.get(policy, {})
+                cells.append(_fmt(f.get(key), pct, f.get(f"{key}_low"), f.get(f"{key}_high")))
             pd = PAPER.get(scen, {}).get("dqn", {}).get(key)
             pr = PAPER.get(scen, {}).get("rule", {}).get(key)
-            rows.append(f"  {label:28s}{_fmt(ours, pct):>15s}{_fmt(pd, pct):>9s}"
-                        f"{_fmt(rule, pct):>12s}{_fmt(pr, pct):>9s}")
+            rows.append(f"  {label:28s}{cells[0]:>22s}{_fmt(pd, pct):>9s}"
+                        f"{cells[1]:>22s}{_fmt(pr, pct):>9s}")
+        rows.append("  (rates: Wilson 95% intervals in brackets)")
     return "\n".join(rows)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=250)
+    ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--controller", help="a .msgpack controller (default: the shipped one)")
     ap.add_argument("--seed", type=int, default=EVAL_SEED, help="evaluation seed")

@@ -1,13 +1,12 @@
-"""A scripted creeping driver used only to guide exploration during training (privileged).
+"""A scripted creeping driver that guides exploration during training (privileged).
 
-Why: uniformly random throttles brake on average, and a biased random driver drives into the
-crowd, so neither shows the learner a crossing; Q-learning then settles on standing still
-(see docs/experiments.md). With ``TrainConfig.guide_prob = p`` an exploratory action is this
+Why: uniformly random throttles brake on average, so a random driver hardly leaves the start
+and the replay never holds a crossing; Q-learning then settles on standing still (see
+docs/experiments.md). With ``TrainConfig.guide_prob = p`` an exploratory action is this
 driver's with probability p (otherwise uniformly random), so the replay holds crossings that
-the off-policy Double DQN target can learn from. With ``TrainConfig.imitation_weight > 0`` its
-action in every stored state is also kept as a label for a large-margin imitation loss
-(:func:`train.dqn.margin_loss`). The trained controller never sees what the guide sees: it acts
-on the grid and its speed only.
+the off-policy Double DQN target learns from. Nothing is imitated: the guide's actions are
+just data, and the trained controller never sees what the guide sees (it acts on the grid and
+its speed only). Exploration, and so the guide, fades with epsilon to ``eps_end``.
 
 The guide reads the true state, so it is no baseline for the grid-only controller. It drives
 at ``fast`` m/s (capped by the route's advisory speed) while nobody ahead is within ``near_m``
@@ -16,10 +15,7 @@ of the car, creeps at ``creep`` m/s otherwise, and brakes fully when a pedestria
 The corridor follows the route (it bends with the turn), car half width + ``margin_m`` either
 side, and just in front of the bumper (``close_m``) also runs straight along the car's heading
 (coming out of the turn the car points outside the route, so the route corridor alone misses
-pedestrians just ahead of the bumper). Since it brakes for anybody in the corridor within
-``predict_s``, whether or not the gap would still be open when the car gets there, its
-successes are fewer than the look-ahead guide's (:mod:`train.lookahead`); its figures and the
-settings compared are in docs/experiments.md.
+pedestrians just ahead of the bumper).
 """
 
 from __future__ import annotations

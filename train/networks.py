@@ -124,7 +124,123 @@ class LightQNetwork(nn.Module):
         return q.reshape(lead + (self.n_actions,))
 
 
-NETWORKS = {"paper": PaperQNetwork, "light": LightQNetwork}
+class SmallHead(nn.Module):
+    """:class:`SmallQNetwork` after its patch layer: f32[B, n_actions] from the patch
+    pre-activations f32[B, 10, 8, F] and the scaled ego speed f32[B, 1]."""
+
+    n_actions: int = 4
+    filters: int = 32
+    hidden: int = 128
+
+    @nn.compact
+    def __call__(self, patches, speed):
+        x = nn.relu(patches)
+        x = nn.relu(Conv(self.filters, 3, 2)(x))
+        x = jnp.concatenate([x.reshape(x.shape[0], -1), speed], axis=-1)
+        x = nn.relu(nn.Dense(self.hidden)(x))
+        return nn.Dense(self.n_actions)(x)
+
+
+class SmallQNetwork(nn.Module):
+    """The shipped controller's Q-network, cheap enough to drive every Monte Carlo run.
+
+    Patch layer: a 4 x 4 stride-4 convolution (16 filters) on the scaled grid padded from 30
+    to 32 columns (one zero column each side): 40 x 30 -> 10 x 8 patches of 2 m x 2 m, ReLU;
+    conv 3x3 stride 2 (SAME), 32 filters, ReLU: 5 x 4 (640 features); concat ego speed; FC 128
+    (ReLU); n_actions outputs. The patch layer is linear in the grid, and the grid is the
+    ego-footprint background plus at most one pedestrian per cell, so
+    :func:`small_q_from_cells` computes the same Q-values from the pedestrians directly,
+    without building the grid (what the Monte Carlo engine uses).
+    """
+
+    n_actions: int = 4
+    patch_filters: int = 16
+    filters: int = 32
+    hidden: int = 128
+
+    @nn.compact
+    def __call__(self, obs):
+        grid = jnp.asarray(obs.grid).astype(jnp.float32)
+        lead = grid.shape[:-3]
+        grid = grid.reshape((-1,) + grid.shape[-3:])
+        b, n_layers, h, w = grid.shape
+        kernel = self.param("patch_kernel", nn.initializers.lecun_normal(),
+                            (n_layers * PATCH * PATCH, self.patch_filters))
+        bias = self.param("patch_bias", nn.initializers.zeros, (self.patch_filters,))
+        grid = grid * layer_scale(n_layers)[:, None, None]
+        grid = jnp.pad(grid, ((0, 0), (0, 0), (0, 0), (1, 1)))
+        grid = grid.reshape(b, n_layers, h // PATCH, PATCH, (w + 2) // PATCH, PATCH)
+        k = kernel.reshape(n_layers, PATCH, PATCH, self.patch_filters)
+        patches = jnp.einsum("blhpwq,lpqf->bhwf", grid, k) + bias
+        speed = jnp.asarray(obs.speed, jnp.float32).reshape(-1, 1) / SPEED_SCALE_MPS
+        q = self.head()(patches, speed)
+        return q.reshape(lead + (self.n_actions,))
+
+    def head(self):
+        return SmallHead(self.n_actions, self.filters, self.hidden, name="head")
+
+
+PATCH = 4  # the patch layer's window and stride (cells)
+
+
+def layer_scale(n_layers: int):
+    """f32[L]: what each grid layer is multiplied by before the network (speeds / 10 m/s,
+    headings / 180 degrees, the rest as they are)."""
+    return jnp.array([1.0, 1.0 / SPEED_SCALE_MPS, 1.0 / HEADING_SCALE_DEG]
+                     + [1.0] * (n_layers - 3), jnp.float32)
+
+
+def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, background,
+                       n_rows: int, n_cols: int, path_cell=None):
+    """f32[n_actions]: :class:`SmallQNetwork`'s Q-values for one ego, from what each pedestrian
+    (and the path) writes into its grid instead of the grid (equal to ``network.apply(params,
+    obs)`` up to float summation order).
+
+    cell i32[P], values f32[Lp, P]: :func:`crowdsim.observation.pedestrian_cells` (cells
+    ``n_rows * n_cols`` write nothing); speed f32[] m/s; background f32[L, n_rows * n_cols]:
+    :func:`crowdsim.observation.background`; path_cell i32[K]: the path layer's cells
+    (:func:`crowdsim.observation.path_cells`, the last layer) or None without it. The patch
+    layer of the grid is that of the background (a constant) plus, for each pedestrian, its
+    scaled values times the kernel rows of its place within its patch (layer 0 adds only where
+    the background is 0: a pedestrian on the ego footprint writes the 1 already there), plus
+    the path layer's kernel row of each path cell.
+    """
+    p = params["params"]
+    bg = jnp.asarray(background)
+    n_layers = bg.shape[0]
+    f = network.patch_filters
+    kernel = p["patch_kernel"].reshape(n_layers, PATCH, PATCH, f)
+    scale = layer_scale(n_layers)
+    base = jnp.pad(bg.reshape(1, n_layers, n_rows, n_cols) * scale[:, None, None],
+                   ((0, 0), (0, 0), (0, 0), (1, 1)))
+    base = base.reshape(1, n_layers, n_rows // PATCH, PATCH, (n_cols + 2) // PATCH, PATCH)
+    patches = jnp.einsum("blhpwq,lpqf->bhwf", base, kernel)[0] + p["patch_bias"]
+    n_pc = (n_cols + 2) // PATCH
+    n_ped = values.shape[0]
+
+    def add(patches, cells, delta, layers):
+        """Scatter-add, per written cell, delta f32[len(layers), K] times its kernel rows."""
+        writes = cells < n_rows * n_cols
+        safe = jnp.where(writes, cells, 0)
+        row, col = safe // n_cols, safe % n_cols + 1  # the padded column
+        rows_k = kernel[layers][:, row % PATCH, col % PATCH, :]  # f32[l, K, F]
+        contrib = jnp.einsum("lk,lkf->kf", jnp.where(writes[None, :], delta, 0.0), rows_k)
+        flat = jnp.where(writes, (row // PATCH) * n_pc + col // PATCH, n_rows // PATCH * n_pc)
+        return patches.at[flat].add(contrib, mode="drop")
+
+    safe = jnp.where(cell < n_rows * n_cols, cell, 0)
+    delta = values.at[0].set(1.0 - bg[0][safe]) * scale[:n_ped, None]  # layer 0 over the base
+    patches = add(patches.reshape(-1, f), cell, delta, slice(0, n_ped))
+    if path_cell is not None:
+        ones = jnp.ones((1, path_cell.shape[0]), jnp.float32) * scale[n_ped]
+        patches = add(patches, path_cell, ones, slice(n_ped, n_ped + 1))
+    patches = patches.reshape(1, n_rows // PATCH, n_pc, f)
+    speed = jnp.asarray(speed, jnp.float32).reshape(1, 1) / SPEED_SCALE_MPS
+    head = SmallHead(network.n_actions, network.filters, network.hidden)
+    return head.apply({"params": p["head"]}, patches, speed)[0]
+
+
+NETWORKS = {"paper": PaperQNetwork, "light": LightQNetwork, "small": SmallQNetwork}
 
 
 def make_network(name: str, n_actions: int = 4) -> nn.Module:

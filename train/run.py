@@ -30,7 +30,7 @@ from crowdsim.atomic import save_figure, write_text
 from train.checkpoint import Checkpointer
 from train.config import TrainConfig
 from train.controller import save_controller
-from train.dqn import ChunkMetrics, TrainState, make_train, shield_of
+from train.dqn import ChunkMetrics, TrainState, make_train
 
 
 def chunk_records(m: ChunkMetrics, chunk: int) -> list[dict]:
@@ -174,8 +174,6 @@ def _export(trainer, config: TrainConfig, state: TrainState, seed: int, command:
         "iteration": int(np.asarray(state.iteration)[seed]),
         "env_steps": int(np.asarray(state.iteration)[seed]) * config.num_envs,
         "action_repeat": int(config.action_repeat),
-        **({"shield": shield_of(config).as_meta()} if config.shield else {}),
-        **({"q_tolerance": config.act_q_tolerance} if config.act_q_tolerance else {}),
     })
 
 

@@ -29,13 +29,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from pathlib import Path
 
 import jax
 
-from crowdsim.atomic import atomic_path, write_text
+from crowdsim.atomic import write_text
 
 VALIDATION_SEED = 2_000_029
 SCENARIO = "intersection-3way"
@@ -60,13 +59,6 @@ def _env_steps(path: Path) -> int:
     return int(json.loads(path.with_suffix(".json").read_text()).get("env_steps") or 0)
 
 
-def _copy_controller(src: Path, dst: Path) -> None:
-    for s, d in ((src, dst), (src.with_suffix(".json"), dst.with_suffix(".json"))):
-        d.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(d) as tmp:
-            shutil.copyfile(s, tmp)
-
-
 def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3.0,
            export: str | Path | None = None, progress: bool = True, rescore_top: int = 0,
            rescore_episodes: int = 1000, min_env_steps: int = 0) -> dict:
@@ -87,7 +79,7 @@ def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3
     if not isinstance(min_env_steps, int) or isinstance(min_env_steps, bool) or min_env_steps < 0:
         raise ValueError(f"min_env_steps: must be a non-negative integer (got {min_env_steps!r})")
     import crowdsim
-    from train.controller import load_controller
+    from train.controller import copy_controller, load_controller
     from train.evaluate import evaluate_controller, figures
 
     paths = snapshots(run_dir)
@@ -117,9 +109,9 @@ def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3
                                     rescore_episodes)[1]
         best = max(top, key=lambda r: r["rescore"]["score"])
     best_path = Path(run_dir) / "snapshots" / best["snapshot"]
-    _copy_controller(best_path, Path(run_dir) / "selected.msgpack")
+    copy_controller(best_path, Path(run_dir) / "selected.msgpack")
     if export is not None:
-        _copy_controller(best_path, Path(export))
+        copy_controller(best_path, Path(export))
     out = {"scenario": SCENARIO, "validation_seed": VALIDATION_SEED, "episodes": episodes,
            "collision_weight": collision_weight, "rescore_top": rescore_top,
            "rescore_episodes": rescore_episodes if rescore_top else None,

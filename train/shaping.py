@@ -17,11 +17,7 @@ Why a training reward: under :mod:`crowdsim.reward`'s reading of the chart
   the crowded intersections is almost never, so scaling it does not make crossing pay.
 
 :class:`ProgressReward` pays progress everywhere, a bonus for finishing, a cost per frame, and
-r4 only once per slow-down. Further knobs, with either reward: :func:`shape_params` scales r4
-and r1 in the env params (``RewardParams`` fields); ``goal_bonus`` is added when
-``info["goal"]`` (the path was completed without collision) and ``step_penalty`` subtracted at
-every step, by :class:`TrainingEnv` or, for the env's reward at one frame per decision, by
-``ShapedEnv(env, goal_bonus, step_penalty)``, which has the env's gymnax interface.
+r4 only once per slow-down; its proximity penalties r6/r7 are scaled by ``near_scale``.
 """
 
 from __future__ import annotations
@@ -31,14 +27,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
-
-
-def shape_params(env_params, slowdown_scale: float = 1.0, progress_scale: float = 1.0):
-    """The env params with r4 (slowing near a pedestrian) and r1 (per metre of progress, free
-    driving) of ``env_params.reward`` multiplied by the given scales."""
-    rp = env_params.reward
-    return env_params.replace(reward=rp.replace(r4=rp.r4 * slowdown_scale,
-                                                r1=rp.r1 * progress_scale))
 
 
 class _EnvWrapper:
@@ -52,27 +40,6 @@ class _EnvWrapper:
     @property
     def default_params(self):
         return self._env.default_params
-
-
-class ShapedEnv(_EnvWrapper):
-    """The env with its reward changed as described in the module docstring."""
-
-    def __init__(self, env, goal_bonus: float = 0.0, step_penalty: float = 0.0):
-        self._env = env
-        self.goal_bonus = float(goal_bonus)
-        self.step_penalty = float(step_penalty)
-
-    def reset(self, key, params=None):
-        return self._env.reset(key, params)
-
-    def step(self, key, state, action, params=None):
-        params = self._env.default_params if params is None else params
-        obs, state, reward, terminated, truncated, info = self._env.step(key, state, action,
-                                                                         params)
-        goal = info["goal"] & ~info["collision"]
-        reward = reward + jnp.where(goal, jnp.float32(self.goal_bonus), 0.0)
-        reward = reward - jnp.float32(self.step_penalty)
-        return obs, state, reward, terminated, truncated, info
 
 
 # ---------------------------------------------------------------------------------------------
@@ -103,12 +70,11 @@ class ProgressReward:
            otherwise                          -> 0
     """
 
-    # Defaults: TrainConfig's (the shipped controller's run differs in time_cost: 0.006;
-    # train/data/controller.json).
+    # Defaults: TrainConfig's (the shipped recipe).
     progress_per_m: float = 0.1  # the 101 m path is worth about 10
-    time_cost: float = 0.002  # per frame: 1.35 over a whole 45 s episode
+    time_cost: float = 0.006  # per frame: 4.05 over a whole 45 s episode
     goal_bonus: float = 5.0
-    near_scale: float = 0.1  # multiplies r6 and r7 (per-frame proximity penalties)
+    near_scale: float = 0.0  # multiplies r6 and r7 (per-frame proximity penalties)
     collision_scale: float = 1.0  # multiplies r5 (collision)
 
 
@@ -153,8 +119,7 @@ class TrainingEnv(_EnvWrapper):
     """
 
     def __init__(self, env, action_repeat: int = 1, reward: str = "progress",
-                 progress: ProgressReward | None = None, goal_bonus: float = 0.0,
-                 step_penalty: float = 0.0):
+                 progress: ProgressReward | None = None):
         if not (isinstance(action_repeat, int) and action_repeat >= 1):
             raise ValueError(f"action_repeat: must be a positive integer (got {action_repeat!r})")
         if reward not in ("env", "progress"):
@@ -166,8 +131,6 @@ class TrainingEnv(_EnvWrapper):
         self.action_repeat = action_repeat
         self.reward = reward
         self.progress = ProgressReward() if progress is None else progress
-        self.goal_bonus = float(goal_bonus)
-        self.step_penalty = float(step_penalty)
 
     @property
     def num_actions(self) -> int:
@@ -180,6 +143,7 @@ class TrainingEnv(_EnvWrapper):
 
     def _frame(self, state: TrainingState, action, params):
         """One frame: (state, reward, terminated, truncated, info)."""
+        from crowdsim.pedestrians import on_carriageway
         from crowdsim.reward import bumper_distances
 
         env = self._env
@@ -188,16 +152,17 @@ class TrainingEnv(_EnvWrapper):
             reward, slowing = r_env, inner.car.speed < state.inner.car.speed
         else:
             vp = params.sim.vehicle
+            # Only pedestrians on the carriageway count as near: one waiting on the kerb for
+            # the car to pass (crowdsim.pedestrians) is out of its way.
+            on_road = inner.peds.active & on_carriageway(inner.peds.pos, inner.peds.roads)
             d_left, d_right = bumper_distances(inner.car.pos, inner.car.yaw, inner.peds.pos,
-                                               inner.peds.active, vp.length_m, vp.width_m,
+                                               on_road, vp.length_m, vp.width_m,
                                                params.reward.d2)
             reward, slowing = progress_reward(
                 state.inner.car.speed, state.slowing, inner.car.speed,
                 inner.car.progress_m - state.inner.car.progress_m, d_left, d_right,
                 info["collision"], info["goal"] & ~info["collision"], params.reward,
                 self.progress)
-        reward = (reward + jnp.where(info["goal"] & ~info["collision"], self.goal_bonus, 0.0)
-                  - self.step_penalty)
         return TrainingState(inner=inner, slowing=slowing), reward, term, trunc, info
 
     def step(self, key, state: TrainingState, action, params=None):

@@ -44,8 +44,9 @@ def _random_rollout(env, params, n_envs, n_steps, key):
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, out[0]), out[1:]
 
 
-@pytest.mark.parametrize("obs_config", [ObsConfig(), ObsConfig(subcell=True, velocity=True)],
-                         ids=["paper-3-layers", "offsets-and-velocities"])
+@pytest.mark.parametrize("obs_config", [ObsConfig(),
+                                        ObsConfig(subcell=True, velocity=True, path=True)],
+                         ids=["paper-3-layers", "offsets-velocities-and-path"])
 def test_every_observation_lies_in_the_observation_space(obs_config):
     params = PARAMS.replace(obs=obs_config)
     space = ENV.observation_space(params)
@@ -60,7 +61,10 @@ def test_every_observation_lies_in_the_observation_space(obs_config):
     grid = np.asarray(obs.grid)
     assert grid[:, :, 1].max() > 3.0  # relative speeds well above 1 were seen
     if obs_config.velocity:  # walking speeds reach 1.8 m/s: the layers exceed +-0.5
-        assert np.abs(grid[:, :, -2:]).max() > 0.5
+        first = 3 + 2 * obs_config.subcell
+        assert np.abs(grid[:, :, first:first + 2]).max() > 0.5
+    if obs_config.path:  # the path ahead is always in view
+        assert grid[:, :, -1].sum(axis=(-2, -1)).min() > 0
     # and the bounds are tight where they should be: outside them is outside the space
     bad = obs.replace(grid=obs.grid.at[0, 0, 1].add(400.0))
     assert not bool(jax.vmap(space.contains)(jax.tree.map(lambda x: x[0], bad))[0])

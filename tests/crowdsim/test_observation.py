@@ -283,3 +283,51 @@ def test_velocity_layers_read_zero_for_waiting_pedestrians():
     np.testing.assert_allclose(g[3:, r0, c0], [0.0, 1.5], atol=1e-6)
     np.testing.assert_array_equal(g[3:, r1, c1], [0.0, 0.0])
     assert g[0, r1, c1] == 1.0
+
+
+def test_path_layer_marks_the_route_ahead_and_pedestrians_keep_it():
+    """At reset in the 3-way intersection (the car at its path's start) and mid-turn, the
+    last layer is 1 exactly in the cells holding the route's next points every half metre,
+    rasterised here in NumPy from the route; a pedestrian on the path writes its own layers
+    and leaves the path layer as it is; without the route the layer is refused."""
+    import crowdsim
+    from crowdsim.observation import PATH_WAYPOINTS
+
+    cfg = ObsConfig(subcell=True, velocity=True, path=True)
+    assert cfg.n_layers == 8 and cfg.n_pedestrian_layers == 7
+    env, params = crowdsim.make("intersection-3way", obs=cfg)
+    _, state = env.reset(jax.random.key(0), params)
+    route = params.route
+    xy = np.asarray(route.xy)
+    n = int(route.n)
+    fp = footprint_mask(cfg, 4.5, 2.0)
+    nobody = state.peds.replace(active=jnp.zeros_like(state.peds.active))
+    for seg in (0, 40):
+        car = state.car.replace(pos=route.xy[seg], seg=jnp.int32(seg),
+                                yaw=jnp.float32(np.arctan2(*(xy[seg + 1] - xy[seg])[::-1])))
+        want = np.zeros((40, 30), np.float32)
+        idx = np.minimum(seg + np.arange(PATH_WAYPOINTS + 1), n - 1)
+        pts = [xy[idx[0]]]
+        for a, b in zip(xy[idx[:-1]], xy[idx[1:]]):
+            pts += [0.5 * (a + b), b]
+        c, s = np.cos(float(car.yaw)), np.sin(float(car.yaw))
+        for p in pts:
+            d = p - np.asarray(car.pos)
+            x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+            r, k = int(np.floor((16.0 - x) / 0.5)), int(np.floor((7.5 - y) / 0.5))
+            if 0 <= r < 40 and 0 <= k < 30:
+                want[r, k] = 1.0
+        grid = np.asarray(observe(car, nobody, cfg, fp, route).grid)
+        np.testing.assert_array_equal(grid[-1], want)
+        assert want.sum() >= 20
+        np.testing.assert_array_equal(grid[:-1, :, :][1:], 0.0)  # nobody about
+    # A pedestrian standing on the path, 6 m ahead: its cell shows it in layers 0-6, and the
+    # path layer is unchanged.
+    on_path = route.xy[46]
+    peds = nobody.replace(pos=nobody.pos.at[0].set(on_path), dest=nobody.dest.at[0].set(on_path),
+                          active=nobody.active.at[0].set(True))
+    with_ped = np.asarray(observe(car, peds, cfg, fp, route).grid)
+    np.testing.assert_array_equal(with_ped[-1], grid[-1])
+    assert with_ped[0].sum() == grid[0].sum() + 1
+    with pytest.raises(ValueError, match="path"):
+        observe(car, peds, cfg, fp)

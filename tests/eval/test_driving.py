@@ -57,7 +57,7 @@ def test_drivers_give_valid_actions_for_a_batch(name, batch_view):
     assert bool(jnp.all((actions >= 0) & (actions < 4)))
 
 
-def test_dqn_driver_loads_the_shipped_controller_and_acts_by_its_rule(batch_view):
+def test_dqn_driver_loads_the_shipped_controller_and_acts_greedily(batch_view):
     driver = make_driver("dqn")
     assert isinstance(driver, DqnDriver)
     from crowdsim.observation import observe
@@ -65,55 +65,8 @@ def test_dqn_driver_loads_the_shipped_controller_and_acts_by_its_rule(batch_view
     obs = jax.vmap(lambda c, p: observe(c, p, driver.obs_config, driver.footprint))(
         batch_view.car, batch_view.peds)
     q = np.asarray(driver.controller.q_values(obs))
-    proposed = np.asarray(driver.controller.act(obs))  # its action rule, without the shield
-    assert np.all(proposed >= np.argmax(q, axis=-1))  # greedy, or faster within its tolerance
-    tol = driver.controller.q_tolerance
-    assert np.all(q[np.arange(len(q)), proposed] >= q.max(-1) - tol)
     actions = np.asarray(jax.vmap(driver)(batch_view))
-    if driver.controller.shield is None:
-        np.testing.assert_array_equal(actions, proposed)
-    else:  # the shield only ever slows the network down
-        assert np.all(actions <= proposed)
-
-
-def _shielded_driver(tmp_path):
-    from train.controller import DEFAULT_CONTROLLER
-    from train.lookahead import LookaheadParams
-    from train.shield import Shield, attach_shield
-
-    path = tmp_path / "shielded.msgpack"
-    lp = LookaheadParams(margin_m=0.1, margin_s=0.1, margin_above_mps=0.0, creep=4.0)
-    attach_shield(DEFAULT_CONTROLLER, path, Shield(lookahead=lp))
-    return make_driver("dqn", checkpoint=path)
-
-
-def test_a_shielded_town_driver_brakes_for_somebody_standing_in_its_lane(batch_view, tmp_path):
-    """One car of the batch at 6 m/s with one pedestrian 3 m ahead of its bumper, nobody
-    else: whatever the network proposes, the shielded driver brakes fully; with the
-    pedestrian 7 m to the side it drives on as the network says."""
-    driver = _shielded_driver(tmp_path)
-    assert driver.controller.shield is not None and driver.obs_config.n_layers == 7
-    view = jax.tree.map(lambda x: x[0], batch_view)
-    car = view.car.replace(speed=jnp.float32(6.0))
-    fwd = jnp.array([jnp.cos(car.yaw), jnp.sin(car.yaw)])
-    left = jnp.array([-fwd[1], fwd[0]])
-    vp = SimConfig().vehicle
-
-    def scene(lateral_m):
-        where = car.pos + (0.5 * vp.length_m + 0.3 + 3.0) * fwd + lateral_m * left
-        only = jnp.zeros_like(view.peds.active).at[0].set(True)
-        peds = view.peds.replace(pos=view.peds.pos.at[0].set(where),
-                                 dest=view.peds.dest.at[0].set(where + 5.0 * left),
-                                 speed=view.peds.speed.at[0].set(0.0), active=only)
-        return view.replace(car=car, peds=peds)
-
-    from crowdsim.observation import observe
-
-    act = jax.jit(driver)
-    assert int(act(scene(0.0))) == 0
-    side = scene(7.0)
-    obs = observe(side.car, side.peds, driver.obs_config, driver.footprint)
-    assert int(act(side)) == int(driver.controller.act(obs))
+    np.testing.assert_array_equal(actions, np.argmax(q, axis=-1))
 
 
 def test_checkpoint_errors_name_the_option(tmp_path):

@@ -61,24 +61,12 @@ def test_atomic_write_leaves_the_old_file_on_failure(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]
 
 
-def _shipped_weights_without_shield(folder):
-    """The shipped controller's weights and action rule, without its shield: what this test
-    checks is the experiment's outputs, and the shield's look-ahead is the costliest program
-    of the drive stage to compile (the shielded town driver is tested in test_driving)."""
-    from train.controller import DEFAULT_CONTROLLER
-
-    meta = json.loads(DEFAULT_CONTROLLER.with_suffix(".json").read_text())
-    meta.pop("shield")
-    dst = folder / "controller.msgpack"
-    dst.write_bytes(DEFAULT_CONTROLLER.read_bytes())
-    dst.with_suffix(".json").write_text(json.dumps(meta))
-    return dst
-
-
 def test_end_to_end_outputs_exist_and_parse(tmp_path):
     out = tmp_path / "results"
-    ctrl = _shipped_weights_without_shield(tmp_path)
-    argv = ["--runs", "2", "--bootstrap", "20", "--out", str(out), "--checkpoint", str(ctrl)]
+    from train.controller import DEFAULT_CONTROLLER
+
+    argv = ["--runs", "2", "--bootstrap", "20", "--out", str(out), "--checkpoint",
+            str(DEFAULT_CONTROLLER)]
     assert main(argv) == 0
     rows = list(csv.DictReader((out / "risk.csv").open()))
     assert len(rows) == 147

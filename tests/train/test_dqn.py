@@ -10,16 +10,15 @@ from tests.train.toy_env import MatchEnv
 from train.config import TrainConfig
 from train.dqn import (
     double_dqn_targets,
-    label_weights,
     linear_schedule,
     make_train,
-    margin_loss,
     td_loss,
 )
 
 TINY = dict(num_envs=4, total_steps=4000, chunk_steps=200, network="light", buffer_size=1000,
             learning_starts=100, batch_size=32, target_update_every=100, eps_decay_steps=2000,
-            optimizer="adam", learning_rate=1e-3, gamma=0.9, reward="env")
+            optimizer="adam", learning_rate=1e-3, gamma=0.9, reward="env",
+            action_repeat=1, guide_prob=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -67,47 +66,6 @@ def test_td_loss_weights_and_huber():
     # The target is a constant: no gradient flows into it.
     g = jax.grad(lambda t: td_loss(q, t, w)[0])(targets)
     np.testing.assert_array_equal(np.asarray(g), 0.0)
-
-
-def test_margin_loss_hand_computed():
-    q = jnp.array([[1.0, 2.0, 0.5, 0.0],   # label 1 greedy by 1.5 >= margin: 0
-                   [1.0, 1.2, 0.0, 0.0],   # label 1 greedy by only 0.2: 1.0 + 0.8 - 1.2
-                   [3.0, 0.0, 0.0, 1.0],   # label 3, action 0 higher: 3.0 + 0.8 - 1.0
-                   [9.0, 0.0, 0.0, 0.0]])  # no label (-1): 0
-    got = np.asarray(margin_loss(q, jnp.array([1, 1, 3, -1]), 0.8))
-    np.testing.assert_allclose(got, [0.0, 0.6, 2.8, 0.0], rtol=1e-6)
-    # The gradient raises the label's value and lowers the best other action's, nothing else.
-    g = np.asarray(jax.grad(lambda x: margin_loss(x, jnp.array([1, 1, 3, -1]), 0.8).sum())(q))
-    np.testing.assert_allclose(g, [[0, 0, 0, 0], [1, -1, 0, 0], [1, 0, 0, -1], [0, 0, 0, 0]])
-
-
-def test_brake_labels_weigh_more():
-    got = np.asarray(label_weights(jnp.array([0, 1, 2, 3, -1, 0]), 4.0))
-    np.testing.assert_array_equal(got, [4.0, 1.0, 1.0, 1.0, 1.0, 4.0])
-
-
-def test_imitation_loss_pulls_the_greedy_action_to_the_labels(tiny):
-    """Label every stored state with an action the TD loss says is wrong (a non-rewarded one):
-    with a strong imitation weight the greedy action follows the labels; with none it does not
-    (the labels are stored either way)."""
-    _, _, state = tiny
-    s = state.replay.storage
-    target = jnp.argmax(s.obs.grid[:, 0, 0, :].astype(jnp.float32), axis=-1)
-    labels = ((target + 1) % 4).astype(jnp.int32)
-    replay = state.replay.replace(storage=s.replace(guide_action=labels))
-    n = int(state.replay.size)
-    agree = {}
-    for weight in (0.0, 10.0):
-        tr = make_train(TrainConfig(**{**TINY, "imitation_weight": max(weight, 1e-9)}),
-                        MatchEnv())
-        upd = jax.jit(tr.update)
-        learner, rs = state.learner, replay
-        for i in range(300):
-            learner, rs, _ = upd(learner, rs, jax.random.key(100 + i), 0.5, weight)
-        obs = jax.tree.map(lambda x: x[:n].astype(jnp.float32), s.obs)
-        greedy = np.asarray(tr.act(learner.params, obs, jax.random.key(0), 0.0))
-        agree[weight] = float(np.mean(greedy == np.asarray(labels[:n])))
-    assert agree[0.0] < 0.1 and agree[10.0] > 0.9, agree
 
 
 def test_linear_schedule():
@@ -208,72 +166,26 @@ def test_tiny_config_learns_the_toy_task(tiny):
 
 
 @pytest.mark.parametrize("field, value", [("num_envs", 0), ("gamma", 1.5), ("network", "big"),
-                                          ("chunk_steps", 201), ("tau", 0.0),
+                                          ("chunk_steps", 201), ("double", "yes"),
                                           ("action_repeat", 0), ("reward", "other"),
-                                          ("explore_probs", "1,2"), ("explore_probs", "a,b,c,d"),
-                                          ("explore_probs", "0,0,0,0"),
-                                          ("imitation_weight", -1.0),
-                                          ("imitation_margin", float("nan")),
-                                          ("imitation_decay_steps", -5),
-                                          ("imitation_brake_weight", -2.0),
-                                          ("obs_subcell", 1), ("act_q_tolerance", -0.1),
-                                          ("act_q_tolerance", float("inf"))])
+                                          ("guide_prob", 1.5), ("guide_gap_m", float("nan")),
+                                          ("collision_scale", float("inf")),
+                                          ("obs_subcell", 1), ("prioritized", 0)])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})
 
 
-def test_explore_probs_bias_the_random_actions():
-    """With epsilon 1 the actions follow explore_probs (normalised); "" is uniform."""
-    from train.config import explore_probabilities
-
-    assert explore_probabilities("") is None
-    np.testing.assert_allclose(explore_probabilities("1,2,3,4"), [0.1, 0.2, 0.3, 0.4])
-    tr = make_train(TrainConfig(**{**TINY, "explore_probs": "0,0,1,3"}), MatchEnv())
-    obs, _ = jax.vmap(MatchEnv().reset)(jax.random.split(jax.random.key(0), 4000))
-    params = tr.network.init(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
-    a = np.asarray(tr.act(params, obs, jax.random.key(2), 1.0))
-    counts = np.bincount(a, minlength=4) / len(a)
-    assert counts[0] == 0 and counts[1] == 0 and abs(counts[3] - 0.75) < 0.03
-
-
-def test_the_acting_rule_takes_the_fastest_action_within_its_tolerance():
-    """Epsilon 0: with act_q_tolerance 0 the actions are the argmax of Q; with a tolerance
-    above every Q spread they are all full throttle (3); in between, NumPy's rule."""
+def test_greedy_actions_are_the_argmax_of_q():
+    """Epsilon 0: the actions are NumPy's argmax of the network's Q-values."""
     obs, _ = jax.vmap(MatchEnv().reset)(jax.random.split(jax.random.key(0), 256))
     tr = make_train(TrainConfig(**TINY), MatchEnv())
     params = tr.network.init(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
     q = np.asarray(tr.network.apply(params, obs))
-    spread = float(np.max(q.max(-1) - q.min(-1)))
-    for tol in (0.0, 0.5 * spread, 2.0 * spread + 1.0):
-        tr_tol = make_train(TrainConfig(**{**TINY, "act_q_tolerance": tol}), MatchEnv())
-        a = np.asarray(tr_tol.act(params, obs, jax.random.key(2), 0.0))
-        ref = [max(i for i in range(4) if row[i] >= row.max() - tol) if tol else
-               int(np.argmax(row)) for row in q]
-        np.testing.assert_array_equal(a, ref)
-    assert np.all(a == 3)
+    a = np.asarray(tr.act(params, obs, jax.random.key(2), 0.0))
+    np.testing.assert_array_equal(a, np.argmax(q, axis=-1))
 
 
 def test_progress_reward_needs_the_intersection_env():
     with pytest.raises(ValueError, match="env"):
         make_train(TrainConfig(**{**TINY, "reward": "progress"}), MatchEnv())
-
-
-def test_learning_rate_decays_linearly_over_the_run():
-    """With Adam and a constant gradient each step moves a weight by exactly the rate (bias-
-    corrected moments), so the step sizes at the first, middle and last updates show the
-    schedule."""
-    cfg = TrainConfig(**{**TINY, "learning_rate_end": 1e-4})
-    from train.dqn import make_optimizer
-
-    opt = make_optimizer(cfg)
-    params = {"w": jnp.zeros(3)}
-    state = opt.init(params)
-    total = cfg.total_iterations * cfg.updates_per_iteration
-    steps = []
-    for _ in range(total + 2):
-        upd, state = opt.update({"w": jnp.ones(3)}, state, params)
-        steps.append(float(-upd["w"][0]))
-    np.testing.assert_allclose(steps[0], 1e-3, rtol=1e-3)
-    np.testing.assert_allclose(steps[total // 2], 0.5 * (1e-3 + 1e-4), rtol=1e-2)
-    np.testing.assert_allclose(steps[-1], 1e-4, rtol=1e-3)

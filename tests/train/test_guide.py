@@ -61,26 +61,20 @@ def test_guide_runs_batched_in_the_trainer_config():
     assert a.shape == (5,) and ((a >= 0) & (a < 4)).all()
 
 
-def test_trainer_stores_the_guides_labels_only_when_asked():
-    """With imitation on, each stored transition carries the guide's action in its pre-step
-    state (even when it did not act: guide_prob 0); with neither guide nor imitation, -1."""
+def test_the_trainer_explores_with_the_guide_of_its_config():
+    """Epsilon 1 and guide_prob 1: every action played is the guide's (with the config's
+    gap and prediction) in the pre-step state."""
     from train.config import TrainConfig
-    from train.dqn import guide_params, make_env, make_train
+    from train.dqn import make_env, make_train
 
     base = dict(num_envs=3, total_steps=3, chunk_steps=3, network="light", buffer_size=16,
-                learning_starts=16, batch_size=4, action_repeat=3, eps_start=0.0, eps_end=0.0,
-                guide_gap_m=2.5, guide_predict_s=0.75)
-    g = guide_params(TrainConfig(**base))
-    assert (g.gap_m, g.predict_s, g.creep) == (2.5, 0.75, GuideParams().creep)
-    for weight, want_labels in ((1.0, True), (0.0, False)):
-        tr = make_train(TrainConfig(**base, imitation_weight=weight))
-        state = jax.jit(tr.init)(jax.random.key(3))
-        env, params = make_env(TrainConfig(**base))
-        guide = jax.jit(jax.vmap(lambda s, p: env_guide(s, p, g), (0, None)))
-        expect = np.asarray(guide(state.env_state, params))
-        after, _ = jax.jit(tr.run_chunk)(state)
-        stored = np.asarray(after.replay.storage.guide_action[:3])
-        if want_labels:
-            np.testing.assert_array_equal(stored, expect)
-        else:
-            np.testing.assert_array_equal(stored, -1)
+                learning_starts=16, batch_size=4, action_repeat=3, eps_start=1.0, eps_end=1.0,
+                guide_gap_m=2.5, guide_predict_s=0.75, guide_prob=1.0)
+    g = GuideParams(gap_m=2.5, predict_s=0.75)
+    tr = make_train(TrainConfig(**base))
+    state = jax.jit(tr.init)(jax.random.key(3))
+    env, params = make_env(TrainConfig(**base))
+    guide = jax.jit(jax.vmap(lambda s, p: env_guide(s, p, g), (0, None)))
+    expect = np.asarray(guide(state.env_state, params))
+    after, _ = jax.jit(tr.run_chunk)(state)
+    np.testing.assert_array_equal(np.asarray(after.replay.storage.action[:3]), expect)

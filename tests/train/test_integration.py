@@ -17,7 +17,8 @@ from train.dqn import make_train
 
 def test_trainer_and_evaluation_on_the_intersection(tmp_path, capsys, monkeypatch):
     cfg = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=64,
-                      buffer_size=64, learning_starts=16, batch_size=8)
+                      buffer_size=64, learning_starts=16, batch_size=8, obs_subcell=False,
+                      obs_velocity=False)
     tr = make_train(cfg)
     state, m = jax.jit(tr.run_chunk)(tr.init(jax.random.key(0)))
     # Grids are stored as float16 and restored exactly enough; actions and flags are kept.
@@ -99,11 +100,12 @@ def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
     from train.run import run
 
     cfg = TrainConfig(network="light", num_envs=2, total_steps=32, chunk_steps=32,
-                      buffer_size=32, learning_starts=16, batch_size=8, obs_subcell=True)
+                      buffer_size=32, learning_starts=16, batch_size=8, obs_subcell=True,
+                      obs_velocity=False)
     state, _ = run(cfg, tmp_path / "run", make_figure=False)
     assert state.replay.storage.obs.grid.shape[-3:] == (5, 40, 30)
     ctrl = load_controller(tmp_path / "run" / "controller.msgpack")
-    assert ctrl.meta["grid_shape"] == [5, 40, 30] and ctrl.obs_config == ObsConfig(subcell=True)
+    assert ctrl.meta["grid_shape"] == [5, 40, 30] and ctrl.grid_config == ObsConfig(subcell=True)
     env, params = crowdsim.make("intersection-3way")  # the default, 3-layer params
     assert params.obs.n_layers == 3
     res = ev.evaluate_controller(ctrl, env, params, jax.random.key(0), episodes=2)
@@ -112,15 +114,47 @@ def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
     shipped = load_controller()  # the town driver builds the grid the shipped one records
     assert make_dqn_driver().obs_config.shape == tuple(shipped.meta["grid_shape"])
     with pytest.raises(ValueError, match="grid_shape"):
-        _ = Controller("light", ctrl.params, {"grid_shape": [4, 40, 30]}).obs_config
+        _ = Controller("light", ctrl.params, {"grid_shape": [4, 40, 30]}).grid_config
     # With the velocity layers too: 7 layers, read from the training config.
     cfg7 = dataclasses.replace(cfg, obs_velocity=True)
     run(cfg7, tmp_path / "run7", make_figure=False)
     ctrl7 = load_controller(tmp_path / "run7" / "controller.msgpack")
     want = ObsConfig(subcell=True, velocity=True)
-    assert ctrl7.meta["grid_shape"] == [7, 40, 30] and ctrl7.obs_config == want
+    assert ctrl7.meta["grid_shape"] == [7, 40, 30] and ctrl7.grid_config == want
     assert make_dqn_driver(tmp_path / "run7").obs_config == want
     assert ev.evaluate_controller(ctrl7, env, params, jax.random.key(0), episodes=2).n_episodes == 2
     with pytest.raises(ValueError, match="grid_shape .*obs_velocity=True"):
         _ = Controller("light", ctrl7.params, {"grid_shape": [5, 40, 30],
-                                               "config": {"obs_velocity": True}}).obs_config
+                                               "config": {"obs_velocity": True}}).grid_config
+
+
+def test_table_v_figures_and_intervals_by_hand():
+    """10 episodes: 9 collision-free, 7 successes, 2 time-outs. The figures are those
+    fractions, each with the Wilson 95% interval computed here from its formula, and the
+    table prints them."""
+    from crowdsim.evaluate import EvalResult
+
+    n = 10
+    collision = np.zeros(n, bool)
+    collision[0] = True
+    success = np.zeros(n, bool)
+    success[3:] = True
+    timeout = np.zeros(n, bool)
+    timeout[1:3] = True
+    f32 = np.ones(n, np.float32)
+    res = EvalResult(collision=collision, goal=success.copy(), success=success, timeout=timeout,
+                     speeding=np.zeros(n, bool), crossing_time_s=20 * f32, mean_speed=3 * f32,
+                     min_distance_m=f32, mean_closest_distance_m=5 * f32,
+                     episode_return=f32, episode_length=np.full(n, 300))
+    fig = ev.figures(res)
+    z = 1.959963984540054
+    for rate, k in (("collision_free", 9), ("success", 7), ("timeout", 2)):
+        p = k / n
+        centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+        half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+        assert fig[rate] == pytest.approx(p)
+        assert fig[f"{rate}_low"] == pytest.approx(centre - half, abs=1e-9)
+        assert fig[f"{rate}_high"] == pytest.approx(centre + half, abs=1e-9)
+    assert fig["crossing_time_s"] == pytest.approx(20.0) and fig["episodes"] == n
+    text = ev.table({"intersection-3way": {"dqn": fig}})
+    assert f"90.0% ({100 * fig['collision_free_low']:.1f}-" in text

@@ -32,7 +32,7 @@ def test_avg_pool_equals_flax(k, stride, hw):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["paper", "light"])
+@pytest.mark.parametrize("name", ["paper", "light", "small"])
 def test_q_network_shapes_and_batch_independence(name):
     net = make_network(name)
     grid = jax.random.uniform(jax.random.key(0), (5, 3, 40, 30))
@@ -51,3 +51,92 @@ def test_q_network_shapes_and_batch_independence(name):
 def test_unknown_network_names_field():
     with pytest.raises(ValueError, match="network"):
         make_network("resnet")
+
+
+def _small_and_params(n_layers=8, seed=1):
+    from train.networks import SmallQNetwork
+
+    net = SmallQNetwork()
+    obs = Observation(grid=jnp.zeros((n_layers, 40, 30)), speed=jnp.zeros(()))
+    p = net.init(jax.random.key(seed), obs)
+    # non-zero biases too, so that every term of the fused sum is exercised
+    p = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(seed + 1), x.shape), p)
+    return net, p
+
+
+def test_small_patch_layer_equals_a_numpy_convolution():
+    """The patch layer is a 4 x 4 stride-4 convolution of the scaled grid padded by one zero
+    column each side: NumPy, patch by patch, gives the same pre-activations."""
+    from train.networks import PATCH, layer_scale
+
+    net, p = _small_and_params(7)
+    grid = np.asarray(jax.random.uniform(jax.random.key(0), (7, 40, 30)), np.float32)
+    kernel = np.asarray(p["params"]["patch_kernel"]).reshape(7, PATCH, PATCH, -1)
+    bias = np.asarray(p["params"]["patch_bias"])
+    padded = np.pad(grid * np.asarray(layer_scale(7))[:, None, None], ((0, 0), (0, 0), (1, 1)))
+    want = np.zeros((10, 8, kernel.shape[-1]), np.float32)
+    for i in range(10):
+        for j in range(8):
+            window = padded[:, 4 * i: 4 * i + 4, 4 * j: 4 * j + 4]
+            want[i, j] = np.einsum("lpq,lpqf->f", window, kernel) + bias
+    captured = {}
+
+    def grab(next_fun, args, kwargs, context):
+        if context.method_name == "__call__" and context.module.name == "head":
+            captured["patches"] = args[0]
+        return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(grab):
+        net.apply(p, Observation(grid=jnp.asarray(grid), speed=jnp.zeros(())))
+    np.testing.assert_allclose(np.asarray(captured["patches"])[0], want, rtol=1e-5, atol=1e-5)
+
+
+def test_small_q_from_cells_equals_the_network_on_the_grid():
+    """In rule-driven 3-way episodes (cars among pedestrians, some on the ego footprint's
+    rows), Q-values from the pedestrians directly equal the network on the built grid."""
+    import crowdsim
+    from crowdsim.observation import (
+        ObsConfig,
+        background,
+        footprint_mask,
+        observe,
+        observe_cells,
+    )
+    from train.networks import small_q_from_cells
+
+    config = ObsConfig(subcell=True, velocity=True, path=True)
+    env, params = crowdsim.make("intersection-3way", obs=config)
+    keys = jax.random.split(jax.random.key(7), 64)
+    _, st = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+    for i in range(180):
+        action = jax.random.randint(jax.random.fold_in(jax.random.key(8), i), (64,), 1, 4)
+        _, st, *_ = step(keys, st, action, params)
+    vp = params.sim.vehicle
+    fp = footprint_mask(config, vp.length_m, vp.width_m)
+    net, p = _small_and_params()
+    route = params.route
+
+    def grids_of(cars, peds):
+        return jax.vmap(lambda c, q: observe(c, q, config, fp, route))(cars, peds)
+
+    grids = grids_of(st.car, st.peds)
+    assert int(jnp.sum(grids.grid[:, 1] != 0)) > 30  # pedestrians in view
+    assert int(jnp.min(jnp.sum(grids.grid[:, -1], axis=(1, 2)))) >= 20  # the path ahead
+    dense = np.asarray(jax.jit(net.apply)(p, grids))
+
+    @jax.jit
+    def fused(cars, peds):
+        def one(car, ped):
+            cell, values, path_cell = observe_cells(car, ped, config, route)
+            return small_q_from_cells(net, p, cell, values, car.speed, background(config, fp),
+                                      config.n_rows, config.n_cols, path_cell)
+        return jax.vmap(one)(cars, peds)
+
+    got = np.asarray(fused(st.car, st.peds))
+    np.testing.assert_allclose(got, dense, rtol=1e-5, atol=1e-5)
+    # With nobody about, both are the background's Q-values (and differ from the above).
+    empty = st.peds.replace(active=jnp.zeros_like(st.peds.active))
+    e_dense = np.asarray(net.apply(p, grids_of(st.car, empty)))
+    np.testing.assert_allclose(np.asarray(fused(st.car, empty)), e_dense, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(e_dense, dense)

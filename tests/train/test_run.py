@@ -14,7 +14,8 @@ from train.run import run
 
 CFG = dict(num_envs=4, total_steps=600, chunk_steps=200, network="light", buffer_size=256,
            learning_starts=64, batch_size=16, target_update_every=20, eps_decay_steps=300,
-           optimizer="adam", learning_rate=1e-3, gamma=0.9, num_seeds=2, reward="env")
+           optimizer="adam", learning_rate=1e-3, gamma=0.9, num_seeds=2, reward="env",
+           action_repeat=1, guide_prob=0.0)
 ENV = MatchEnv()
 
 
@@ -68,3 +69,54 @@ def test_config_overrides_and_file(tmp_path):
         load_config(None, {"bogus": "1"})
     with pytest.raises(ValueError, match="double"):
         load_config(None, {"double": "maybe"})
+
+
+def test_the_command_line_resumes_a_cut_run_with_its_saved_config(tmp_path, capsys):
+    """A run cut after one of two chunks, continued by ``python -m train --out RUN --resume``
+    (no other option: the config is the one saved in RUN), ends with the parameters of the
+    uninterrupted run; an option that changes the saved config is refused by name."""
+    from train.__main__ import main
+
+    cfg = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=32,
+                      buffer_size=64, learning_starts=16, batch_size=8, checkpoint_every_chunks=1,
+                      obs_subcell=False, obs_velocity=False)
+    full, _ = run(cfg, tmp_path / "full", make_figure=False)
+    run(cfg, tmp_path / "cut", max_chunks=1, make_figure=False)
+    assert main(["--out", str(tmp_path / "cut"), "--resume", "--gamma", "0.5"]) == 2
+    assert "gamma" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "cut"), "--resume", "--config", "x.json"]) == 2
+    assert "--config" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "cut"), "--resume"]) == 0
+    ctrl = load_controller(tmp_path / "cut" / "controller.msgpack")
+    chex.assert_trees_all_equal(ctrl.params, jax.tree.map(lambda x: x[0], full.learner.params))
+
+
+def test_the_recipe_files_load_and_the_shipped_one_is_the_default():
+    """train/configs/shipped.json names every field and equals TrainConfig(); the paper's
+    recipe has the published network and hyper-parameters; both round-trip through JSON."""
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[2] / "train" / "configs"
+    shipped = load_config(folder / "shipped.json")
+    assert shipped == TrainConfig()
+    assert set(json.loads((folder / "shipped.json").read_text())) == set(TrainConfig().to_dict())
+    paper = load_config(folder / "paper.json")
+    assert (paper.network, paper.optimizer, paper.learning_rate, paper.gamma) == (
+        "paper", "rmsprop", 2.5e-4, 0.95)
+    assert (paper.buffer_size, paper.learning_starts, paper.batch_size,
+            paper.target_update_every) == (10_000, 750, 32, 5000)
+    assert (paper.per_alpha, paper.beta_start, paper.beta_end, paper.double,
+            paper.prioritized) == (0.6, 0.4, 1.0, True, True)
+    for cfg in (shipped, paper):
+        assert TrainConfig(**json.loads(cfg.to_json())) == cfg
+
+
+@pytest.mark.parametrize("text, field", [('{"gama": 0.9}', "gama"),
+                                         ('{"gamma": 2.0}', "gamma"),
+                                         ('{"num_envs": 0}', "num_envs"),
+                                         ('[1, 2]', "config")])
+def test_a_bad_recipe_file_is_one_error_naming_the_field(tmp_path, text, field):
+    f = tmp_path / "bad.json"
+    f.write_text(text)
+    with pytest.raises(ValueError, match=field):
+        load_config(f)
