@@ -5,9 +5,10 @@ Not a test.
     ``num_envs`` env steps of the vmapped env, replay add, ``updates_per_iteration``
     prioritized Double DQN updates). Timed on the second call (compiled, past learning_starts).
 (b) Plain loop of the usual kind: ONE env stepped from a Python loop (jitted single-env step),
-    jitted epsilon-greedy act on a batch of one, jitted add of one transition to the same PER
-    buffer, and a jitted update every ``num_envs`` env steps, i.e. the same number of updates
-    per env step as (a) (same network, env, reward, decision interval, replay and update).
+    jitted epsilon-greedy act on a batch of one (with the jitted exploration guide), jitted add
+    of one transition to the same PER buffer, and a jitted update every ``num_envs`` env
+    steps, i.e. the same number of updates per env step as (a) (same network, env, reward,
+    decision interval, replay and update).
 (c) For reference: the same Python loop but stepping the ``num_envs`` envs as one vmapped call
     per iteration (what the trainer's scan body does, without the scan): it shows how much of
     (a)'s gain comes from vectorising the envs and how much from leaving Python.
@@ -16,7 +17,7 @@ Not a test.
 
 "env steps" are decisions (transitions); with ``--action-repeat k`` each is k simulator frames.
 
-Run: .venv/bin/python benchmarks/bench_train.py [--network light] [--num-envs 8]
+Run: .venv/bin/python benchmarks/bench_train.py [--network small] [--num-envs 8]
      [--action-repeat 3] [--iterations 250] [--plain-steps 600] [--out F]
 Target: the jitted trainer >= 10x the plain loop (b) in env steps/s and updates/s.
 """
@@ -38,7 +39,14 @@ import jax.numpy as jnp  # noqa: E402
 
 from crowdsim.atomic import write_text  # noqa: E402
 from train.config import TrainConfig  # noqa: E402
-from train.dqn import Transition, _store, linear_schedule, make_env, make_train  # noqa: E402
+from train.dqn import (  # noqa: E402
+    Transition,
+    _store,
+    linear_schedule,
+    make_env,
+    make_guide,
+    make_train,
+)
 from train.replay import PrioritizedReplay  # noqa: E402
 
 
@@ -62,6 +70,14 @@ def bench_jitted(cfg: TrainConfig) -> dict:
             "updates_per_s": (int(state.learner.updates) - u0) / dt}
 
 
+def _guide_of(cfg: TrainConfig):
+    """The jitted batched exploration guide the trainer consults at every step (None when
+    ``guide_prob`` is 0), so that the plain loops do the same work."""
+    if cfg.guide_prob == 0:
+        return lambda states, params: None
+    return jax.jit(jax.vmap(make_guide(cfg), in_axes=(0, None)))
+
+
 def _plain_parts(cfg: TrainConfig):
     env, params = make_env(cfg)
     tr = make_train(cfg)
@@ -72,7 +88,7 @@ def _plain_parts(cfg: TrainConfig):
     def make_transition(obs, action, reward, info, terminated):
         return Transition(obs=_store(obs, dtype), action=action, reward=reward,
                           next_obs=_store(info["final_observation"], dtype),
-                          terminated=terminated, guide_action=jnp.full_like(action, -1))
+                          terminated=terminated)
 
     return (env, params, tr, state, make_transition,
             jax.jit(tr.replay.add, donate_argnums=0), jax.jit(tr.update, donate_argnums=(0, 1)))
@@ -82,6 +98,7 @@ def bench_plain_single(cfg: TrainConfig, n_steps: int) -> dict:
     """(b): one env, a Python loop over its steps, an update every num_envs steps."""
     env, params, tr, state, make_transition, add, update = _plain_parts(cfg)
     act = jax.jit(tr.act)
+    guide = _guide_of(cfg)
     step = jax.jit(env.step)
     obs, env_state = jax.jit(env.reset)(jax.random.key(2), params)
     learner, replay = state.learner, state.replay
@@ -97,7 +114,8 @@ def bench_plain_single(cfg: TrainConfig, n_steps: int) -> dict:
         for t in range(t0_step, t0_step + n):
             key, k_act, k_step, k_upd = jax.random.split(key, 4)
             eps = linear_schedule(cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps, t)
-            action = act(learner.params, batch1(obs), k_act, eps)[0]
+            action = act(learner.params, batch1(obs), k_act, eps,
+                         guide(batch1(env_state), params))[0]
             obs_next, env_state, reward, term, trunc, info = step(k_step, env_state, action,
                                                                   params)
             replay = add(replay, batch1(make_transition(obs, action, reward, info, term)))
@@ -125,6 +143,7 @@ def bench_plain_vectorised(cfg: TrainConfig, iterations: int) -> dict:
     """(c): a Python loop over iterations, each one vmapped step of num_envs envs."""
     env, params, tr, state, make_transition, add, update = _plain_parts(cfg)
     act = jax.jit(tr.act)
+    guide = _guide_of(cfg)
     v_step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
     learner, replay, obs, env_state = state.learner, state.replay, state.obs, state.env_state
     key = jax.random.key(1)
@@ -134,7 +153,7 @@ def bench_plain_vectorised(cfg: TrainConfig, iterations: int) -> dict:
             key, k_act, k_step, k_upd = jax.random.split(key, 4)
             eps = linear_schedule(cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps,
                                   it * cfg.num_envs)
-            action = act(learner.params, obs, k_act, eps)
+            action = act(learner.params, obs, k_act, eps, guide(env_state, params))
             obs_next, env_state, reward, term, trunc, info = v_step(
                 jax.random.split(k_step, cfg.num_envs), env_state, action, params)
             replay = add(replay, make_transition(obs, action, reward, info, term))
@@ -189,7 +208,7 @@ def bench_tree(capacity: int, add_batch: int, batch: int, n: int = 2000) -> dict
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--network", default="light", choices=["light", "paper"])
+    ap.add_argument("--network", default=TrainConfig().network, choices=["small", "light", "paper"])
     ap.add_argument("--num-envs", type=int, default=8)
     ap.add_argument("--action-repeat", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=250,

@@ -1,15 +1,17 @@
-"""Every benchmark in one go: simulator, env, BN, trainer and the whole experiment. Not a test.
+"""Every benchmark in one go: simulator, env, BN, trainer, controller decisions and the whole
+experiment. Not a test.
 
-Runs bench_sim, bench_env and bench_bn in this process (their ``run`` functions), bench_train
-and ``python -m eval`` as subprocesses (timed, their output kept; a failure is recorded, not
-raised), then writes ``benchmarks/results.json`` (machine, jax, devices, date, load average,
-per benchmark: sizes, figures, baseline, ratio, targets met or missed) and
-``benchmarks/results.md`` (the table), both atomically.
+Runs bench_sim, bench_env, bench_bn and bench_controller in this process (their ``run``
+functions), bench_train and ``python -m eval`` as subprocesses (timed, their output kept; a
+failure is recorded, not raised), then writes ``benchmarks/results.json`` (machine, jax,
+devices, date, load average, per benchmark: sizes, figures, baseline, ratio, targets met or
+missed) and ``benchmarks/results.md`` (the table), both atomically.
 
 Sizes: the default finishes in about 10-15 minutes on a 2-core CPU; ``--quick`` in about 3;
 ``--full`` uses the full sizes (147 traversals x 100 runs, the experiment at 100 runs).
 
-Run: .venv/bin/python benchmarks/run_all.py [--quick | --full] [--only sim env bn train eval]
+Run: .venv/bin/python benchmarks/run_all.py [--quick | --full]
+     [--only sim env bn train controller eval]
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ SIZES = {
         "env": {"work": 20_000, "batches": (64, 1024), "numpy_steps": 1000},
         "bn": {"steps": 1_000_000, "rows": 2_000, "sample": 50},
         "train": ["--iterations", "100"],
+        "controller": {"batch": 1024, "repeats": 5},
         "eval": ["--runs", "1"],
     },
     "default": {
@@ -50,6 +53,7 @@ SIZES = {
         "env": {"work": 50_000, "batches": (1, 64, 1024, 4096), "numpy_steps": 3000},
         "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
         "train": ["--iterations", "200"],
+        "controller": {"batch": 1024, "repeats": 20},
         "eval": ["--runs", "5"],
     },
     "full": {
@@ -57,10 +61,11 @@ SIZES = {
         "env": {"work": 50_000, "batches": (1, 64, 1024, 4096), "numpy_steps": 3000},
         "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
         "train": ["--iterations", "400"],
+        "controller": {"batch": 1024, "repeats": 20},
         "eval": ["--runs", "100"],
     },
 }
-ORDER = ("sim", "env", "bn", "train", "eval")
+ORDER = ("sim", "env", "bn", "train", "controller", "eval")
 
 
 def cpu_model() -> str:
@@ -159,6 +164,23 @@ def bench_bn(sizes: dict) -> list[dict]:
     }]
 
 
+def bench_controller(sizes: dict) -> list[dict]:
+    import bench_controller
+
+    d = bench_controller.run(**sizes)
+    return [{
+        "name": "controller decisions (bench_controller)",
+        "sizes": f"batch {d['batch']}, {d['network']} network, grid {d['grid']}, "
+                 f"{d['mean_pedestrians_in_grid']:.1f} pedestrians per grid",
+        "figure": f"{d['engine_decisions_per_s']:.4g} decisions/s from the state, no grid "
+                  f"built (same actions: {100 * d['same_actions']:.1f}%)",
+        "baseline": f"grid + network: {d['baseline_decisions_per_s']:.4g} decisions/s",
+        "ratio": d["ratio"],
+        "targets": [target(">= 50,000 decisions/s at batch 1024", d["target_met"])],
+        "figures": d,
+    }]
+
+
 def _subprocess(cmd: list[str], timeout_s: float) -> dict:
     """Run `cmd` from the repository root; wall time, exit status and the end of its output."""
     env = dict(os.environ, RISKAWARE_JAX_CACHE="0")  # no compiled programs from earlier runs
@@ -239,7 +261,7 @@ def bench_eval(args: list[str]) -> list[dict]:
 
 
 BENCHES = {"sim": bench_sim, "env": bench_env, "bn": bench_bn, "train": bench_train,
-           "eval": bench_eval}
+           "controller": bench_controller, "eval": bench_eval}
 
 
 def verdict(t: dict) -> str:

@@ -37,13 +37,12 @@ class TrainConfig:
     # (crowdsim.observation.ObsConfig.velocity; not the paper's either).
     obs_velocity: bool = True
     # True: one more layer, the car's own path ahead (crowdsim.observation.ObsConfig.path; not
-    # the paper's): without it the grid cannot tell a pedestrian waiting on the kerb beside a
-    # turn from one standing on the path.
-    obs_path: bool = True
+    # the paper's). Off in the shipped recipe: it trained worse (docs/experiments.md).
+    obs_path: bool = False
     # Length of the run and how the host sees it
-    total_steps: int = 240_000  # env transitions (decisions)
+    total_steps: int = 960_000  # env transitions (decisions), per seed
     chunk_steps: int = 8_000  # transitions per jitted chunk (progress, metrics, checkpoints)
-    checkpoint_every_chunks: int = 5  # 0: no checkpoints (and no snapshots to select from)
+    checkpoint_every_chunks: int = 10  # 0: no checkpoints (and no snapshots to select from)
     # Network and optimiser
     network: str = "small"  # "small", "light" or "paper" (train.networks)
     optimizer: str = "rmsprop"  # "rmsprop" or "adam"
@@ -71,7 +70,7 @@ class TrainConfig:
     # i.e. about two thirds of the run).
     eps_start: float = 1.0
     eps_end: float = 0.05
-    eps_decay_steps: int = 160_000
+    eps_decay_steps: int = 400_000
     # Probability that an exploratory action is the creeping guide's (train.guide: privileged,
     # it reads the true car and pedestrians) rather than a uniformly random one; 0: none.
     # The guide only explores: nothing is imitated, and the trained network never sees its input.
@@ -89,11 +88,11 @@ class TrainConfig:
     progress_per_m: float = 0.1  # "progress": reward per metre advanced along the path
     time_cost: float = 0.006  # "progress": cost per frame
     finish_bonus: float = 5.0  # "progress": paid when the path is completed
-    near_penalty_scale: float = 0.0  # "progress": multiplies r6 and r7 (proximity, per frame)
+    near_penalty_scale: float = 0.1  # "progress": multiplies r6 and r7 (proximity, per frame)
     collision_scale: float = 1.0  # "progress": multiplies r5 (collision)
     # Seeds
     seed: int = 0
-    num_seeds: int = 1  # agents trained at once (vmap)
+    num_seeds: int = 3  # agents trained at once (vmap)
 
     def __post_init__(self):
         validate(self)

@@ -74,7 +74,7 @@ class ProgressReward:
     progress_per_m: float = 0.1  # the 101 m path is worth about 10
     time_cost: float = 0.006  # per frame: 4.05 over a whole 45 s episode
     goal_bonus: float = 5.0
-    near_scale: float = 0.0  # multiplies r6 and r7 (per-frame proximity penalties)
+    near_scale: float = 0.1  # multiplies r6 and r7 (per-frame proximity penalties)
     collision_scale: float = 1.0  # multiplies r5 (collision)
 
 
