@@ -124,8 +124,9 @@ def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
     assert make_dqn_driver(tmp_path / "run7").obs_config == want
     assert ev.evaluate_controller(ctrl7, env, params, jax.random.key(0), episodes=2).n_episodes == 2
     with pytest.raises(ValueError, match="grid_shape .*obs_velocity=True"):
-        _ = Controller("light", ctrl7.params, {"grid_shape": [5, 40, 30],
-                                               "config": {"obs_velocity": True}}).grid_config
+        _ = Controller("light", ctrl7.params, {
+            "grid_shape": [5, 40, 30],
+            "config": {"obs_velocity": True, "obs_subcell": True}}).grid_config
 
 
 def test_table_v_figures_and_intervals_by_hand():

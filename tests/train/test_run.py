@@ -15,7 +15,7 @@ from train.run import run
 CFG = dict(num_envs=4, total_steps=600, chunk_steps=200, network="light", buffer_size=256,
            learning_starts=64, batch_size=16, target_update_every=20, eps_decay_steps=300,
            optimizer="adam", learning_rate=1e-3, gamma=0.9, num_seeds=2, reward="env",
-           action_repeat=1, guide_prob=0.0)
+           action_repeat=1, guide_prob=0.0, checkpoint_every_chunks=1)
 ENV = MatchEnv()
 
 
