@@ -193,10 +193,10 @@ def pedestrian_cells(
     :func:`ego_grid`. At most one pedestrian writes any cell.
     """
     local = to_local(ped_pos, car_pos, car_yaw)
-    row, col, _ = cell_index(local, config)
+    row, col, inside = cell_index(local, config)
     # Inactive pedestrians and those outside the ROI write nothing; of several in one cell,
     # the lowest slot writes.
-    cell = distinct_cells(local, config, ped_active)
+    cell = distinct_cells(row, col, inside & ped_active, config)
     c, s = jnp.cos(car_yaw), jnp.sin(car_yaw)
     rel = ped_vel - car_speed * jnp.stack([c, s])
     rel_speed = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
@@ -222,14 +222,11 @@ def background(config: ObsConfig, footprint: np.ndarray) -> np.ndarray:
     return base
 
 
-def distinct_cells(local_xy, config: ObsConfig, valid=None):
-    """i32[K]: the flat cell of each ego-frame point f32[K, 2] (m), or ``n_rows * n_cols``
-    where it is outside the ROI, not `valid` (bool[K], default all), or an earlier point
-    already holds its cell."""
+def distinct_cells(row, col, inside, config: ObsConfig):
+    """i32[K]: the flat cell of each of K points (row, col i32[K] and inside bool[K] from
+    :func:`cell_index`, `inside` also false for points to leave out), or ``n_rows * n_cols``
+    where it is not inside or an earlier point already holds its cell."""
     n_cells = config.n_rows * config.n_cols
-    row, col, inside = cell_index(local_xy, config)
-    if valid is not None:
-        inside = inside & valid
     flat = jnp.where(inside, row * config.n_cols + col, n_cells)
     slot = jnp.arange(flat.shape[0], dtype=jnp.int32)
     winner = jnp.full(n_cells, flat.shape[0], jnp.int32).at[flat].min(slot, mode="drop")
@@ -246,7 +243,7 @@ def path_cells(car_pos, car_yaw, car_seg, route, config: ObsConfig):
     mid = 0.5 * (pts[:-1] + pts[1:])
     both = jnp.stack([pts[:-1], mid], axis=1).reshape(-1, 2)
     points = jnp.concatenate([both, pts[-1:]])  # f32[PATH_POINTS, 2], in path order
-    return distinct_cells(to_local(points, car_pos, car_yaw), config)
+    return distinct_cells(*cell_index(to_local(points, car_pos, car_yaw), config), config)
 
 
 def ego_grid(

@@ -1,5 +1,5 @@
 """One world: the scene a run happens in, the spawn routine that draws its crowd, and the one
-frame step (car, pedestrians, contacts) under the Monte Carlo engine, the env and every look-ahead.
+frame step (car, pedestrians, contacts) under the Monte Carlo engine and the env.
 
 A :class:`Scene` is a pytree of arrays only, so scenes of different kinds (the 3-way and 4-way
 intersections, town traversals of any path, day and time) pad to common shapes and stack along a
