@@ -29,14 +29,24 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--town", type=Path, default=None, help="town JSON (default: shipped)")
     sim.add_argument("--demand", type=Path, default=None, help="demand JSON (default: shipped)")
-    ren = sub.add_parser("render", help="town.png and an animated traversal.gif")
+    ren = sub.add_parser("render", help="town.png and one Monte Carlo run as traversal.gif")
     ren.add_argument("--out", type=Path, default=Path("results"))
     ren.add_argument("--path", default="A")
     ren.add_argument("--day", default="Sat")
     ren.add_argument("--time", default="19:00")
-    ren.add_argument("--seconds", type=float, default=90.0, help="length of the animation")
+    ren.add_argument("--run", type=int, default=0,
+                     help="which Monte Carlo run of the traversal: run R of `python -m eval "
+                          "--seed S` (and of `simulate --seed S`) is --seed S --run R")
     ren.add_argument("--seed", type=int, default=0)
+    ren.add_argument("--driver", default="dqn", choices=("dqn", "rule"),
+                     help="who drives: the learned controller (default) or the rule driver")
+    ren.add_argument("--checkpoint", type=Path, default=None,
+                     help="controller.msgpack (or its folder) for --driver dqn "
+                          "(default: the shipped controller)")
+    ren.add_argument("--seconds", type=float, default=None,
+                     help="length of the animation (default: until the car arrives)")
     ren.add_argument("--town", type=Path, default=None)
+    ren.add_argument("--demand", type=Path, default=None)
     return ap
 
 
@@ -76,24 +86,49 @@ def _simulate(args) -> None:
               f"{np.mean(res.collisions[t] > 0):11.0%} {res.stalled[t].sum():7d}")
 
 
+def _render_driver(args):
+    """The driver of `python -m crowdsim render`: the rule driver, or the learned controller
+    (imported here, at the command line, so that the library crowdsim imports nothing of the
+    project's other packages)."""
+    if args.driver == "rule":
+        return None
+    from eval.drivers import make_dqn_driver, resolve_checkpoint
+
+    try:
+        resolve_checkpoint(args.checkpoint)
+    except ValueError as e:
+        _fail(str(e))
+    return make_dqn_driver(args.checkpoint)
+
+
 def _render(args) -> None:
     import jax
 
     from crowdsim.render import record_run, save_town_png, save_traversal_gif
+    from crowdsim.rollout import run_key, traversal_grid
 
     town = load_town(args.town)
+    demand = load_demand(args.demand)
     if args.path not in town.path_names:
         _fail(f"--path: unknown path {args.path!r}; this town has {list(town.path_names)}")
     day_index(args.day, "--day")
     time_index(args.time, "--time")
-    if not args.seconds > 0:
+    if args.seconds is not None and not args.seconds > 0:
         _fail(f"--seconds must be positive (got {args.seconds})")
+    for name in ("run", "seed"):
+        if getattr(args, name) < 0:
+            _fail(f"--{name} must be a non-negative integer (got {getattr(args, name)})")
+    driver = _render_driver(args)
     png = save_town_png(town, args.out / "town.png")
     print(f"wrote {png}")
-    rec = record_run(jax.random.key(args.seed), town, args.path, args.day, args.time,
-                     seconds=args.seconds)
-    gif = save_traversal_gif(town, rec, args.out / "traversal.gif",
-                             title=f"path {args.path}, {args.day} {args.time}")
+    t = traversal_grid(town).index(args.path, args.day, args.time)
+    key = run_key(jax.random.key(args.seed), t, args.run)
+    rec = record_run(key, town, args.path, args.day, args.time, seconds=args.seconds,
+                     demand=demand, driver=driver)
+    title = f"path {args.path}, {args.day} {args.time}, run {args.run} ({args.driver} driver)"
+    gif = save_traversal_gif(town, rec, args.out / "traversal.gif", title=title)
+    print(f"{title}: {rec['collisions']} collision(s), "
+          f"{'arrived after' if rec['arrived'] else 'not arrived in'} {rec['duration_s']:.1f} s")
     print(f"wrote {gif}")
 
 

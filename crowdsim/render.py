@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import jax
@@ -69,33 +70,49 @@ def save_town_png(town: Town, path: str | Path) -> Path:
     return Path(path)
 
 
-def record_run(key, town: Town, path: str, day, time, *, seconds: float, every: int = 3,
-               demand: Demand | None = None, config: rollout.SimConfig | None = None):
-    """Simulate one run and keep every `every`-th frame for drawing.
+def record_run(key, town: Town, path: str, day, time, *, seconds: float | None = None,
+               every: int = 3, demand: Demand | None = None,
+               config: rollout.SimConfig | None = None, driver=None) -> dict:
+    """Replay one Monte Carlo run and keep every `every`-th frame for drawing.
 
-    Returns NumPy arrays: car xy f32[F, 2], car yaw f32[F], pedestrian xy f32[F, P, 2],
-    active bool[P], car speed f32[F].
+    `key` is the run's own key (:func:`crowdsim.rollout.run_key` of the simulation's key, the
+    traversal's index in its grid and the run's index): the replay is that run of
+    :func:`crowdsim.rollout.simulate_traversals` with the same `driver` (default: the rule
+    driver), its crowd compacted to the engine's slots and stepped by the engine's
+    :func:`crowdsim.rollout.play_second_recorded`, so it meets the same crowd and counts the
+    same collisions. It lasts `seconds` (default: the engine's horizon), cut one second after
+    the car arrives.
+
+    Returns NumPy arrays: car xy f32[F, 2], car yaw f32[F], car speed f32[F], pedestrian xy
+    f32[F, P, 2], active bool[P]; and "collisions" (pedestrians that started touching the
+    car, as the engine counts them), "arrived" (bool), "duration_s" (seconds driven).
     """
     config = config or rollout.SimConfig()
+    driver = driver or make_rule_based_driver(config.rule_driver, config.vehicle)
     world = rollout.build_world(town, demand or load_demand(), config)
     p_i = town.path_names.index(path)
     car, peds, scene = rollout.init_run(key, p_i, day_index(day), time_index(time), world)
-    carry = rollout.start_carry(car, peds)
-    driver = make_rule_based_driver(config.rule_driver, config.vehicle)
+    peds = rollout.compact(peds, rollout.slot_bucket(int(peds.active.sum())))
+    horizon = rollout.horizon_seconds(town, config)
+    n_seconds = horizon if seconds is None else max(1, min(horizon, math.ceil(seconds)))
 
-    def chunk(c, _):
-        def frame(c, _):
-            return rollout.frame_step(c, scene, driver, config), None
+    def second(c, _):
+        return rollout.play_second_recorded(
+            c, scene, driver, config, lambda f: (f.car.pos, f.car.yaw, f.car.speed, f.peds.pos,
+                                                 f.car.arrived))
 
-        c, _ = jax.lax.scan(frame, c, None, length=every)
-        return c, (c.car.pos, c.car.yaw, c.car.speed, c.peds.pos)
-
-    n = int(seconds * config.fps / every)
-    _, (xy, yaw, speed, ped_xy) = jax.jit(lambda c: jax.lax.scan(chunk, c, None, length=n))(carry)
+    run = jax.jit(lambda c: jax.lax.scan(second, c, None, length=n_seconds))
+    end, frames = run(rollout.start_carry(car, peds))
+    xy, yaw, speed, ped_xy, arrived = (np.concatenate(np.asarray(x)) for x in frames)
+    n_frames = len(xy) if not arrived.any() else min(
+        len(xy), int(np.argmax(arrived)) + config.fps)
+    keep = slice(0, n_frames, every)
     return {
-        "car_xy": np.asarray(xy), "car_yaw": np.asarray(yaw), "car_speed": np.asarray(speed),
-        "ped_xy": np.asarray(ped_xy), "active": np.asarray(peds.active),
+        "car_xy": xy[keep], "car_yaw": yaw[keep], "car_speed": speed[keep],
+        "ped_xy": ped_xy[keep], "active": np.asarray(peds.active),
         "fps": config.fps / every, "near_radius_m": config.near_radius_m,
+        "collisions": int(end.collisions), "arrived": bool(end.car.arrived),
+        "duration_s": float(end.frames) / config.fps,
     }
 
 

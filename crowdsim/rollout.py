@@ -77,6 +77,15 @@ class TraversalGrid:
         p, d, h = self.path_idx[t], self.day_idx[t], self.time_idx[t]
         return f"{self.path_names[p]} {DAYS[d]} {TIMES[h]}"
 
+    def index(self, path: str, day: str, time: str) -> int:
+        """The index t of traversal (path, day, time) in this grid; ValueError if absent."""
+        p = self.path_names.index(path) if path in self.path_names else -1
+        hit = np.flatnonzero((self.path_idx == p) & (self.day_idx == day_index(day))
+                             & (self.time_idx == time_index(time)))
+        if len(hit) == 0:
+            raise ValueError(f"traversal: {path} {day} {time} is not in this grid")
+        return int(hit[0])
+
 
 def traversal_grid(town: Town, paths=None, days=None, times=None) -> TraversalGrid:
     """All (path, day, time) combinations, path-major then day then time (147 by default)."""
@@ -277,23 +286,28 @@ def frame_step_with_action(carry: _Carry, action, scene: Scene, config: SimConfi
 def play_second(carry: _Carry, scene: Scene, driver: Driver, config: SimConfig) -> _Carry:
     """`config.fps` frames; the driver decides every `frames_per_decision(driver)` frames and
     its action is held in between."""
+    return play_second_recorded(carry, scene, driver, config, lambda c: None)[0]
+
+
+def play_second_recorded(carry: _Carry, scene: Scene, driver: Driver, config: SimConfig,
+                         record: Callable[[_Carry], object]):
+    """:func:`play_second`, also returning ``record(carry)`` after every frame, stacked along
+    a leading axis of `config.fps` frames (nothing is stacked when `record` returns None)."""
     hold = frames_per_decision(driver, config)
-    if hold == 1:
-        def frame(c, _):
-            return frame_step(c, scene, driver, config), None
 
-        carry, _ = jax.lax.scan(frame, carry, None, length=config.fps)
-        return carry
+    def held(c, action):  # `hold` frames with one action
+        def frame(c2, _):
+            c2 = frame_step_with_action(c2, action, scene, config)
+            return c2, record(c2)
 
-    def decision(c, _):  # one decision, then `hold` frames with that action
-        action = driver(DriverInput(car=c.car, route=scene.route, peds=c.peds))
-        c, _ = jax.lax.scan(
-            lambda c2, _: (frame_step_with_action(c2, action, scene, config), None),
-            c, None, length=hold)
-        return c, None
+        return jax.lax.scan(frame, c, None, length=hold)
 
-    carry, _ = jax.lax.scan(decision, carry, None, length=config.fps // hold)
-    return carry
+    def decision(c, _):
+        return held(c, driver(DriverInput(car=c.car, route=scene.route, peds=c.peds)))
+
+    carry, frames = jax.lax.scan(decision, carry, None, length=config.fps // hold)
+    # [decisions, hold, ...] -> [fps, ...]
+    return carry, jax.tree.map(lambda x: x.reshape((config.fps,) + x.shape[2:]), frames)
 
 
 def compact(peds: ped_lib.Pedestrians, n_slots: int) -> ped_lib.Pedestrians:
@@ -506,9 +520,15 @@ def use_all_cpu_cores() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
+def run_key(key, traversal: int, run: int):
+    """The key of run `run` of traversal `traversal` (its index in the simulated grid), as
+    :func:`simulate_traversals` draws it from `key`: replay one run of a simulation with it."""
+    return jax.random.fold_in(jax.random.fold_in(key, jnp.uint32(traversal)), jnp.uint32(run))
+
+
 def run_keys(key, traversal: np.ndarray, run: np.ndarray):
     """Per-run keys: fold_in(fold_in(key, traversal), run), independent of chunking. key[N]."""
-    return jax.vmap(lambda t, r: jax.random.fold_in(jax.random.fold_in(key, t), r))(
+    return jax.vmap(lambda t, r: run_key(key, t, r))(
         jnp.asarray(traversal, jnp.uint32), jnp.asarray(run, jnp.uint32)
     )
 

@@ -4,8 +4,10 @@
 
 Simulates every traversal (3 paths x 7 days x 7 times) with Monte Carlo runs, computes its risk
 with the accident network, makes the three leave-one-out decisions and writes risk.csv,
-folds.csv, accuracy.json, runs_curve.json, spikes.json, config.json, driving.json (unless
---no-drive), report.md, normalized_risk.png, accuracy_vs_runs.png and town.png to --out.
+folds.csv, accuracy.json, runs_curve.json, spikes.json, config.json, driving.json (each
+driver's collisions, near misses, time-outs, and the runs with a collision), report.md,
+normalized_risk.png, accuracy_vs_runs.png and town.png to --out. Every run is driven by the
+shipped learned controller unless --risk-driver rule.
 """
 
 from __future__ import annotations
@@ -33,22 +35,17 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, default=Path(d.out_dir), help="output folder")
     ap.add_argument("--bootstrap", type=int, default=d.bootstrap, help="bootstrap resamples")
     ap.add_argument("--chunk-size", type=int, default=d.chunk_size)
-    ap.add_argument("--driver", default=d.driver,
-                    help="who drives the chosen traversals: rule or dqn (default: dqn, the "
-                         "shipped trained controller); the other driver is compared on the "
-                         "same runs")
+    ap.add_argument("--risk-driver", default=d.risk_driver,
+                    help="who drives every Monte Carlo run of the risk table: dqn (default: "
+                         "the shipped learned controller, as in the paper) or rule")
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="controller.msgpack (or its folder) for the dqn driver "
                          "(default: the shipped controller)")
-    ap.add_argument("--risk-driver", default=d.risk_driver,
-                    help="who drives the Monte Carlo runs of the risk table: rule or dqn")
-    ap.add_argument("--drive-runs", type=int, default=d.drive_runs,
-                    help="runs per chosen traversal to drive (the first ones; at most --runs)")
-    ap.add_argument("--compare-risk", action="store_true",
-                    help="drive every traversal with the other driver too (--drive-runs runs) "
+    ap.add_argument("--compare", action="store_true",
+                    help="drive every traversal with the other driver too, on the same keys, "
                          "and redo the decisions from its risk")
-    ap.add_argument("--no-drive", action="store_true",
-                    help="skip driving the chosen traversals")
+    ap.add_argument("--compare-runs", type=int, default=None,
+                    help="runs per traversal of the other driver (default: --runs)")
     return ap
 
 
@@ -61,9 +58,9 @@ def config_from_args(argv=None) -> ExperimentConfig:
         town_path=None if a.town is None else str(a.town),
         demand_path=None if a.demand is None else str(a.demand),
         out_dir=str(a.out), bootstrap=a.bootstrap, chunk_size=a.chunk_size,
-        driver=a.driver, checkpoint=None if a.checkpoint is None else str(a.checkpoint),
-        risk_driver=a.risk_driver, drive=not a.no_drive, drive_runs=a.drive_runs,
-        compare_risk=a.compare_risk,
+        risk_driver=a.risk_driver,
+        checkpoint=None if a.checkpoint is None else str(a.checkpoint),
+        compare=a.compare, compare_runs=a.compare_runs,
     )
 
 
@@ -108,8 +105,9 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     progress = StageBars(units={"bootstrap": "resample"})
 
-    print(f"riskaware experiment: {config.runs} runs x 147 traversals, seed {config.seed}, "
-          f"weather {config.weather} -> {config.out}/")
+    print(f"riskaware experiment: {config.runs} runs x 147 traversals driven by the "
+          f"{config.risk_driver} driver, seed {config.seed}, weather {config.weather} "
+          f"-> {config.out}/")
     result = run_experiment(config, progress=progress)
     progress.close()
     t0 = time.perf_counter()
@@ -131,14 +129,12 @@ def main(argv=None) -> int:
     print(f"normalised risk < {config.low_risk_threshold:g}: {share:.1%} of traversals "
           f"(paper ~92%); spikes >= {config.spike_factor:g}x path mean: "
           f"{', '.join(s['traversal'] for s in result.spikes) or 'none'}")
-    if result.driving is not None:
-        n = result.driving.stats[config.driver].runs
-        print(f"chosen traversals driven ({len(result.driving.chosen)} traversals, {n} runs):")
-        for name, st in result.driving.stats.items():
-            print(f"  {name:<4}: {st.collisions} collisions, {st.near_misses} near misses, "
-                  f"{st.speeding} speeding, {st.timeouts} time-outs, mean travel time "
-                  f"{st.mean_duration_s:.1f} s, mean risk ${st.mean_risk:,.0f}  (paper: 0 "
-                  "collisions)")
+    for name, rep in result.driving.drivers.items():
+        st = rep.all_runs
+        print(f"{name} driver, all {st.runs} runs: {st.collisions} collisions in "
+              f"{st.runs_with_collision} runs, {st.near_misses} near misses, {st.speeding} "
+              f"speeding, {st.timeouts} time-outs, mean travel time {st.mean_duration_s:.1f} s "
+              "(paper: 0 collisions)")
     print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items()))
     print(f"wrote {out}/report.md and the tables and figures beside it")
     return 0

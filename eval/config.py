@@ -38,16 +38,14 @@ class ExperimentConfig:
     spike_factor: float = 2.0  # a spike: risk >= this x its path's mean
     low_risk_threshold: float = 0.03  # the paper's normalised-risk threshold
     chunk_size: int = 1024  # Monte Carlo runs per compiled batch (memory bound)
-    driver: str = "dqn"  # who drives the chosen traversals (compared with the other driver)
+    # Who drives every Monte Carlo run of the risk table: the shipped learned controller, as
+    # the paper's experiment, or the rule driver.
+    risk_driver: str = "dqn"
     checkpoint: str | None = None  # controller weights for "dqn" (default: the shipped one)
-    risk_driver: str = "rule"  # who drives the Monte Carlo runs of the risk table
-    drive: bool = True  # drive the chosen traversals after the decisions
-    # Runs per chosen traversal to drive (the first ones of the risk table's, <= runs). On a
-    # 2-core CPU the Q-network costs ~10x the rule per frame; 100 = every run, as in the paper.
-    drive_runs: int = 20
-    # Also drive EVERY traversal with the other driver (drive_runs runs each) and make the
-    # decisions again from its risk: how much the driver changes risk and decisions.
-    compare_risk: bool = False
+    # Also drive every traversal with the other driver (`compare_runs` runs each, the same
+    # keys) and make the decisions again from its risk: how much the driver changes them.
+    compare: bool = False
+    compare_runs: int | None = None  # runs per traversal of the other driver (None: `runs`)
     extra: dict = field(default_factory=dict)  # free-form notes carried into the report
 
     def __post_init__(self):
@@ -74,10 +72,13 @@ def validate(c: ExperimentConfig) -> None:
     _positive_int("--runs", c.runs)
     _positive_int("--bootstrap", c.bootstrap)
     _positive_int("--chunk-size", c.chunk_size)
-    _positive_int("--drive-runs", c.drive_runs)
-    for opt, name in (("--driver", c.driver), ("--risk-driver", c.risk_driver)):
-        if name not in DRIVERS:
-            raise ConfigError(f"{opt}: unknown driver {name!r}; expected one of {list(DRIVERS)}")
+    if c.compare_runs is not None:
+        _positive_int("--compare-runs", c.compare_runs)
+        if c.compare_runs > c.runs:
+            raise ConfigError(f"--compare-runs: at most --runs = {c.runs} (got {c.compare_runs})")
+    if c.risk_driver not in DRIVERS:
+        raise ConfigError(f"--risk-driver: unknown driver {c.risk_driver!r}; expected one of "
+                          f"{list(DRIVERS)}")
     if c.checkpoint is not None:
         try:
             resolve_checkpoint(c.checkpoint)

@@ -1,16 +1,16 @@
-"""Driving the decisions: the chosen traversals, driven by each driver on the same runs.
+"""How each driver drove: every run of the risk table, and the traversals the decisions chose.
 
-After the leave-one-out decisions, every traversal that one of them chose (the predicted path of
-a "which path?" fold, the predicted day of a "which day?" fold, the predicted time of a "which
-time?" fold) is driven for its Monte Carlo runs by the learned controller and by the rule-based
-driver. The runs are seeded by their traversal's index in the full grid
-(``simulate_traversals(..., traversal_ids=...)``), so each driver meets the very same crowds as
-in the risk table, and the driver that drove the risk table is not simulated twice.
-
-Per driver: collisions with pedestrians, near misses (closest approach of a pedestrian to the car
-body under ``near_miss_m`` = 1 m, no contact), speed-limit violations (top speed above the 10 m/s
-limit), time-outs (the end not reached within the engine's horizon), mean travel time and mean
-risk of those runs (the accident network on their per-second pedestrian counts).
+The risk table's runs are driven by one driver (``--risk-driver``, the learned controller by
+default, as in the paper). Its report is a view of those very runs, nothing is simulated again:
+collisions with pedestrians, near misses (closest approach of a pedestrian to the car body under
+``NEAR_MISS_M`` = 1 m, no contact), speed-limit violations (top speed above the 10 m/s limit),
+time-outs (the end not reached within the engine's horizon), mean travel time and mean risk
+(the accident network on the per-second pedestrian counts), over all runs and over the
+traversals that a leave-one-out decision chose; and the list of runs with a collision, by
+traversal and run index, so that any of them can be replayed
+(``python -m crowdsim render --path .. --day .. --time .. --run .. --seed ..``).
+With ``--compare`` the other driver drives every traversal on the same keys (so the same
+crowds at the start) and gets the same report.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def take_runs(sim: TraversalResult, idx: np.ndarray, n_runs: int,
 
 @dataclass(frozen=True)
 class DrivingStats:
-    """One driver on the chosen traversals (T traversals x R runs)."""
+    """One driver's counts over T traversals x R runs."""
 
     driver: str
     runs: int
@@ -92,19 +92,60 @@ def driving_stats(name: str, sim: TraversalResult, run_risk: np.ndarray,
     )
 
 
+def collision_runs(sim: TraversalResult) -> list[dict]:
+    """The runs with a collision, per traversal: [{"traversal": "A Mon 07:00", "path", "day",
+    "time", "runs": [run indices], "collisions": [pedestrians touched in each]}], in grid order.
+    Run r of traversal t is replayed by its key ``crowdsim.rollout.run_key(key, t, r)``."""
+    out = []
+    for t in np.flatnonzero((sim.collisions > 0).any(axis=1)):
+        runs = np.flatnonzero(sim.collisions[t] > 0)
+        path, day, time = sim.grid.label(int(t)).split()
+        out.append({"traversal": sim.grid.label(int(t)), "path": path, "day": day, "time": time,
+                    "runs": [int(r) for r in runs],
+                    "collisions": [int(c) for c in sim.collisions[t, runs]]})
+    return out
+
+
+@dataclass(frozen=True)
+class DriverReport:
+    """One driver's runs: all of them, those of the chosen traversals, the colliding ones."""
+
+    driver: str
+    all_runs: DrivingStats  # every traversal x every run it drove
+    chosen: DrivingStats  # the chosen traversals' runs (a view of the same runs)
+    collision_runs: list  # collision_runs() of its simulation
+
+    def to_dict(self) -> dict:
+        return {"all_runs": self.all_runs.to_dict(), "chosen_traversals": self.chosen.to_dict(),
+                "collision_runs": self.collision_runs}
+
+
+def driver_report(name: str, sim: TraversalResult, run_risk: np.ndarray, chosen: np.ndarray,
+                  speed_limit: float) -> DriverReport:
+    """The report of simulation `sim` of the whole grid (run_risk f[T, R] dollars of its runs);
+    `chosen` i64[C] grid indices of the chosen traversals."""
+    view = take_runs(sim, chosen, sim.collisions.shape[1], subgrid(sim.grid, chosen))
+    return DriverReport(
+        driver=name,
+        all_runs=driving_stats(name, sim, run_risk, speed_limit),
+        chosen=driving_stats(name, view, np.asarray(run_risk)[chosen], speed_limit),
+        collision_runs=collision_runs(sim),
+    )
+
+
 @dataclass(frozen=True)
 class DrivingResult:
-    """The chosen traversals and each driver's statistics on them."""
+    """The chosen traversals and each driver's report."""
 
     chosen: np.ndarray  # i64[C] grid indices
     labels: list  # "A Mon 07:00" per chosen traversal
-    stats: dict  # driver name -> DrivingStats
-    primary: str  # the driver that drives the decisions (--driver)
-    comparison: dict | None = None  # compare_decisions() of both drivers (--compare-risk)
+    drivers: dict  # driver name -> DriverReport; the risk table's driver first
+    primary: str  # the risk table's driver (--risk-driver)
+    comparison: dict | None = None  # compare_decisions() of both drivers (--compare)
 
     def to_dict(self) -> dict:
         return {"chosen": self.labels, "primary": self.primary,
-                "drivers": {k: s.to_dict() for k, s in self.stats.items()},
+                "drivers": {k: r.to_dict() for k, r in self.drivers.items()},
                 "comparison": self.comparison}
 
 

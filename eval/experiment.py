@@ -21,18 +21,15 @@ from crowdsim.demand import DAYS, TIMES
 from eval import loo
 from eval.config import ExperimentConfig
 from eval.drivers import make_driver
-from eval.driving import (
-    DrivingResult,
-    chosen_traversals,
-    compare_decisions,
-    driving_stats,
-    subgrid,
-    take_runs,
-)
+from eval.driving import DrivingResult, chosen_traversals, compare_decisions, driver_report
 from eval.loss import LifeLoss
 from eval.risk import draw_weather, normalise_by_path, per_run_risk, summarise, traversal_states
 
 SPEED_LIMIT = crowdsim.VehicleParams().speed_limit  # m/s
+# The weather draws' stream of the experiment's key: an index no traversal has, so that the
+# runs' keys (crowdsim.rollout.run_key of the same key and their traversal's index) are those
+# of `python -m crowdsim simulate --seed S` and of `render --seed S --run R`.
+WEATHER_STREAM = 2**31 - 1
 Progress = Callable[[str, int, int], None]
 
 
@@ -53,7 +50,7 @@ class ExperimentResult:
     accuracy: dict  # experiment -> {"accuracy", "ci_low", "ci_high", "folds"}
     runs_curve: dict  # n_runs -> experiment -> {"accuracy", "ci_low", "ci_high"}
     spikes: list  # dicts: traversal label, normalised risk, ratio to path mean, drivers
-    driving: DrivingResult | None = None  # the chosen traversals driven by each driver
+    driving: DrivingResult  # each driver's report: all runs, the chosen traversals
     timings: dict = field(default_factory=dict)  # stage -> seconds
 
     @property
@@ -103,13 +100,14 @@ def run_experiment(
     key = jax.random.key(config.seed)
     with _stage(timings, "simulate"):
         sim = crowdsim.simulate_traversals(
-            jax.random.fold_in(key, 0), town, grid, config.runs, demand=demand, driver=driver,
+            key, town, grid, config.runs, demand=demand, driver=driver,
             chunk_size=config.chunk_size, progress=lambda d, t: say("simulate", d, t),
         )
     with _stage(timings, "risk"):
         night, weekday = traversal_states(grid)
         weather = draw_weather(
-            jax.random.fold_in(key, 1), len(grid), config.runs, config.weather, config.climate
+            jax.random.fold_in(key, WEATHER_STREAM), len(grid), config.runs, config.weather,
+            config.climate,
         )
         run_risk = np.asarray(
             per_run_risk(sim.near_counts, sim.valid, night, weekday, weather, table, loss)
@@ -141,13 +139,10 @@ def run_experiment(
                 for e in loo.EXPERIMENTS
             }
     spikes = find_spikes(town, demand, grid, risk_norm, config.spike_factor)
-    driving = None
-    if config.drive:
-        with _stage(timings, "drive"):
-            risk_of = functools.partial(_run_risk, night=night, weekday=weekday,
-                                        weather=weather, table=table, loss=loss)
-            driving = drive_decisions(config, jax.random.fold_in(key, 0), town, demand, sim,
-                                      run_risk, folds, risk_of, say)
+    risk_of = functools.partial(_run_risk, night=night, weekday=weekday, weather=weather,
+                                table=table, loss=loss)
+    driving = drive_decisions(config, key, town, demand, sim, run_risk, folds, risk_of, say,
+                              timings)
     return ExperimentResult(
         config=config, town=town, demand=demand, sim=sim, weather=weather, run_risk=run_risk,
         risk_mean=risk_mean, risk_se=risk_se, risk_normalized=risk_norm, folds=folds,
@@ -162,41 +157,33 @@ def _run_risk(s, idx, *, night, weekday, weather, table, loss) -> np.ndarray:
                                    weather[idx, :n], table, loss))
 
 
-def drive_decisions(config, sim_key, town, demand, sim, run_risk, folds, risk_of,
-                    say) -> DrivingResult:
-    """Drive the chosen traversals with both drivers on the same runs (see eval.driving).
-
-    The risk table's driver reuses the table's own runs. With ``config.compare_risk`` the other
-    driver drives every traversal (``drive_runs`` runs each) and the leave-one-out decisions are
-    made again from its risk, beside the table driver's decisions from the same runs.
-    """
+def drive_decisions(config, key, town, demand, sim, run_risk, folds, risk_of, say,
+                    timings) -> DrivingResult:
+    """Each driver's report (see :mod:`eval.driving`): the risk table's driver from the table's
+    own runs; with ``config.compare`` the other driver drives every traversal too
+    (``compare_runs`` runs each, the same keys) and the leave-one-out decisions are made again
+    from its risk, beside the table driver's from the same runs."""
     grid = sim.grid
     shape = (len(town.paths), len(DAYS), len(TIMES))
     chosen = chosen_traversals(folds, shape)
-    sub = subgrid(grid, chosen)
-    n_drive = min(config.drive_runs, config.runs)
-    everything = np.arange(len(grid))
-    stats, comparison = {}, None
-    other = "rule" if config.driver == "dqn" else "dqn"
-    for name in (config.driver, other):
-        if name == config.risk_driver:  # the risk table's own runs: same keys
-            s = take_runs(sim, chosen, n_drive, sub)
-        else:
-            idx = everything if config.compare_risk else chosen
+    reports = {config.risk_driver: driver_report(config.risk_driver, sim, run_risk, chosen,
+                                                 SPEED_LIMIT)}
+    comparison = None
+    if config.compare:
+        other = "rule" if config.risk_driver == "dqn" else "dqn"
+        n = config.compare_runs or config.runs
+        with _stage(timings, f"compare ({other})"):
             s = crowdsim.simulate_traversals(
-                sim_key, town, subgrid(grid, idx), n_drive, demand=demand,
-                driver=make_driver(name, config.checkpoint), chunk_size=config.chunk_size,
-                traversal_ids=idx, progress=lambda d, t, n=name: say(f"drive ({n})", d, t),
+                key, town, grid, n, demand=demand, driver=make_driver(other, config.checkpoint),
+                chunk_size=config.chunk_size, progress=lambda d, t: say(f"compare ({other})", d, t),
             )
-            if config.compare_risk:
-                other_risk = risk_of(s, everything)
-                comparison = compare_decisions(
-                    {config.risk_driver: run_risk[:, :n_drive], name: other_risk}, shape)
-                comparison["runs"] = n_drive
-                s = take_runs(s, chosen, n_drive, sub)
-        stats[name] = driving_stats(name, s, risk_of(s, chosen), SPEED_LIMIT)
+        other_risk = risk_of(s, np.arange(len(grid)))
+        comparison = compare_decisions({config.risk_driver: run_risk[:, :n], other: other_risk},
+                                       shape)
+        comparison["runs"] = n
+        reports[other] = driver_report(other, s, other_risk, chosen, SPEED_LIMIT)
     return DrivingResult(chosen=chosen, labels=[grid.label(int(t)) for t in chosen],
-                         stats=stats, primary=config.driver, comparison=comparison)
+                         drivers=reports, primary=config.risk_driver, comparison=comparison)
 
 
 def find_spikes(town, demand, grid, risk_norm: np.ndarray, factor: float) -> list[dict]:

@@ -58,8 +58,10 @@ def accuracy_vs_runs_figure(result, path: str | Path) -> Path | None:
         acc = np.array([result.runs_curve[n][e]["accuracy"] for n in runs])
         lo = np.array([result.runs_curve[n][e]["ci_low"] for n in runs])
         hi = np.array([result.runs_curve[n][e]["ci_high"] for n in runs])
-        ax.errorbar(runs, acc, yerr=[acc - lo, hi - acc], marker=marker, capsize=3,
-                    label=f"which {e}")
+        # The bootstrap percentile interval need not contain the estimate (with few folds
+        # the resampled accuracies can all lie on one side): drawn as it is, from lo to hi.
+        (line,) = ax.plot(runs, acc, marker=marker, label=f"which {e}")
+        ax.vlines(runs, lo, hi, color=line.get_color(), lw=1.2, alpha=0.7)
     ax.set_xscale("log")
     ax.set_xticks(runs, [str(n) for n in runs])
     ax.set_xlabel("Monte Carlo runs per traversal")

@@ -169,51 +169,62 @@ def report_markdown(result) -> str:
     return "\n".join(lines)
 
 
-DRIVER_NAMES = {"dqn": "learned controller (Double DQN/PER)", "rule": "rule-based (TTC)"}
+DRIVER_NAMES = {"dqn": "learned controller (Double DQN/PER)", "rule": "rule-based driver (TTC)"}
+
+
+STATS_HEADER = ["| driver | runs | collisions | runs with a collision | near misses (< 1 m) | "
+                "speeding runs (> 10 m/s) | time-outs | mean travel time (s) | mean risk ($) |",
+                "|---|---|---|---|---|---|---|---|---|"]
+LISTED_TRAVERSALS = 20  # colliding traversals listed in report.md (all are in driving.json)
+
+
+def _stats_row(st) -> str:
+    return (f"| {DRIVER_NAMES.get(st.driver, st.driver)} | {st.runs} | {st.collisions} | "
+            f"{st.runs_with_collision} | {st.near_misses} | {st.speeding} | {st.timeouts} "
+            f"({st.timeouts / max(st.runs, 1):.1%}) | {st.mean_duration_s:.1f} | "
+            f"{st.mean_risk:,.0f} |")
 
 
 def driving_section(result) -> list[str]:
-    """Markdown lines: the risk table's driver, and the chosen traversals driven by both."""
-    c, sim = result.config, result.sim
-    lines = ["## Driving", "",
-             f"The risk table's {sim.collisions.size} runs were driven by the "
-             f"{DRIVER_NAMES.get(c.risk_driver, c.risk_driver)} driver: "
-             f"{int(sim.collisions.sum())} collisions ({np.mean(sim.collisions > 0):.1%} of runs "
-             f"with one), {int(sim.stalled.sum())} runs timed out; mean duration "
-             f"{sim.duration_s.mean():.1f} s.", ""]
-    d = result.driving
-    if d is None:
-        return lines + ["(The chosen traversals were not driven: `--no-drive`.)", ""]
-    order = [d.primary] + [k for k in d.stats if k != d.primary]
-    lines += ["### The chosen traversals, driven (paper: zero collisions)", "",
-              f"The {len(d.chosen)} distinct traversals chosen by the leave-one-out decisions, "
-              f"each driven for the first {d.stats[d.primary].runs // max(len(d.chosen), 1)} "
-              "of its "
-              f"{c.runs} Monte Carlo runs (`--drive-runs`) by each driver, on the same runs "
-              "(same keys, so the same crowds at the start).", "",
-              "| driver | runs | collisions | runs with a collision | near misses (< 1 m) | "
-              "speeding runs (> 10 m/s) | time-outs | mean travel time (s) | mean risk ($) |",
-              "|---|---|---|---|---|---|---|---|---|"]
-    for k in order:
-        st = d.stats[k]
-        lines.append(f"| {DRIVER_NAMES.get(k, k)} | {st.runs} | {st.collisions} | "
-                     f"{st.runs_with_collision} | {st.near_misses} | {st.speeding} | "
-                     f"{st.timeouts} | {st.mean_duration_s:.1f} | {st.mean_risk:,.0f} |")
-    lines.append("| paper (its trained controller) | 147 x 100 | 0 | 0 | - | - | - | - | - |")
-    if len(order) == 2:
-        a, b = (d.stats[k] for k in order)
-        ratio = a.risk / np.maximum(b.risk, 1e-12)
-        lines += ["", f"Risk of the chosen traversals with the {a.driver} driver relative to "
-                  f"the {b.driver} driver: mean {a.mean_risk / max(b.mean_risk, 1e-12):.3f}x, "
-                  f"per traversal {ratio.min():.3f}x to {ratio.max():.3f}x. The risk counts "
-                  "the pedestrians within 20 m each second, so a slower driver accumulates more "
-                  "risk on the same crowd. Decisions change with the driver only through the "
-                  f"risk table: this one was driven by the {c.risk_driver} driver "
-                  f"(`--risk-driver {'dqn' if c.risk_driver == 'rule' else 'rule'}` "
-                  "recomputes it with the other one; `--compare-risk` redoes the decisions "
-                  "with both)."]
+    """Markdown lines: each driver over all its runs and over the chosen traversals, beside the
+    paper's zero collisions; the runs with a collision, with the command that replays one."""
+    c, d = result.config, result.driving
+    reports = list(d.drivers.values())
+    also = ""
+    if len(reports) > 1:
+        also = (f"; with `--compare`, the {DRIVER_NAMES.get(reports[1].driver)} drove every "
+                f"traversal too ({d.comparison['runs']} runs each, the same keys)")
+    lines = ["## Driving (paper: zero collisions)", "",
+             f"Every run of the risk table was driven by the "
+             f"{DRIVER_NAMES.get(c.risk_driver, c.risk_driver)} (`--risk-driver "
+             f"{c.risk_driver}`){also}.", "", "All runs:", ""]
+    lines += STATS_HEADER + [_stats_row(r.all_runs) for r in reports]
+    lines += ["| paper (its trained controller) | 147 x 100 | 0 | 0 | - | - | - | - | - |", "",
+              f"The {len(d.chosen)} distinct traversals chosen by the leave-one-out decisions "
+              "(the same runs):", ""]
+    lines += STATS_HEADER + [_stats_row(r.chosen) for r in reports]
+    for r in reports:
+        lines += ["", f"Runs with a collision, {r.driver} driver: " + (
+            "none." if not r.collision_runs else
+            f"{r.all_runs.runs_with_collision} runs of {len(r.collision_runs)} traversals"
+            + (f" (the first {LISTED_TRAVERSALS} listed; all in driving.json)"
+               if len(r.collision_runs) > LISTED_TRAVERSALS else "") + ":")]
+        if r.collision_runs:
+            lines += ["", "| traversal | runs (index) | collisions |", "|---|---|---|"]
+            lines += [f"| {x['traversal']} | {', '.join(map(str, x['runs']))} | "
+                      f"{sum(x['collisions'])} |" for x in r.collision_runs[:LISTED_TRAVERSALS]]
+            x = r.collision_runs[0]
+            lines += ["", "Replay one as a GIF (the same run, the same driver): `python -m "
+                      f"crowdsim render --path {x['path']} --day {x['day']} --time {x['time']} "
+                      f"--seed {c.seed} --run {x['runs'][0]} --driver {r.driver}`"
+                      + (f" --checkpoint {c.checkpoint}" if c.checkpoint and r.driver == "dqn"
+                         else "") + "."]
     if d.comparison is not None:
         lines += _comparison_lines(d.comparison, result.town.path_names)
+    else:
+        other = "rule" if c.risk_driver == "dqn" else "dqn"
+        lines += ["", f"(`--compare` drives every traversal with the {other} driver too and "
+                  "says whether the decisions change with the driver.)"]
     return lines + [""]
 
 
@@ -294,8 +305,7 @@ def write_outputs(result, out_dir: str | Path) -> dict[str, Path]:
         "spikes.json": json.dumps(result.spikes, indent=2),
         "config.json": json.dumps(result.config.to_dict(), indent=2),
     }
-    if result.driving is not None:
-        files["driving.json"] = json.dumps(result.driving.to_dict(), indent=2)
+    files["driving.json"] = json.dumps(result.driving.to_dict(), indent=2)
     written = {}
     for name, text in files.items():
         write_text(out / name, text)

@@ -200,40 +200,45 @@ def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, back
     ``n_rows * n_cols`` write nothing); speed f32[] m/s; background f32[L, n_rows * n_cols]:
     :func:`crowdsim.observation.background`; path_cell i32[K]: the path layer's cells
     (:func:`crowdsim.observation.path_cells`, the last layer) or None without it. The patch
-    layer of the grid is that of the background (a constant) plus, for each pedestrian, its
-    scaled values times the kernel rows of its place within its patch (layer 0 adds only where
-    the background is 0: a pedestrian on the ego footprint writes the 1 already there), plus
-    the path layer's kernel row of each path cell.
+    layer is linear in the grid: that of the background (a constant) plus that of what the
+    pedestrians and the path add to it (layer 0 adds only where the background is 0: a
+    pedestrian on the ego footprint writes the 1 already there). What they add is written
+    straight into the patch layer's im2col rows (one row of PATCH x PATCH x L values per
+    patch) by one scatter of P rows, then multiplied by the kernel: no grid is built, and no
+    per-pedestrian gather of kernel rows (which costs XLA on the CPU more than the matmul).
     """
     p = params["params"]
     bg = jnp.asarray(background)
     n_layers = bg.shape[0]
     f = network.patch_filters
+    n_pc = (n_cols + 2) // PATCH  # patch columns of the grid padded by one column each side
+    n_patch = n_rows // PATCH * n_pc
+    width = n_patch * PATCH * PATCH  # im2col slots; `width` itself: nothing written
     kernel = p["patch_kernel"].reshape(n_layers, PATCH, PATCH, f)
     scale = layer_scale(n_layers)
     base = jnp.pad(bg.reshape(1, n_layers, n_rows, n_cols) * scale[:, None, None],
                    ((0, 0), (0, 0), (0, 0), (1, 1)))
-    base = base.reshape(1, n_layers, n_rows // PATCH, PATCH, (n_cols + 2) // PATCH, PATCH)
-    patches = jnp.einsum("blhpwq,lpqf->bhwf", base, kernel)[0] + p["patch_bias"]
-    n_pc = (n_cols + 2) // PATCH
+    base = base.reshape(1, n_layers, n_rows // PATCH, PATCH, n_pc, PATCH)
+    base = jnp.einsum("blhpwq,lpqf->bhwf", base, kernel)[0].reshape(n_patch, f)
+
+    def slot(cells):
+        """i32[K]: the im2col slot (patch, row and column within it) of flat grid cells."""
+        inside = cells < n_rows * n_cols
+        row, col = cells // n_cols, cells % n_cols + 1  # the padded column
+        at = ((row // PATCH) * n_pc + col // PATCH) * PATCH * PATCH + (
+            (row % PATCH) * PATCH + col % PATCH)
+        return jnp.where(inside, at, width)
+
     n_ped = values.shape[0]
-
-    def add(patches, cells, delta, layers):
-        """Scatter-add, per written cell, delta f32[len(layers), K] times its kernel rows."""
-        writes = cells < n_rows * n_cols
-        safe = jnp.where(writes, cells, 0)
-        row, col = safe // n_cols, safe % n_cols + 1  # the padded column
-        rows_k = kernel[layers][:, row % PATCH, col % PATCH, :]  # f32[l, K, F]
-        contrib = jnp.einsum("lk,lkf->kf", jnp.where(writes[None, :], delta, 0.0), rows_k)
-        flat = jnp.where(writes, (row // PATCH) * n_pc + col // PATCH, n_rows // PATCH * n_pc)
-        return patches.at[flat].add(contrib, mode="drop")
-
     safe = jnp.where(cell < n_rows * n_cols, cell, 0)
     delta = values.at[0].set(1.0 - bg[0][safe]) * scale[:n_ped, None]  # layer 0 over the base
-    patches = add(patches.reshape(-1, f), cell, delta, slice(0, n_ped))
+    added = jnp.zeros((width, n_layers), jnp.float32)
+    added = added.at[slot(cell), :n_ped].add(delta.T, mode="drop")
     if path_cell is not None:
-        ones = jnp.ones((1, path_cell.shape[0]), jnp.float32) * scale[n_ped]
-        patches = add(patches, path_cell, ones, slice(n_ped, n_ped + 1))
+        added = added.at[slot(path_cell), n_ped].add(scale[n_ped], mode="drop")
+    rows = added.reshape(n_patch, PATCH * PATCH * n_layers)  # (row, column, layer) per patch
+    weights = kernel.transpose(1, 2, 0, 3).reshape(PATCH * PATCH * n_layers, f)
+    patches = base + rows @ weights + p["patch_bias"]
     patches = patches.reshape(1, n_rows // PATCH, n_pc, f)
     speed = jnp.asarray(speed, jnp.float32).reshape(1, 1) / SPEED_SCALE_MPS
     head = SmallHead(network.n_actions, network.filters, network.hidden)

@@ -6,6 +6,7 @@ from PIL import Image
 import crowdsim
 from crowdsim.__main__ import main
 from crowdsim.render import record_run, save_town_png, save_traversal_gif
+from crowdsim.rollout import run_key
 
 
 def test_render_town_and_traversal(tmp_path):
@@ -21,6 +22,20 @@ def test_render_town_and_traversal(tmp_path):
         assert im.n_frames == 12
 
 
+def test_a_replayed_run_is_the_engines_run():
+    town = crowdsim.load_town()
+    grid = crowdsim.traversal_grid(town, paths=["C"], days=["Sun"], times=["07:00"])
+    key = jax.random.key(5)
+    sim = crowdsim.simulate_traversals(key, town, grid, 2, chunk_size=32)
+    for r in range(2):
+        rec = record_run(run_key(key, 0, r), town, "C", "Sun", "07:00", every=15)
+        assert rec["arrived"] == (not sim.stalled[0, r])
+        assert rec["duration_s"] == pytest.approx(float(sim.duration_s[0, r]), abs=1e-4)  # frames
+        assert rec["collisions"] == int(sim.collisions[0, r])
+        # cut one second after arriving, one kept frame per second
+        assert len(rec["car_xy"]) == int(np.ceil(rec["duration_s"])) + 1
+
+
 def test_simulate_command_prints_a_summary(capsys):
     main(["simulate", "--path", "C", "--day", "Sun", "--time", "07:00", "--runs", "2"])
     out = capsys.readouterr().out
@@ -34,6 +49,9 @@ def test_simulate_command_prints_a_summary(capsys):
         (["simulate", "--path", "Z"], "'Z'"),
         (["simulate", "--runs", "0"], "--runs"),
         (["render", "--time", "08:00"], "--time"),
+        (["render", "--run", "-1"], "--run"),
+        (["render", "--seconds", "0"], "--seconds"),
+        (["render", "--checkpoint", "/no/such/controller.msgpack"], "--checkpoint"),
     ],
 )
 def test_bad_options_fail_with_one_message(argv, fragment, capsys):

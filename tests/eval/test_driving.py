@@ -12,7 +12,9 @@ from eval import loo
 from eval.drivers import DqnDriver, make_driver, resolve_checkpoint
 from eval.driving import (
     chosen_traversals,
+    collision_runs,
     compare_decisions,
+    driver_report,
     driving_stats,
     subgrid,
     take_runs,
@@ -107,6 +109,44 @@ def test_driving_stats_count_by_hand():
     assert (st.near_misses, st.speeding, st.timeouts) == (2, 2, 1)
     assert st.mean_duration_s == pytest.approx(150.0) and st.mean_risk == pytest.approx(4.0)
     np.testing.assert_allclose(st.risk, [2.0, 6.0])
+
+
+def _hand_result(collisions):
+    """A TraversalResult of the first len(collisions) traversals of the town's grid whose runs
+    collide `collisions` (i[T, R]) times, and nothing else."""
+    collisions = np.asarray(collisions)
+    T, R = collisions.shape
+    grid = subgrid(crowdsim.traversal_grid(crowdsim.load_town()), np.arange(T))
+    zeros = np.zeros((T, R))
+    return crowdsim.TraversalResult(
+        near_counts=np.zeros((T, R, 4), np.int32), valid=np.ones((T, R, 4), bool),
+        collisions=collisions, duration_s=zeros + 100.0, stalled=zeros.astype(bool),
+        min_gap_m=np.where(collisions > 0, -0.1, 2.0), max_speed=zeros + 8.0,
+        n_pedestrians=zeros.astype(np.int32), grid=grid, fps=15)
+
+
+def test_collision_runs_list_each_colliding_run_by_hand():
+    sim = _hand_result([[0, 0, 0], [0, 2, 1], [0, 0, 0], [3, 0, 0]])
+    assert collision_runs(sim) == [
+        {"traversal": "A Mon 09:00", "path": "A", "day": "Mon", "time": "09:00",
+         "runs": [1, 2], "collisions": [2, 1]},
+        {"traversal": "A Mon 13:00", "path": "A", "day": "Mon", "time": "13:00",
+         "runs": [0], "collisions": [3]},
+    ]
+    assert collision_runs(_hand_result([[0, 0]])) == []
+
+
+def test_a_driver_report_is_a_view_of_the_tables_runs():
+    sim = _hand_result([[0, 0, 0], [0, 2, 1], [0, 0, 0], [3, 0, 0]])
+    run_risk = np.arange(12.0).reshape(4, 3)
+    rep = driver_report("dqn", sim, run_risk, np.array([1, 2]), speed_limit=10.0)
+    assert (rep.all_runs.runs, rep.all_runs.collisions, rep.all_runs.runs_with_collision) == (
+        12, 6, 3)
+    assert (rep.chosen.runs, rep.chosen.collisions, rep.chosen.runs_with_collision) == (6, 3, 2)
+    assert rep.chosen.mean_risk == pytest.approx(run_risk[1:3].mean())
+    np.testing.assert_allclose(rep.chosen.risk, run_risk[1:3].mean(axis=1))
+    assert rep.collision_runs == collision_runs(sim)
+    assert set(rep.to_dict()) == {"all_runs", "chosen_traversals", "collision_runs"}
 
 
 def test_compare_decisions_counts_changed_folds_by_hand():

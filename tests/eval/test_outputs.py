@@ -1,6 +1,7 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -21,9 +22,9 @@ from eval.config import ConfigError
         (["--bn", "/no/such.bif"], "--bn"),
         (["--town", "/no/such.json"], "--town"),
         (["--bootstrap", "0"], "--bootstrap"),
-        (["--driver", "human"], "--driver"),
-        (["--risk-driver", "dqn2"], "--risk-driver"),
-        (["--drive-runs", "0"], "--drive-runs"),
+        (["--risk-driver", "human"], "--risk-driver"),
+        (["--compare-runs", "0"], "--compare-runs"),
+        (["--runs", "5", "--compare-runs", "6"], "--compare-runs"),
         (["--checkpoint", "/no/such/controller.msgpack"], "--checkpoint"),
     ],
 )
@@ -92,16 +93,51 @@ def test_end_to_end_outputs_exist_and_parse(tmp_path):
         with Image.open(out / png) as im:
             assert im.size[0] > 300
     assert json.loads((out / "config.json").read_text())["runs"] == 2
-    # The chosen traversals were driven by both drivers, on every one of their runs.
+    # Every run was driven by the learned controller; its report is a view of those runs.
     driving = json.loads((out / "driving.json").read_text())
     chosen = set()
     for f in folds:
         cell = {a: f[a] for a in ("path", "day", "time")} | {f["experiment"]: f["predicted"]}
         chosen.add(f"{cell['path']} {cell['day']} {cell['time']}")
     assert set(driving["chosen"]) == chosen
-    assert driving["primary"] == "dqn" and set(driving["drivers"]) == {"dqn", "rule"}
-    for stats in driving["drivers"].values():
-        assert stats["runs"] == 2 * len(chosen)
-        assert 0 <= stats["timeouts"] <= stats["runs"]
-        assert 0 <= stats["runs_with_collision"] <= min(stats["collisions"], stats["runs"])
-    assert "zero collisions" in report
+    assert driving["primary"] == "dqn" and set(driving["drivers"]) == {"dqn"}
+    dqn = driving["drivers"]["dqn"]
+    label = {(r["path"], r["day"], r["time"]): r for r in rows}
+    in_chosen = [r for r in rows if f"{r['path']} {r['day']} {r['time']}" in chosen]
+    for stats, part in ((dqn["all_runs"], rows), (dqn["chosen_traversals"], in_chosen)):
+        assert stats["runs"] == 2 * len(part)
+        assert stats["collisions"] == sum(int(r["collisions"]) for r in part)
+        assert stats["runs_with_collision"] == sum(int(r["runs_with_collision"]) for r in part)
+        assert stats["timeouts"] == sum(int(r["stalled_runs"]) for r in part)
+    listed = {(x["path"], x["day"], x["time"]): x for x in dqn["collision_runs"]}
+    assert set(listed) == {k for k, r in label.items() if int(r["collisions"]) > 0}
+    for k, x in listed.items():
+        assert sum(x["collisions"]) == int(label[k]["collisions"])
+        assert len(x["runs"]) == int(label[k]["runs_with_collision"])
+    assert "zero collisions" in report and "crowdsim render" in report
+
+    # The table's runs are simulate_traversals' runs with the dqn driver and the same key ...
+    import jax
+
+    import crowdsim
+    from crowdsim.render import record_run
+    from crowdsim.rollout import run_key
+    from eval.drivers import make_driver
+    from eval.driving import subgrid
+
+    town = crowdsim.load_town()
+    grid = crowdsim.traversal_grid(town)
+    idx = np.array([grid.index("A", "Mon", "07:00"), grid.index("C", "Sat", "19:00")])
+    driver = make_driver("dqn")
+    direct = crowdsim.simulate_traversals(jax.random.key(0), town, subgrid(grid, idx), 2,
+                                          driver=driver, traversal_ids=idx)
+    for i, t in enumerate(idx):
+        r = rows[t]
+        assert int(r["collisions"]) == int(direct.collisions[i].sum())
+        assert float(r["duration_s"]) == pytest.approx(direct.duration_s[i].mean(), abs=1e-3)
+    # ... and a listed run collides when replayed, as often as listed.
+    if listed:
+        (path, day, time), x = next(iter(listed.items()))
+        key = run_key(jax.random.key(0), grid.index(path, day, time), x["runs"][0])
+        rec = record_run(key, town, path, day, time, driver=driver, every=15)
+        assert rec["collisions"] == x["collisions"][0] > 0
