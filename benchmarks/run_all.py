@@ -1,17 +1,17 @@
 """Every benchmark in one go: simulator, env, BN, trainer, controller decisions and the whole
 experiment. Not a test.
 
-Runs bench_sim, bench_env, bench_bn and bench_controller in this process (their ``run``
-functions), bench_train and ``python -m eval`` as subprocesses (timed, their output kept; a
-failure is recorded, not raised), then writes ``benchmarks/results.json`` (machine, jax,
-devices, date, load average, per benchmark: sizes, figures, baseline, ratio, targets met or
-missed) and ``benchmarks/results.md`` (the table), both atomically.
+Runs bench_sim, bench_env, bench_bn, bench_controller and bench_engine_driver in this process
+(their ``run`` functions), bench_train and ``python -m eval`` as subprocesses (timed, their
+output kept; a failure is recorded, not raised), then writes ``benchmarks/results.json``
+(machine, jax, devices, date, load average, per benchmark: sizes, figures, baseline, ratio,
+targets met or missed) and ``benchmarks/results.md`` (the table), both atomically.
 
 Sizes: the default finishes in about 10-15 minutes on a 2-core CPU; ``--quick`` in about 3;
 ``--full`` uses the full sizes (147 traversals x 100 runs, the experiment at 100 runs).
 
 Run: .venv/bin/python benchmarks/run_all.py [--quick | --full]
-     [--only sim env bn train controller eval]
+     [--only sim env bn train controller engine_driver eval]
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ SIZES = {
         "bn": {"steps": 1_000_000, "rows": 2_000, "sample": 50},
         "train": ["--iterations", "100"],
         "controller": {"batch": 1024, "repeats": 5},
+        "engine_driver": {"runs": 16, "repeats": 3},
         "eval": ["--runs", "1"],
     },
     "default": {
@@ -54,6 +55,7 @@ SIZES = {
         "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
         "train": ["--iterations", "200"],
         "controller": {"batch": 1024, "repeats": 20},
+        "engine_driver": {"runs": 64, "repeats": 10},
         "eval": ["--runs", "5"],
     },
     "full": {
@@ -62,10 +64,11 @@ SIZES = {
         "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
         "train": ["--iterations", "400"],
         "controller": {"batch": 1024, "repeats": 20},
+        "engine_driver": {"runs": 256, "repeats": 10},
         "eval": ["--runs", "100"],
     },
 }
-ORDER = ("sim", "env", "bn", "train", "controller", "eval")
+ORDER = ("sim", "env", "bn", "train", "controller", "engine_driver", "eval")
 
 
 def cpu_model() -> str:
@@ -181,6 +184,25 @@ def bench_controller(sizes: dict) -> list[dict]:
     }]
 
 
+def bench_engine_driver(sizes: dict) -> list[dict]:
+    import bench_engine_driver
+
+    d = bench_engine_driver.run(**sizes)
+    k = d["kernels"]
+    return [{
+        "name": "learned controller inside the engine (bench_engine_driver)",
+        "sizes": f"{', '.join(d['traversals'])} x {d['runs_per_traversal']} runs; kernels on "
+                 f"{k['batch']} runs, {k['pedestrian_slots']} pedestrian slots",
+        "figure": f"{d['learned']['decisions_per_s']:.4g} decisions/s inside the engine; "
+                  f"decisions {100 * k['decision_share']:.0f}% of an engine second",
+        "baseline": f"rule driver: {d['rule']['run_seconds_per_s']:.4g} run-seconds/s "
+                    f"(learned: {d['learned']['run_seconds_per_s']:.4g})",
+        "ratio": d["ratio_rule_over_learned"],
+        "targets": [],
+        "figures": d,
+    }]
+
+
 def _subprocess(cmd: list[str], timeout_s: float) -> dict:
     """Run `cmd` from the repository root; wall time, exit status and the end of its output."""
     env = dict(os.environ, RISKAWARE_JAX_CACHE="0")  # no compiled programs from earlier runs
@@ -261,7 +283,8 @@ def bench_eval(args: list[str]) -> list[dict]:
 
 
 BENCHES = {"sim": bench_sim, "env": bench_env, "bn": bench_bn, "train": bench_train,
-           "controller": bench_controller, "eval": bench_eval}
+           "controller": bench_controller, "engine_driver": bench_engine_driver,
+           "eval": bench_eval}
 
 
 def verdict(t: dict) -> str:
