@@ -192,8 +192,11 @@ def test_crowd_draw_does_not_depend_on_room_for_plants():
     roomy[8] = 60
     plant = np.full(len(maxima), -1, np.int32)
     small, big = _layout(town, dp, maxima, sim), _layout(town, dp, roomy, sim)
-    a = _draw(jax.random.key(3), small, 4, 5, plant, world, maxima)
-    b = _draw(jax.random.key(3), big, 4, 5, plant, world, maxima)
+
+    def draw(lay):  # jitted: op by op, the vmapped placement dispatches slowly
+        return jax.jit(lambda k, w: _draw(k, lay, 4, 5, plant, w, maxima))(jax.random.key(3), world)
+
+    a, b = draw(small), draw(big)
     keep = big.rank < maxima[big.group]
     assert len(big.group) == len(small.group) + 52 and not np.asarray(b.active)[~keep].any()
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):

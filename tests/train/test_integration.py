@@ -3,6 +3,7 @@
 import dataclasses
 import json
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,26 +13,41 @@ import crowdsim
 from train import evaluate as ev
 from train.config import TrainConfig
 from train.controller import Controller, load_controller, save_controller
-from train.dqn import make_train
+from train.run import run
+
+# A short run on the 3-way intersection: two chunks, a checkpoint after each, the shipped
+# recipe's exploration and action repeat on the paper's 3-layer grid. Its one compiled trainer is
+# shared by the two tests below (the uninterrupted run the command-line test resumes towards).
+RUN_CFG = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=32,
+                      buffer_size=64, learning_starts=16, batch_size=8, checkpoint_every_chunks=1,
+                      obs_subcell=False, obs_velocity=False)
 
 
-def test_trainer_and_evaluation_on_the_intersection(tmp_path, capsys, monkeypatch):
-    cfg = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=64,
-                      buffer_size=64, learning_starts=16, batch_size=8, obs_subcell=False,
-                      obs_velocity=False)
-    tr = make_train(cfg)
-    state, m = jax.jit(tr.run_chunk)(tr.init(jax.random.key(0)))
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """(final state batched over seeds, records) of RUN_CFG run without interruption."""
+    return run(RUN_CFG, tmp_path_factory.mktemp("full"), make_figure=False)
+
+
+def test_trainer_and_evaluation_on_the_intersection(full_run, tmp_path, capsys, monkeypatch):
+    cfg = RUN_CFG
+    state, records = full_run
     # Grids are stored as float16 and restored exactly enough; actions and flags are kept.
     assert state.replay.storage.obs.grid.dtype == jnp.float16
-    assert state.replay.storage.obs.grid.shape == (64, 3, 40, 30)
-    assert int(state.replay.size) == 64 and int(m.n_updates) == 64 // 2 - 16 // 2 + 1
+    assert state.replay.storage.obs.grid.shape == (cfg.num_seeds, 64, 3, 40, 30)
+    assert (np.asarray(state.replay.size) == 64).all()
+    # One update per iteration from the one that fills the buffer to learning_starts on.
+    per_chunk, first = cfg.iterations_per_chunk, cfg.learning_starts // cfg.num_envs
+    want = [(c + 1) * per_chunk - first + 1 for c in range(cfg.num_chunks)]
+    assert [r["updates"] for r in records] == [u for u in want for _ in range(cfg.num_seeds)]
     grid = np.asarray(state.obs.grid)
     np.testing.assert_allclose(grid.astype(np.float16).astype(np.float32), grid, rtol=1e-3,
                                atol=0.07)
-    assert np.isfinite(float(m.loss_sum))
+    assert all(np.isfinite(r["mean_loss"]) for r in records)
 
     path = tmp_path / "c.msgpack"
-    save_controller(path, "light", state.learner.params, {"n_actions": 4})
+    params0 = jax.tree.map(lambda x: x[0], state.learner.params)
+    save_controller(path, "light", params0, {"n_actions": 4})
     ctrl = load_controller(path)
     assert isinstance(ctrl, Controller)
     env, params = crowdsim.make("intersection-3way")
@@ -55,6 +71,23 @@ def test_trainer_and_evaluation_on_the_intersection(tmp_path, capsys, monkeypatc
             for k, v in res["intersection-3way"]["rule"].items()}  # NaN is written as null
     assert out["intersection-3way"]["rule"] == want
     assert "collision-free" in ev.table(res)
+
+
+def test_the_command_line_resumes_a_cut_run_with_its_saved_config(full_run, tmp_path, capsys):
+    """A run cut after one of two chunks, continued by ``python -m train --out RUN --resume``
+    (no other option: the config is the one saved in RUN), ends with the parameters of the
+    uninterrupted run; an option that changes the saved config is refused by name."""
+    from train.__main__ import main
+
+    full, _ = full_run
+    run(RUN_CFG, tmp_path / "cut", max_chunks=1, make_figure=False)
+    assert main(["--out", str(tmp_path / "cut"), "--resume", "--gamma", "0.5"]) == 2
+    assert "gamma" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "cut"), "--resume", "--config", "x.json"]) == 2
+    assert "--config" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "cut"), "--resume"]) == 0
+    ctrl = load_controller(tmp_path / "cut" / "controller.msgpack")
+    chex.assert_trees_all_equal(ctrl.params, jax.tree.map(lambda x: x[0], full.learner.params))
 
 
 def test_controller_action_repeat_meta_and_evaluation(tmp_path):
@@ -97,11 +130,12 @@ def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
     otherwise)."""
     from crowdsim.observation import ObsConfig
     from eval.drivers import make_dqn_driver
-    from train.run import run
 
+    # One seed, one frame per decision and no guide: the grid is what is tested here, and each
+    # frame held in a decision is one more env step to compile, in training and evaluation.
     cfg = TrainConfig(network="light", num_envs=2, total_steps=32, chunk_steps=32,
                       buffer_size=32, learning_starts=16, batch_size=8, obs_subcell=True,
-                      obs_velocity=False)
+                      obs_velocity=False, num_seeds=1, action_repeat=1, guide_prob=0.0)
     state, _ = run(cfg, tmp_path / "run", make_figure=False)
     assert state.replay.storage.obs.grid.shape[-3:] == (5, 40, 30)
     ctrl = load_controller(tmp_path / "run" / "controller.msgpack")

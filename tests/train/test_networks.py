@@ -108,22 +108,32 @@ def test_small_q_from_cells_equals_the_network_on_the_grid():
     env, params = crowdsim.make("intersection-3way", obs=config)
     keys = jax.random.split(jax.random.key(7), 64)
     _, st = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
-    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    for i in range(180):
-        action = jax.random.randint(jax.random.fold_in(jax.random.key(8), i), (64,), 1, 4)
-        _, st, *_ = step(keys, st, action, params)
+    v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    @jax.jit
+    def drive(st):
+        """180 random non-braking frames in one scan (no observation is built on the way)."""
+        def frame(st, i):
+            action = jax.random.randint(jax.random.fold_in(jax.random.key(8), i), (64,), 1, 4)
+            return v_step(keys, st, action, params)[1], None
+
+        return jax.lax.scan(frame, st, jnp.arange(180))[0]
+
+    st = drive(st)
     vp = params.sim.vehicle
     fp = footprint_mask(config, vp.length_m, vp.width_m)
     net, p = _small_and_params()
     route = params.route
 
+    @jax.jit
     def grids_of(cars, peds):
         return jax.vmap(lambda c, q: observe(c, q, config, fp, route))(cars, peds)
 
     grids = grids_of(st.car, st.peds)
     assert int(jnp.sum(grids.grid[:, 1] != 0)) > 30  # pedestrians in view
     assert int(jnp.min(jnp.sum(grids.grid[:, -1], axis=(1, 2)))) >= 20  # the path ahead
-    dense = np.asarray(jax.jit(net.apply)(p, grids))
+    apply = jax.jit(net.apply)
+    dense = np.asarray(apply(p, grids))
 
     @jax.jit
     def fused(cars, peds):
@@ -137,6 +147,6 @@ def test_small_q_from_cells_equals_the_network_on_the_grid():
     np.testing.assert_allclose(got, dense, rtol=1e-5, atol=1e-5)
     # With nobody about, both are the background's Q-values (and differ from the above).
     empty = st.peds.replace(active=jnp.zeros_like(st.peds.active))
-    e_dense = np.asarray(net.apply(p, grids_of(st.car, empty)))
+    e_dense = np.asarray(apply(p, grids_of(st.car, empty)))
     np.testing.assert_allclose(np.asarray(fused(st.car, empty)), e_dense, rtol=1e-5, atol=1e-5)
     assert not np.allclose(e_dense, dense)

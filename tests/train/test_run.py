@@ -71,26 +71,6 @@ def test_config_overrides_and_file(tmp_path):
         load_config(None, {"double": "maybe"})
 
 
-def test_the_command_line_resumes_a_cut_run_with_its_saved_config(tmp_path, capsys):
-    """A run cut after one of two chunks, continued by ``python -m train --out RUN --resume``
-    (no other option: the config is the one saved in RUN), ends with the parameters of the
-    uninterrupted run; an option that changes the saved config is refused by name."""
-    from train.__main__ import main
-
-    cfg = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=32,
-                      buffer_size=64, learning_starts=16, batch_size=8, checkpoint_every_chunks=1,
-                      obs_subcell=False, obs_velocity=False)
-    full, _ = run(cfg, tmp_path / "full", make_figure=False)
-    run(cfg, tmp_path / "cut", max_chunks=1, make_figure=False)
-    assert main(["--out", str(tmp_path / "cut"), "--resume", "--gamma", "0.5"]) == 2
-    assert "gamma" in capsys.readouterr().err
-    assert main(["--out", str(tmp_path / "cut"), "--resume", "--config", "x.json"]) == 2
-    assert "--config" in capsys.readouterr().err
-    assert main(["--out", str(tmp_path / "cut"), "--resume"]) == 0
-    ctrl = load_controller(tmp_path / "cut" / "controller.msgpack")
-    chex.assert_trees_all_equal(ctrl.params, jax.tree.map(lambda x: x[0], full.learner.params))
-
-
 def test_the_recipe_files_load_and_the_shipped_one_is_the_default():
     """train/configs/shipped.json names every field and equals TrainConfig(); the paper's
     recipe has the published network and hyper-parameters; both round-trip through JSON."""
