@@ -10,6 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -22,10 +24,15 @@ def _to_saveable(tree):
 
 
 def _from_saved(saved, template):
-    return jax.tree.map(
-        lambda s, t: jax.random.wrap_key_data(s, impl=jax.random.key_impl(t)) if _is_key(t) else s,
-        saved, template,
-    )
+    """The restored leaves as a fresh state's: keys re-wrapped, and every array uncommitted to
+    a device (orbax commits what it restores, and jit compiles a committed argument into a
+    different program, so a resumed run would compile its training chunk again)."""
+
+    def leaf(s, t):
+        s = jnp.asarray(np.asarray(s))
+        return jax.random.wrap_key_data(s, impl=jax.random.key_impl(t)) if _is_key(t) else s
+
+    return jax.tree.map(leaf, saved, template)
 
 
 class Checkpointer:
