@@ -190,8 +190,15 @@ def layer_scale(n_layers: int):
                      + [1.0] * (n_layers - 3), jnp.float32)
 
 
+# Up to this many pedestrian slots the fused patch layer gathers each pedestrian's kernel rows
+# (cost ~ slots); above it, it scatters into im2col rows and multiplies (cost ~ grid cells).
+# On a 2-core CPU at batch 1024 the two cross between 64 and 96 slots (gather 9 ms at 32 slots,
+# 51 ms at 192; im2col 22-29 ms at any number).
+GATHER_MAX_SLOTS = 64
+
+
 def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, background,
-                       n_rows: int, n_cols: int, path_cell=None):
+                       n_rows: int, n_cols: int, path_cell=None, method: str = "auto"):
     """f32[n_actions]: :class:`SmallQNetwork`'s Q-values for one ego, from what each pedestrian
     (and the path) writes into its grid instead of the grid (equal to ``network.apply(params,
     obs)`` up to float summation order).
@@ -202,18 +209,21 @@ def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, back
     (:func:`crowdsim.observation.path_cells`, the last layer) or None without it. The patch
     layer is linear in the grid: that of the background (a constant) plus that of what the
     pedestrians and the path add to it (layer 0 adds only where the background is 0: a
-    pedestrian on the ego footprint writes the 1 already there). What they add is written
-    straight into the patch layer's im2col rows (one row of PATCH x PATCH x L values per
-    patch) by one scatter of P rows, then multiplied by the kernel: no grid is built, and no
-    per-pedestrian gather of kernel rows (which costs XLA on the CPU more than the matmul).
+    pedestrian on the ego footprint writes the 1 already there). `method` says how that part
+    is computed, both exactly: "gather" (each pedestrian's kernel rows, scatter-added to its
+    patch), "im2col" (what they add written into the patch layer's im2col rows, then one
+    matmul with the kernel) or "auto" (gather up to ``GATHER_MAX_SLOTS`` slots, the cheaper).
     """
+    if method not in ("auto", "gather", "im2col"):
+        raise ValueError(f"method: expected 'auto', 'gather' or 'im2col' (got {method!r})")
+    if method == "auto":
+        method = "gather" if cell.shape[0] <= GATHER_MAX_SLOTS else "im2col"
     p = params["params"]
     bg = jnp.asarray(background)
     n_layers = bg.shape[0]
     f = network.patch_filters
     n_pc = (n_cols + 2) // PATCH  # patch columns of the grid padded by one column each side
     n_patch = n_rows // PATCH * n_pc
-    width = n_patch * PATCH * PATCH  # im2col slots; `width` itself: nothing written
     kernel = p["patch_kernel"].reshape(n_layers, PATCH, PATCH, f)
     scale = layer_scale(n_layers)
     base = jnp.pad(bg.reshape(1, n_layers, n_rows, n_cols) * scale[:, None, None],
@@ -221,28 +231,58 @@ def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, back
     base = base.reshape(1, n_layers, n_rows // PATCH, PATCH, n_pc, PATCH)
     base = jnp.einsum("blhpwq,lpqf->bhwf", base, kernel)[0].reshape(n_patch, f)
 
-    def slot(cells):
-        """i32[K]: the im2col slot (patch, row and column within it) of flat grid cells."""
-        inside = cells < n_rows * n_cols
-        row, col = cells // n_cols, cells % n_cols + 1  # the padded column
-        at = ((row // PATCH) * n_pc + col // PATCH) * PATCH * PATCH + (
-            (row % PATCH) * PATCH + col % PATCH)
-        return jnp.where(inside, at, width)
-
     n_ped = values.shape[0]
     safe = jnp.where(cell < n_rows * n_cols, cell, 0)
     delta = values.at[0].set(1.0 - bg[0][safe]) * scale[:n_ped, None]  # layer 0 over the base
-    added = jnp.zeros((width, n_layers), jnp.float32)
-    added = added.at[slot(cell), :n_ped].add(delta.T, mode="drop")
+    writes = [(cell, delta, slice(0, n_ped))]
     if path_cell is not None:
-        added = added.at[slot(path_cell), n_ped].add(scale[n_ped], mode="drop")
-    rows = added.reshape(n_patch, PATCH * PATCH * n_layers)  # (row, column, layer) per patch
-    weights = kernel.transpose(1, 2, 0, 3).reshape(PATCH * PATCH * n_layers, f)
-    patches = base + rows @ weights + p["patch_bias"]
+        ones = jnp.full((1, path_cell.shape[0]), scale[n_ped], jnp.float32)
+        writes.append((path_cell, ones, slice(n_ped, n_ped + 1)))
+    added = _gather_patches if method == "gather" else _im2col_patches
+    patches = base + added(kernel, writes, n_rows, n_cols) + p["patch_bias"]
     patches = patches.reshape(1, n_rows // PATCH, n_pc, f)
     speed = jnp.asarray(speed, jnp.float32).reshape(1, 1) / SPEED_SCALE_MPS
     head = SmallHead(network.n_actions, network.filters, network.hidden)
     return head.apply({"params": p["head"]}, patches, speed)[0]
+
+
+def _cell_parts(cells, n_rows: int, n_cols: int):
+    """(inside bool[K], patch i32[K], row and column within the patch i32[K]) of flat cells of
+    the grid, the columns padded by one on each side."""
+    inside = cells < n_rows * n_cols
+    safe = jnp.where(inside, cells, 0)
+    row, col = safe // n_cols, safe % n_cols + 1
+    patch = (row // PATCH) * ((n_cols + 2) // PATCH) + col // PATCH
+    return inside, patch, row % PATCH, col % PATCH
+
+
+def _gather_patches(kernel, writes, n_rows: int, n_cols: int):
+    """f32[patches, F]: the patch layer of what `writes` add ((cells i32[K], delta f32[l, K],
+    layers) each), by each written cell's kernel rows scatter-added to its patch."""
+    n_patch = n_rows // PATCH * ((n_cols + 2) // PATCH)
+    out = jnp.zeros((n_patch, kernel.shape[-1]), jnp.float32)
+    for cells, delta, layers in writes:
+        inside, patch, r, c = _cell_parts(cells, n_rows, n_cols)
+        rows_k = kernel[layers][:, r, c, :]  # f32[l, K, F]
+        contrib = jnp.einsum("lk,lkf->kf", jnp.where(inside[None, :], delta, 0.0), rows_k)
+        out = out.at[jnp.where(inside, patch, n_patch)].add(contrib, mode="drop")
+    return out
+
+
+def _im2col_patches(kernel, writes, n_rows: int, n_cols: int):
+    """:func:`_gather_patches` by one scatter of what `writes` add into the patch layer's
+    im2col rows (PATCH x PATCH x L values per patch), then one matmul with the kernel: no
+    per-cell gather of kernel rows, which XLA's CPU backend does slowly."""
+    n_layers, f = kernel.shape[0], kernel.shape[-1]
+    n_patch = n_rows // PATCH * ((n_cols + 2) // PATCH)
+    width = n_patch * PATCH * PATCH
+    rows = jnp.zeros((width, n_layers), jnp.float32)
+    for cells, delta, layers in writes:
+        inside, patch, r, c = _cell_parts(cells, n_rows, n_cols)
+        at = jnp.where(inside, (patch * PATCH + r) * PATCH + c, width)
+        rows = rows.at[at, layers].add(delta.T, mode="drop")
+    weights = kernel.transpose(1, 2, 0, 3).reshape(PATCH * PATCH * n_layers, f)
+    return rows.reshape(n_patch, PATCH * PATCH * n_layers) @ weights
 
 
 NETWORKS = {"paper": PaperQNetwork, "light": LightQNetwork, "small": SmallQNetwork}

@@ -1,5 +1,7 @@
 """Q-networks: the im2col convolution and pooling equal XLA's; output shapes."""
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -135,18 +137,23 @@ def test_small_q_from_cells_equals_the_network_on_the_grid():
     apply = jax.jit(net.apply)
     dense = np.asarray(apply(p, grids))
 
-    @jax.jit
-    def fused(cars, peds):
+    @functools.partial(jax.jit, static_argnames="method")
+    def fused(cars, peds, method):
         def one(car, ped):
             cell, values, path_cell = observe_cells(car, ped, config, route)
             return small_q_from_cells(net, p, cell, values, car.speed, background(config, fp),
-                                      config.n_rows, config.n_cols, path_cell)
+                                      config.n_rows, config.n_cols, path_cell, method=method)
         return jax.vmap(one)(cars, peds)
 
-    got = np.asarray(fused(st.car, st.peds))
-    np.testing.assert_allclose(got, dense, rtol=1e-5, atol=1e-5)
-    # With nobody about, both are the background's Q-values (and differ from the above).
     empty = st.peds.replace(active=jnp.zeros_like(st.peds.active))
     e_dense = np.asarray(apply(p, grids_of(st.car, empty)))
-    np.testing.assert_allclose(np.asarray(fused(st.car, empty)), e_dense, rtol=1e-5, atol=1e-5)
     assert not np.allclose(e_dense, dense)
+    for method in ("gather", "im2col"):  # both ways of the patch layer
+        got = np.asarray(fused(st.car, st.peds, method))
+        np.testing.assert_allclose(got, dense, rtol=1e-5, atol=1e-5)
+        # With nobody about, both are the background's Q-values (and differ from the above).
+        np.testing.assert_allclose(np.asarray(fused(st.car, empty, method)), e_dense,
+                                   rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="method"):
+        small_q_from_cells(net, p, jnp.zeros(3, jnp.int32), jnp.zeros((7, 3)), 0.0,
+                           background(config, fp), config.n_rows, config.n_cols, method="x")
