@@ -9,7 +9,8 @@ three leave-one-out decisions (which path, day, time)::
     result.accuracy   # {"path" | "day" | "time": {"accuracy", "ci_low", "ci_high", "folds"}}
 
 ``result`` is an :class:`eval.experiment.ExperimentResult` (per-run risk, folds, how the
-driver drove: collisions over all runs and the chosen traversals, the colliding runs, ...); :func:`eval.report.write_outputs`
-and :func:`eval.report.write_report` write it to a folder. ``python -m eval online``: offline
-against online re-planning at a fork (:mod:`eval.online_experiment`).
+driver drove: collisions over all runs and the chosen traversals, the colliding runs, ...);
+:func:`eval.report.write_outputs` and :func:`eval.report.write_report` write it to a folder.
+``python -m eval online``: offline against online re-planning at a fork
+(:mod:`eval.online_experiment`).
 """
