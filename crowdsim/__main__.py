@@ -1,7 +1,8 @@
 """Command line: ``python -m crowdsim simulate|render``.
 
 simulate: Monte Carlo runs of one or more traversals, with a printed summary.
-render:   the town map (PNG) and an animated traversal (GIF).
+render:   the town map (PNG) and one Monte Carlo run replayed as an animation (GIF): run R of
+          a traversal with --seed S is run R of `simulate --seed S` and `python -m eval --seed S`.
 """
 
 from __future__ import annotations
