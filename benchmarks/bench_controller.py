@@ -21,10 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -32,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from common import machine, median_time  # noqa: E402
 
 TARGET = 50_000
 
@@ -49,16 +47,6 @@ def batch_of_states(n: int, frames: int, grid_config, seed: int = 0):
         action = jax.random.randint(jax.random.fold_in(jax.random.key(seed + 1), i), (n,), 1, 4)
         _, state, *_ = step(keys, state, action, params)
     return state.car, state.peds, params.sim.vehicle
-
-
-def _time(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def run(batch: int = 1024, frames: int = 150, repeats: int = 20, controller=None) -> dict:
@@ -80,8 +68,8 @@ def run(batch: int = 1024, frames: int = 150, repeats: int = 20, controller=None
         return jax.vmap(lambda c, p: ctrl.act_among(c, p, footprint))(cars, peds)
 
     same = float(np.mean(np.asarray(baseline(cars, peds)) == np.asarray(engine(cars, peds))))
-    t_base = _time(baseline, cars, peds, repeats=repeats)
-    t_engine = _time(engine, cars, peds, repeats=repeats)
+    t_base = median_time(baseline, cars, peds, repeats=repeats)
+    t_engine = median_time(engine, cars, peds, repeats=repeats)
     grids = jax.vmap(lambda c, p: observe(c, p, config, footprint))(cars, peds)
     in_roi = float(jnp.mean(jnp.sum(grids.grid[:, 1] != 0, axis=(1, 2))))
     return {
@@ -94,10 +82,7 @@ def run(batch: int = 1024, frames: int = 150, repeats: int = 20, controller=None
         "same_actions": same,
         "target_decisions_per_s": TARGET,
         "target_met": batch / t_engine >= TARGET,
-        "machine": {"python": platform.python_version(), "jax": jax.__version__,
-                    "cpu": platform.processor() or platform.machine(),
-                    "cores": os.cpu_count(), "devices": [str(d) for d in jax.devices()],
-                    "load_average": list(os.getloadavg())},
+        "machine": machine(),
     }
 
 

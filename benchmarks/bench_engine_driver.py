@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -38,19 +36,9 @@ use_all_cpu_cores()  # before JAX starts: one host device per core, as python -m
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+from common import machine, median_time  # noqa: E402
 
 TRAVERSALS = ("A Fri 17:00", "B Fri 17:00", "C Fri 17:00")
-
-
-def _median_time(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def engine_throughput(town, grid, runs: int, driver) -> dict:
@@ -87,8 +75,8 @@ def kernel_times(town, label: str, batch: int, repeats: int, driver) -> dict:
     carry = jax.vmap(rollout.start_carry)(car, peds)
     decide = jax.jit(jax.vmap(lambda c, p, r: driver(DriverInput(car=c, route=r, peds=p))))
     frame = jax.jit(jax.vmap(lambda c, a, s: rollout.frame_step_with_action(c, a, s, config)))
-    t_decision = _median_time(decide, car, peds, scene.route, repeats=repeats)
-    t_frame = _median_time(frame, carry, jnp.zeros(batch, jnp.int32), scene, repeats=repeats)
+    t_decision = median_time(decide, car, peds, scene.route, repeats=repeats)
+    t_frame = median_time(frame, carry, jnp.zeros(batch, jnp.int32), scene, repeats=repeats)
     hold = driver.frames_per_decision
     per_second = (config.fps // hold) * t_decision + config.fps * t_frame
     return {"batch": batch, "pedestrian_slots": slots, "decision_s": t_decision,
@@ -118,10 +106,7 @@ def run(runs: int = 256, traversals=TRAVERSALS, batch: int = 512, repeats: int =
         "learned": learned, "rule": baseline,
         "ratio_rule_over_learned": baseline["run_seconds_per_s"] / learned["run_seconds_per_s"],
         "kernels": kernels,
-        "machine": {"python": platform.python_version(), "jax": jax.__version__,
-                    "cpu": platform.processor() or platform.machine(),
-                    "cores": os.cpu_count(), "devices": [str(d) for d in jax.devices()],
-                    "load_average": list(os.getloadavg())},
+        "machine": machine(),
     }
 
 

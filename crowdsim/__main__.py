@@ -93,13 +93,12 @@ def _render_driver(args):
     project's other packages)."""
     if args.driver == "rule":
         return None
-    from eval.drivers import make_dqn_driver, resolve_checkpoint
+    from eval.drivers import make_dqn_driver
 
     try:
-        resolve_checkpoint(args.checkpoint)
-    except ValueError as e:
+        return make_dqn_driver(args.checkpoint)
+    except ValueError as e:  # names --checkpoint
         _fail(str(e))
-    return make_dqn_driver(args.checkpoint)
 
 
 def _render(args) -> None:
