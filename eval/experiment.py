@@ -150,11 +150,11 @@ def run_experiment(
     )
 
 
-def _run_risk(s, idx, *, night, weekday, weather, table, loss) -> np.ndarray:
-    """f32[T, R] dollars of the runs of simulation `s`, whose traversals are `idx` of the grid."""
+def _run_risk(s, *, night, weekday, weather, table, loss) -> np.ndarray:
+    """f32[T, R] dollars of the runs of simulation `s` of the whole grid (its first R runs)."""
     n = s.collisions.shape[1]
-    return np.asarray(per_run_risk(s.near_counts, s.valid, night[idx], weekday[idx],
-                                   weather[idx, :n], table, loss))
+    return np.asarray(per_run_risk(s.near_counts, s.valid, night, weekday, weather[:, :n],
+                                   table, loss))
 
 
 def drive_decisions(config, key, town, demand, sim, run_risk, folds, risk_of, say,
@@ -177,7 +177,7 @@ def drive_decisions(config, key, town, demand, sim, run_risk, folds, risk_of, sa
                 key, town, grid, n, demand=demand, driver=make_driver(other, config.checkpoint),
                 chunk_size=config.chunk_size, progress=lambda d, t: say(f"compare ({other})", d, t),
             )
-        other_risk = risk_of(s, np.arange(len(grid)))
+        other_risk = risk_of(s)
         comparison = compare_decisions({config.risk_driver: run_risk[:, :n], other: other_risk},
                                        shape)
         comparison["runs"] = n
