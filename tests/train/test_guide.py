@@ -59,22 +59,3 @@ def test_guide_runs_batched_in_the_trainer_config():
     _, st = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 5), params)
     a = np.asarray(jax.jit(jax.vmap(env_guide, (0, None)))(st, params))
     assert a.shape == (5,) and ((a >= 0) & (a < 4)).all()
-
-
-def test_the_trainer_explores_with_the_guide_of_its_config():
-    """Epsilon 1 and guide_prob 1: every action played is the guide's (with the config's
-    gap and prediction) in the pre-step state."""
-    from train.config import TrainConfig
-    from train.dqn import make_env, make_train
-
-    base = dict(num_envs=3, total_steps=3, chunk_steps=3, network="light", buffer_size=16,
-                learning_starts=16, batch_size=4, action_repeat=3, eps_start=1.0, eps_end=1.0,
-                guide_gap_m=2.5, guide_predict_s=0.75, guide_prob=1.0)
-    g = GuideParams(gap_m=2.5, predict_s=0.75)
-    tr = make_train(TrainConfig(**base))
-    state = jax.jit(tr.init)(jax.random.key(3))
-    env, params = make_env(TrainConfig(**base))
-    guide = jax.jit(jax.vmap(lambda s, p: env_guide(s, p, g), (0, None)))
-    expect = np.asarray(guide(state.env_state, params))
-    after, _ = jax.jit(tr.run_chunk)(state)
-    np.testing.assert_array_equal(np.asarray(after.replay.storage.action[:3]), expect)

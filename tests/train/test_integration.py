@@ -16,11 +16,14 @@ from train.controller import Controller, load_controller, save_controller
 from train.run import run
 
 # A short run on the 3-way intersection: two chunks, a checkpoint after each, the shipped
-# recipe's exploration and action repeat on the paper's 3-layer grid. Its one compiled trainer is
-# shared by the two tests below (the uninterrupted run the command-line test resumes towards).
+# recipe's action repeat on the paper's 3-layer grid. Every exploratory action is the guide's,
+# with a gap and a prediction other than the defaults (epsilon is 1 at the start, as shipped).
+# Its one compiled trainer is shared by the three tests below (the command-line test resumes
+# towards this uninterrupted run; the guide test reads its first actions).
 RUN_CFG = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=32,
                       buffer_size=64, learning_starts=16, batch_size=8, checkpoint_every_chunks=1,
-                      obs_subcell=False, obs_velocity=False)
+                      obs_subcell=False, obs_velocity=False, guide_prob=1.0, guide_gap_m=2.5,
+                      guide_predict_s=0.75)
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +93,25 @@ def test_the_command_line_resumes_a_cut_run_with_its_saved_config(full_run, tmp_
     chex.assert_trees_all_equal(ctrl.params, jax.tree.map(lambda x: x[0], full.learner.params))
 
 
+def test_the_trainer_explores_with_the_guide_of_its_config(full_run):
+    """Epsilon 1 at the first iteration and guide_prob 1: every action of the first iteration
+    is the guide's (with the config's gap and prediction) in the initial state."""
+    from train.dqn import make_env
+    from train.guide import GuideParams, env_guide
+    from train.run import _compiled
+
+    state, _ = full_run
+    assert RUN_CFG.eps_start == 1.0 and RUN_CFG.guide_prob == 1.0
+    _, init, _ = _compiled(RUN_CFG, None, None)  # the run's own init, batched over seeds
+    first = init(jax.random.split(jax.random.key(RUN_CFG.seed), RUN_CFG.num_seeds))
+    _, params = make_env(RUN_CFG)
+    g = GuideParams(gap_m=2.5, predict_s=0.75)
+    guide = jax.jit(jax.vmap(jax.vmap(lambda s: env_guide(s, params, g))))
+    expect = np.asarray(guide(first.env_state))  # [seeds, envs]
+    played = np.asarray(state.replay.storage.action[:, :RUN_CFG.num_envs])  # first iteration
+    np.testing.assert_array_equal(played, expect)
+
+
 def test_controller_action_repeat_meta_and_evaluation(tmp_path):
     """action_repeat is read from the controller's JSON (1 when absent) and the evaluation holds
     each decision for that many frames."""
@@ -125,38 +147,49 @@ def test_controller_action_repeat_meta_and_evaluation(tmp_path):
 
 
 def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
-    """obs_subcell trains on the 5-layer grid; the exported controller knows it, and the
-    intersection evaluation and the town driver build that grid for it (the 3-layer one
-    otherwise)."""
+    """obs_subcell trains on the 5-layer grid (7 with obs_velocity); the exported controller
+    knows it, and the intersection evaluation and the town driver build that grid for it (the
+    3-layer one otherwise)."""
     from crowdsim.observation import ObsConfig
     from eval.drivers import make_dqn_driver
+    from train.dqn import make_train
+    from train.networks import make_network
 
     # One seed, one frame per decision and no guide: the grid is what is tested here, and each
     # frame held in a decision is one more env step to compile, in training and evaluation.
     cfg = TrainConfig(network="light", num_envs=2, total_steps=32, chunk_steps=32,
                       buffer_size=32, learning_starts=16, batch_size=8, obs_subcell=True,
                       obs_velocity=False, num_seeds=1, action_repeat=1, guide_prob=0.0)
-    state, _ = run(cfg, tmp_path / "run", make_figure=False)
-    assert state.replay.storage.obs.grid.shape[-3:] == (5, 40, 30)
-    ctrl = load_controller(tmp_path / "run" / "controller.msgpack")
+    # The sub-cell grid alone: the trainer's state (its shapes, traced, nothing compiled) and
+    # a controller whose meta is what a run of this config records.
+    shapes = jax.eval_shape(make_train(cfg).init, jax.random.key(0))
+    assert shapes.replay.storage.obs.grid.shape[-3:] == (5, 40, 30)
+    assert shapes.obs.grid.shape[-3:] == (5, 40, 30)
+    one_obs = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), shapes.obs)
+    save_controller(tmp_path / "c5.msgpack", "light",
+                    make_network("light", 4).init(jax.random.key(0), one_obs),
+                    {"n_actions": 4, "grid_shape": list(one_obs.grid.shape),
+                     "config": cfg.to_dict()})
+    ctrl = load_controller(tmp_path / "c5.msgpack")
     assert ctrl.meta["grid_shape"] == [5, 40, 30] and ctrl.grid_config == ObsConfig(subcell=True)
-    env, params = crowdsim.make("intersection-3way")  # the default, 3-layer params
-    assert params.obs.n_layers == 3
-    res = ev.evaluate_controller(ctrl, env, params, jax.random.key(0), episodes=2)
-    assert res.n_episodes == 2
-    assert make_dqn_driver(tmp_path / "run").obs_config == ObsConfig(subcell=True)
+    assert make_dqn_driver(tmp_path / "c5.msgpack").obs_config == ObsConfig(subcell=True)
     shipped = load_controller()  # the town driver builds the grid the shipped one records
     assert make_dqn_driver().obs_config.shape == tuple(shipped.meta["grid_shape"])
     with pytest.raises(ValueError, match="grid_shape"):
         _ = Controller("light", ctrl.params, {"grid_shape": [4, 40, 30]}).grid_config
-    # With the velocity layers too: 7 layers, read from the training config.
+    # With the velocity layers too, trained and exported by a run: 7 layers, read from the
+    # training config.
     cfg7 = dataclasses.replace(cfg, obs_velocity=True)
-    run(cfg7, tmp_path / "run7", make_figure=False)
+    state, _ = run(cfg7, tmp_path / "run7", make_figure=False)
+    assert state.replay.storage.obs.grid.shape[-3:] == (7, 40, 30)
     ctrl7 = load_controller(tmp_path / "run7" / "controller.msgpack")
     want = ObsConfig(subcell=True, velocity=True)
     assert ctrl7.meta["grid_shape"] == [7, 40, 30] and ctrl7.grid_config == want
     assert make_dqn_driver(tmp_path / "run7").obs_config == want
-    assert ev.evaluate_controller(ctrl7, env, params, jax.random.key(0), episodes=2).n_episodes == 2
+    env, params = crowdsim.make("intersection-3way")  # the default, 3-layer params
+    assert params.obs.n_layers == 3
+    res = ev.evaluate_controller(ctrl7, env, params, jax.random.key(0), episodes=2)
+    assert res.n_episodes == 2
     with pytest.raises(ValueError, match="grid_shape .*obs_velocity=True"):
         _ = Controller("light", ctrl7.params, {
             "grid_shape": [5, 40, 30],
