@@ -451,12 +451,19 @@ def _outputs(lanes: _Lane, config: SimConfig) -> dict:
     return jax.vmap(lambda lane: _lane_outputs(lane, config))(lanes)
 
 
+@jax.jit
+def _take_lanes(lanes: _Lane, idx) -> _Lane:
+    """The lanes at `idx` (i32[K]) of a batch, as one compiled gather per batch shape."""
+    return jax.tree.map(lambda x: x[idx], lanes)
+
+
 def _pad_slots(lanes: _Lane, n_slots: int) -> _Lane:
-    """Pad the pedestrian axis of a batch of lanes to `n_slots` with inactive slots."""
+    """Pad the pedestrian axis of a batch of lanes (NumPy arrays, on the host) to `n_slots`
+    with inactive slots."""
     extra = n_slots - lanes.carry.touching.shape[1]
 
     def pad(x):
-        return jnp.pad(x, [(0, 0), (0, extra)] + [(0, 0)] * (x.ndim - 2))
+        return np.pad(x, [(0, 0), (0, extra)] + [(0, 0)] * (x.ndim - 2))
 
     carry = lanes.carry.replace(
         peds=jax.tree.map(pad, lanes.carry.peds), touching=pad(lanes.carry.touching)
@@ -526,11 +533,14 @@ def run_key(key, traversal: int, run: int):
     return jax.random.fold_in(jax.random.fold_in(key, jnp.uint32(traversal)), jnp.uint32(run))
 
 
+@jax.jit
+def _run_keys(key, traversal, run):
+    return jax.vmap(lambda t, r: run_key(key, t, r))(traversal, run)
+
+
 def run_keys(key, traversal: np.ndarray, run: np.ndarray):
     """Per-run keys: fold_in(fold_in(key, traversal), run), independent of chunking. key[N]."""
-    return jax.vmap(lambda t, r: run_key(key, t, r))(
-        jnp.asarray(traversal, jnp.uint32), jnp.asarray(run, jnp.uint32)
-    )
+    return _run_keys(key, jnp.asarray(traversal, jnp.uint32), jnp.asarray(run, jnp.uint32))
 
 
 def _padded(idx: np.ndarray, size: int) -> np.ndarray:
@@ -638,8 +648,10 @@ def simulate_traversals(
         lanes = start(*args(_padded(idx, size)))
         store(idx, _outputs(lanes, config))
         live = np.flatnonzero(np.asarray(lanes.live)[: len(idx)])
-        if len(live):
-            stragglers.append((idx[live], jax.tree.map(lambda x, k=live: x[k], lanes)))
+        if len(live):  # at most keep_running: one gather of that many lanes, to the host
+            taken = jax.device_get(_take_lanes(lanes, jnp.asarray(_padded(live, keep_running))))
+            n_live = len(live)
+            stragglers.append((idx[live], jax.tree.map(lambda x, n=n_live: x[:n], taken)))
         done += len(idx) - len(live)
         if progress is not None:
             progress(done, total)
@@ -647,11 +659,11 @@ def simulate_traversals(
         n_slots = max(s.carry.touching.shape[1] for _, s in stragglers)
         idx = np.concatenate([i for i, _ in stragglers])
         lanes = jax.tree.map(
-            lambda *xs: jnp.concatenate(xs), *[_pad_slots(s, n_slots) for _, s in stragglers]
+            lambda *xs: np.concatenate(xs), *[_pad_slots(s, n_slots) for _, s in stragglers]
         )
         width = quantum * -(-len(idx) // quantum)
-        pick = jnp.asarray(_padded(np.arange(len(idx)), width))
-        lanes = jax.tree.map(lambda x: place(x[pick]), lanes)
+        pick = _padded(np.arange(len(idx)), width)
+        lanes = jax.tree.map(lambda x: place(jnp.asarray(x[pick])), lanes)
         lanes = _compiled_finish(driver, config)(lanes, world)
         store(idx, _outputs(lanes, config))
         if progress is not None:
