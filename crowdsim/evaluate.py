@@ -3,6 +3,9 @@
 A policy is a function ``policy(key, obs, state, params) -> i32[]`` of one env (it is vmapped
 over the episodes). A learned controller looks at ``obs`` only; the rule-based baseline reads the
 true car, route and pedestrians from ``state`` and ``params`` (privileged, like the paper's).
+A policy may also be a callable pytree (a ``flax.struct`` dataclass, say): its array leaves are
+then arguments of the compiled program, not constants in it, so policies that differ only in
+those arrays (networks of one architecture with other weights) share one compilation.
 
 :func:`evaluate` runs the N episodes side by side: every env starts from its own key and steps
 (with auto-reset) for ``max_steps_in_episode`` steps, by when every first episode has ended;
@@ -23,6 +26,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from crowdsim.driver import DriverInput, RuleDriverParams, make_rule_based_driver
 from crowdsim.scenarios import SCENARIOS, EnvParams
@@ -67,14 +71,21 @@ def random_policy(n_actions: int = 4) -> Policy:
     return policy
 
 
+@struct.dataclass
+class ConstantPolicy:
+    """The same action at every step; the action is a pytree leaf, so every constant policy
+    shares one compiled evaluation."""
+
+    action: jax.Array  # i32[]
+
+    def __call__(self, key, obs, state, env_params) -> jax.Array:
+        del key, obs, state, env_params
+        return self.action
+
+
 def constant_policy(action: int) -> Policy:
     """The same action at every step (0: full brake ... 3: full throttle)."""
-
-    def policy(key, obs, state, env_params):
-        del key, obs, state, env_params
-        return jnp.asarray(action, jnp.int32)
-
-    return policy
+    return ConstantPolicy(action=jnp.asarray(action, jnp.int32))
 
 
 @dataclass(frozen=True)
@@ -151,6 +162,12 @@ def _run(env, params: EnvParams, policy: Policy, keys, n_steps: int):
     return jax.vmap(one)(keys)
 
 
+def _is_plain_function(policy) -> bool:
+    """True when `policy` is a leaf for JAX (a function), False for a callable pytree."""
+    leaves = jax.tree.leaves(policy)
+    return len(leaves) == 1 and leaves[0] is policy
+
+
 def _dtypes(env, params):
     _, state = jax.eval_shape(env.reset, jax.random.key(0), params)
     info = jax.eval_shape(lambda s: env.step_env(jax.random.key(0), s, 0, params)[-1], state)
@@ -170,7 +187,13 @@ def evaluate(env, params: EnvParams, policy: Policy, key, n_episodes: int = 250,
     if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ValueError(f"chunk_size: must be a positive integer (got {chunk_size!r})")
     n_steps = int(params.max_steps_in_episode) if n_steps is None else int(n_steps)
-    run = jax.jit(lambda keys, p: _run(env, p, policy, keys, n_steps))
+    if _is_plain_function(policy):
+        run = jax.jit(lambda keys, p: _run(env, p, policy, keys, n_steps))
+    else:
+        run_with = jax.jit(lambda keys, p, pol: _run(env, p, pol, keys, n_steps))
+
+        def run(keys, p):
+            return run_with(keys, p, policy)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes, dtype=jnp.uint32))
     size = min(chunk_size, n_episodes)
     parts = []

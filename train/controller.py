@@ -16,7 +16,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from flax import serialization
+from flax import serialization, struct
 
 from crowdsim.atomic import atomic_path, write_text
 from train.networks import make_network
@@ -96,16 +96,30 @@ class Controller:
                                path_cell)
         return jnp.argmax(q, axis=-1).astype(jnp.int32)
 
-    def policy(self):
+    def policy(self) -> GreedyPolicy:
         """As a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]`` (one decision
         per call: with ``action_repeat > 1`` the caller holds it for that many frames, as
-        :func:`train.evaluate.evaluate_all` does)."""
+        :func:`train.evaluate.evaluate_all` does). It is a pytree whose leaves are the network
+        parameters, so the evaluation of every controller of one architecture is one
+        compilation."""
+        return GreedyPolicy(network_name=self.network_name,
+                            n_actions=int(self.meta.get("n_actions", 4)), params=self.params)
 
-        def policy(key, obs, state, env_params):
-            del key, state, env_params
-            return self.act(obs)
 
-        return policy
+@struct.dataclass
+class GreedyPolicy:
+    """A controller's greedy action as a ``crowdsim.evaluate`` policy; the network parameters
+    are pytree leaves (arguments of a compiled evaluation, not constants in it)."""
+
+    network_name: str = struct.field(pytree_node=False)
+    n_actions: int = struct.field(pytree_node=False)
+    params: Any = None
+
+    def __call__(self, key, obs, state, env_params) -> jax.Array:
+        """i32[]: argmax of the Q-values of `obs` (the other arguments are not read)."""
+        del key, state, env_params
+        q = make_network(self.network_name, self.n_actions).apply(self.params, obs)
+        return jnp.argmax(q, axis=-1).astype(jnp.int32)
 
 
 def copy_controller(src: str | Path, dst: str | Path) -> None:

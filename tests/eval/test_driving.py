@@ -64,10 +64,10 @@ def test_dqn_driver_loads_the_shipped_controller_and_acts_greedily(batch_view):
     assert isinstance(driver, DqnDriver)
     from crowdsim.observation import observe
 
-    obs = jax.vmap(lambda c, p: observe(c, p, driver.obs_config, driver.footprint))(
+    obs = jax.jit(jax.vmap(lambda c, p: observe(c, p, driver.obs_config, driver.footprint)))(
         batch_view.car, batch_view.peds)
-    q = np.asarray(driver.controller.q_values(obs))
-    actions = np.asarray(jax.vmap(driver)(batch_view))
+    q = np.asarray(jax.jit(driver.controller.q_values)(obs))
+    actions = np.asarray(jax.jit(jax.vmap(driver))(batch_view))
     np.testing.assert_array_equal(actions, np.argmax(q, axis=-1))
 
 

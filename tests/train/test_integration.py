@@ -50,7 +50,8 @@ def test_trainer_and_evaluation_on_the_intersection(full_run, tmp_path, capsys, 
 
     path = tmp_path / "c.msgpack"
     params0 = jax.tree.map(lambda x: x[0], state.learner.params)
-    save_controller(path, "light", params0, {"n_actions": 4})
+    save_controller(path, "light", params0, {"n_actions": 4,
+                                             "action_repeat": RUN_CFG.action_repeat})
     ctrl = load_controller(path)
     assert isinstance(ctrl, Controller)
     env, params = crowdsim.make("intersection-3way")
