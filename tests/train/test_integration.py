@@ -16,28 +16,31 @@ from train.controller import Controller, load_controller, save_controller
 from train.run import run
 
 # A short run on the 3-way intersection: two chunks, a checkpoint after each, the shipped
-# recipe's action repeat on the paper's 3-layer grid. Every exploratory action is the guide's,
-# with a gap and a prediction other than the defaults (epsilon is 1 at the start, as shipped).
-# Its one compiled trainer is shared by the three tests below (the command-line test resumes
-# towards this uninterrupted run; the guide test reads its first actions).
+# recipe's action repeat and grid (the paper's 3 layers, the sub-cell offsets and the
+# velocities: 7 layers). Every exploratory action is the guide's, with a gap and a prediction
+# other than the defaults (epsilon is 1 at the start, as shipped). Its one compiled trainer is
+# shared by the tests below (the command-line test resumes towards this uninterrupted run; the
+# guide test reads its first actions; the grid test reads its exported controller).
 RUN_CFG = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=32,
                       buffer_size=64, learning_starts=16, batch_size=8, checkpoint_every_chunks=1,
-                      obs_subcell=False, obs_velocity=False, guide_prob=1.0, guide_gap_m=2.5,
+                      obs_subcell=True, obs_velocity=True, guide_prob=1.0, guide_gap_m=2.5,
                       guide_predict_s=0.75)
 
 
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
-    """(final state batched over seeds, records) of RUN_CFG run without interruption."""
-    return run(RUN_CFG, tmp_path_factory.mktemp("full"), make_figure=False)
+    """(final state batched over seeds, records, run folder) of RUN_CFG run without
+    interruption."""
+    out = tmp_path_factory.mktemp("full")
+    return (*run(RUN_CFG, out, make_figure=False), out)
 
 
-def test_trainer_and_evaluation_on_the_intersection(full_run, tmp_path, capsys, monkeypatch):
+def test_trainer_and_evaluation_on_the_intersection(full_run, capsys, monkeypatch):
     cfg = RUN_CFG
-    state, records = full_run
+    state, records, out_dir = full_run
     # Grids are stored as float16 and restored exactly enough; actions and flags are kept.
     assert state.replay.storage.obs.grid.dtype == jnp.float16
-    assert state.replay.storage.obs.grid.shape == (cfg.num_seeds, 64, 3, 40, 30)
+    assert state.replay.storage.obs.grid.shape == (cfg.num_seeds, 64, 7, 40, 30)
     assert (np.asarray(state.replay.size) == 64).all()
     # One update per iteration from the one that fills the buffer to learning_starts on.
     per_chunk, first = cfg.iterations_per_chunk, cfg.learning_starts // cfg.num_envs
@@ -48,13 +51,12 @@ def test_trainer_and_evaluation_on_the_intersection(full_run, tmp_path, capsys, 
                                atol=0.07)
     assert all(np.isfinite(r["mean_loss"]) for r in records)
 
-    path = tmp_path / "c.msgpack"
-    params0 = jax.tree.map(lambda x: x[0], state.learner.params)
-    save_controller(path, "light", params0, {"n_actions": 4,
-                                             "action_repeat": RUN_CFG.action_repeat})
+    # The exported controller (seed 0) acts on its own grid, and is evaluated on it.
+    path = out_dir / "controller.msgpack"
     ctrl = load_controller(path)
-    assert isinstance(ctrl, Controller)
-    env, params = crowdsim.make("intersection-3way")
+    assert isinstance(ctrl, Controller) and ctrl.action_repeat == cfg.action_repeat
+    env, params = crowdsim.make("intersection-3way")  # the default, 3-layer params
+    params = params.replace(obs=ctrl.grid_config)
     obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 3), params)
     a = np.asarray(jax.jit(ctrl.act)(obs))
     assert a.shape == (3,) and ((a >= 0) & (a < 4)).all()
@@ -62,7 +64,7 @@ def test_trainer_and_evaluation_on_the_intersection(full_run, tmp_path, capsys, 
     res = ev.evaluate_all(ctrl, episodes=2, scenarios=("intersection-3way",))
     for pol in ("dqn", "rule"):
         f = res["intersection-3way"][pol]
-        assert set(ev.FIELDS) <= set(f)
+        assert set(ev.FIELDS) <= set(f) and f["episodes"] == 2
         assert 0.0 <= f["collision_free"] <= 1.0 and 0.0 <= f["success"] <= 1.0
     # The command line prints one JSON object of the same shape (the evaluation itself is the
     # one above, not run again).
@@ -83,7 +85,7 @@ def test_the_command_line_resumes_a_cut_run_with_its_saved_config(full_run, tmp_
     uninterrupted run; an option that changes the saved config is refused by name."""
     from train.__main__ import main
 
-    full, _ = full_run
+    full, _, _ = full_run
     run(RUN_CFG, tmp_path / "cut", max_chunks=1, make_figure=False)
     assert main(["--out", str(tmp_path / "cut"), "--resume", "--gamma", "0.5"]) == 2
     assert "gamma" in capsys.readouterr().err
@@ -101,7 +103,7 @@ def test_the_trainer_explores_with_the_guide_of_its_config(full_run):
     from train.guide import GuideParams, env_guide
     from train.run import _compiled
 
-    state, _ = full_run
+    state, _, _ = full_run
     assert RUN_CFG.eps_start == 1.0 and RUN_CFG.guide_prob == 1.0
     _, init, _ = _compiled(RUN_CFG, None, None)  # the run's own init, batched over seeds
     first = init(jax.random.split(jax.random.key(RUN_CFG.seed), RUN_CFG.num_seeds))
@@ -147,22 +149,18 @@ def test_controller_action_repeat_meta_and_evaluation(tmp_path):
     assert bool(info["collision"]) == bool(res.collision[0])
 
 
-def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
-    """obs_subcell trains on the 5-layer grid (7 with obs_velocity); the exported controller
-    knows it, and the intersection evaluation and the town driver build that grid for it (the
-    3-layer one otherwise)."""
+def test_subcell_grid_from_config_to_controller_to_drivers(full_run, tmp_path):
+    """obs_subcell trains on the 5-layer grid, 7 with obs_velocity; the exported controller
+    knows it, and the intersection evaluation (in the trainer test above) and the town driver
+    build that grid for it (the 3-layer one otherwise)."""
     from crowdsim.observation import ObsConfig
     from eval.drivers import make_dqn_driver
     from train.dqn import make_train
     from train.networks import make_network
 
-    # One seed, one frame per decision and no guide: the grid is what is tested here, and each
-    # frame held in a decision is one more env step to compile, in training and evaluation.
-    cfg = TrainConfig(network="light", num_envs=2, total_steps=32, chunk_steps=32,
-                      buffer_size=32, learning_starts=16, batch_size=8, obs_subcell=True,
-                      obs_velocity=False, num_seeds=1, action_repeat=1, guide_prob=0.0)
     # The sub-cell grid alone: the trainer's state (its shapes, traced, nothing compiled) and
     # a controller whose meta is what a run of this config records.
+    cfg = dataclasses.replace(RUN_CFG, obs_velocity=False)
     shapes = jax.eval_shape(make_train(cfg).init, jax.random.key(0))
     assert shapes.replay.storage.obs.grid.shape[-3:] == (5, 40, 30)
     assert shapes.obs.grid.shape[-3:] == (5, 40, 30)
@@ -178,19 +176,13 @@ def test_subcell_grid_from_config_to_controller_to_drivers(tmp_path):
     assert make_dqn_driver().obs_config.shape == tuple(shipped.meta["grid_shape"])
     with pytest.raises(ValueError, match="grid_shape"):
         _ = Controller("light", ctrl.params, {"grid_shape": [4, 40, 30]}).grid_config
-    # With the velocity layers too, trained and exported by a run: 7 layers, read from the
-    # training config.
-    cfg7 = dataclasses.replace(cfg, obs_velocity=True)
-    state, _ = run(cfg7, tmp_path / "run7", make_figure=False)
-    assert state.replay.storage.obs.grid.shape[-3:] == (7, 40, 30)
-    ctrl7 = load_controller(tmp_path / "run7" / "controller.msgpack")
+    # With the velocity layers too, trained and exported by RUN_CFG's run: 7 layers, read from
+    # the training config.
+    _, _, out_dir = full_run
+    ctrl7 = load_controller(out_dir / "controller.msgpack")
     want = ObsConfig(subcell=True, velocity=True)
     assert ctrl7.meta["grid_shape"] == [7, 40, 30] and ctrl7.grid_config == want
-    assert make_dqn_driver(tmp_path / "run7").obs_config == want
-    env, params = crowdsim.make("intersection-3way")  # the default, 3-layer params
-    assert params.obs.n_layers == 3
-    res = ev.evaluate_controller(ctrl7, env, params, jax.random.key(0), episodes=2)
-    assert res.n_episodes == 2
+    assert make_dqn_driver(out_dir).obs_config == want
     with pytest.raises(ValueError, match="grid_shape .*obs_velocity=True"):
         _ = Controller("light", ctrl7.params, {
             "grid_shape": [5, 40, 30],
