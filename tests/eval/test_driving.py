@@ -47,7 +47,7 @@ def batch_view():
     config = SimConfig()
     world = build_world(town, crowdsim.load_demand(), config)
     keys = jax.random.split(jax.random.key(3), 8)
-    car, peds, scene = jax.vmap(lambda k: init_run(k, 0, 4, 5, world))(keys)  # A Fri 17:00
+    car, peds, scene = jax.jit(jax.vmap(lambda k: init_run(k, 0, 4, 5, world)))(keys)  # A Fri 17:00
     return DriverInput(car=car, route=scene.route, peds=peds)
 
 

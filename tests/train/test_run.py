@@ -44,9 +44,9 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
     ctrl = load_controller(tmp_path / "cut" / "controller.msgpack")
     p0 = jax.tree.map(lambda x: x[0], resumed.learner.params)
     chex.assert_trees_all_equal(ctrl.params, p0)
-    obs, _ = jax.vmap(ENV.reset)(jax.random.split(jax.random.key(0), 8))
-    q = ctrl.network.apply(p0, obs)
-    np.testing.assert_array_equal(np.asarray(ctrl.act(obs)), np.argmax(np.asarray(q), -1))
+    obs, _ = jax.jit(jax.vmap(ENV.reset))(jax.random.split(jax.random.key(0), 8))
+    q = jax.jit(ctrl.network.apply)(p0, obs)
+    np.testing.assert_array_equal(np.asarray(jax.jit(ctrl.act)(obs)), np.argmax(np.asarray(q), -1))
     # Every checkpoint also left each seed's online network as a controller (snapshots).
     snaps = sorted(p.name for p in (tmp_path / "cut" / "snapshots").glob("*.msgpack"))
     its = [cfg.iterations_per_chunk * c for c in (1, 2, 3)]

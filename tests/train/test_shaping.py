@@ -49,6 +49,7 @@ def test_progress_reward_hand_computed():
 def test_action_repeat_equals_k_env_steps():
     """One decision with action_repeat 3 plays exactly 3 frames of the env (env reward)."""
     import jax
+    import jax.numpy as jnp
 
     import crowdsim
     from train.shaping import TrainingEnv
@@ -62,8 +63,10 @@ def test_action_repeat_equals_k_env_steps():
     for i, a in enumerate((3, 3, 3)):
         obs, inner, r, term, trunc, _ = env.step(jax.random.key(i), inner, a, params)
         total += float(r)
-    obs2, state2, r2, term2, trunc2, info = jax.jit(wrapped.step)(jax.random.key(7), state_w, 3,
-                                                                   params)
+    # The action as an int32 array, as a policy gives it (the compiled step is then the one
+    # the evaluation tests compile too).
+    obs2, state2, r2, term2, trunc2, info = jax.jit(wrapped.step)(
+        jax.random.key(7), state_w, jnp.int32(3), params)
     np.testing.assert_allclose(float(r2), total, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(obs2.grid), np.asarray(obs.grid))
     for a, b in zip(jax.tree.leaves(state2.inner), jax.tree.leaves(inner)):
