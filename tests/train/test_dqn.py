@@ -26,7 +26,7 @@ def tiny():
     """(trainer, jitted run_chunk, state after one chunk) shared by the tests (one compile)."""
     tr = make_train(TrainConfig(**TINY), MatchEnv())
     run_chunk = jax.jit(tr.run_chunk)
-    state, _ = run_chunk(tr.init(jax.random.key(0)))
+    state, _ = run_chunk(jax.jit(tr.init)(jax.random.key(0)))
     return tr, run_chunk, state
 
 
@@ -178,11 +178,11 @@ def test_bad_config_names_field(field, value):
 
 def test_greedy_actions_are_the_argmax_of_q():
     """Epsilon 0: the actions are NumPy's argmax of the network's Q-values."""
-    obs, _ = jax.vmap(MatchEnv().reset)(jax.random.split(jax.random.key(0), 256))
+    obs, _ = jax.jit(jax.vmap(MatchEnv().reset))(jax.random.split(jax.random.key(0), 256))
     tr = make_train(TrainConfig(**TINY), MatchEnv())
-    params = tr.network.init(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
-    q = np.asarray(tr.network.apply(params, obs))
-    a = np.asarray(tr.act(params, obs, jax.random.key(2), 0.0))
+    params = jax.jit(tr.network.init)(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
+    q = np.asarray(jax.jit(tr.network.apply)(params, obs))
+    a = np.asarray(jax.jit(tr.act)(params, obs, jax.random.key(2), 0.0))
     np.testing.assert_array_equal(a, np.argmax(q, axis=-1))
 
 
