@@ -19,6 +19,7 @@ Command line (prints the Table V figures)::
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -162,6 +163,13 @@ def _run(env, params: EnvParams, policy: Policy, keys, n_steps: int):
     return jax.vmap(one)(keys)
 
 
+@functools.lru_cache(maxsize=16)
+def _episodes_of_pytree_policies(env, n_steps: int):
+    """The jitted episodes of `env` for pytree policies, one per (env, n_steps): every policy
+    of one structure and shapes then runs the same compiled program."""
+    return jax.jit(lambda keys, p, pol: _run(env, p, pol, keys, n_steps))
+
+
 def _is_plain_function(policy) -> bool:
     """True when `policy` is a leaf for JAX (a function), False for a callable pytree."""
     leaves = jax.tree.leaves(policy)
@@ -190,7 +198,7 @@ def evaluate(env, params: EnvParams, policy: Policy, key, n_episodes: int = 250,
     if _is_plain_function(policy):
         run = jax.jit(lambda keys, p: _run(env, p, policy, keys, n_steps))
     else:
-        run_with = jax.jit(lambda keys, p, pol: _run(env, p, pol, keys, n_steps))
+        run_with = _episodes_of_pytree_policies(env, n_steps)
 
         def run(keys, p):
             return run_with(keys, p, policy)

@@ -132,6 +132,15 @@ class TrainingEnv(_EnvWrapper):
         self.reward = reward
         self.progress = ProgressReward() if progress is None else progress
 
+    def _identity(self):
+        return (self._env, self.action_repeat, self.reward, self.progress)
+
+    def __eq__(self, other):  # equal wrappers of one env: a compiled evaluation is reused
+        return isinstance(other, TrainingEnv) and self._identity() == other._identity()
+
+    def __hash__(self):
+        return hash(self._identity())
+
     @property
     def num_actions(self) -> int:
         return self._env.num_actions

@@ -4,6 +4,7 @@ import json
 
 import chex
 import jax
+import numpy as np
 import pytest
 
 import crowdsim
@@ -96,6 +97,24 @@ def test_select_on_real_validation_episodes(tmp_path):
     out = sel.select(_fake_run(tmp_path, 1), episodes=2, progress=False)
     row = out["rows"][0]
     assert row["episodes"] == 2 and 0.0 <= row["success"] <= row["collision_free"] <= 1.0
+
+
+def test_controllers_of_one_architecture_share_one_compiled_evaluation(tmp_path):
+    """Two snapshots (other weights): one jitted evaluation, compiled once, that reads each
+    one's own weights (their episodes differ)."""
+    from crowdsim.evaluate import _episodes_of_pytree_policies
+    from train.shaping import TrainingEnv
+
+    run = _fake_run(tmp_path, 2)
+    env, params = crowdsim.make("intersection-3way")
+    key = jax.random.key(sel.VALIDATION_SEED)
+    first, second = (ev.evaluate_controller(load_controller(p), env, params, key, 2)
+                     for p in sel.snapshots(run))
+    n_decisions = -(-int(params.max_steps_in_episode) // 3)
+    compiled = _episodes_of_pytree_policies(TrainingEnv(env, 3, reward="env"), n_decisions)
+    assert compiled._cache_size() == 1
+    assert not (np.array_equal(first.episode_return, second.episode_return)
+                and np.array_equal(first.episode_length, second.episode_length))
 
 
 def test_select_errors_name_the_problem(tmp_path):
