@@ -540,7 +540,7 @@ def _run_keys(key, traversal, run):
 
 def run_keys(key, traversal: np.ndarray, run: np.ndarray):
     """Per-run keys: fold_in(fold_in(key, traversal), run), independent of chunking. key[N]."""
-    return _run_keys(key, jnp.asarray(traversal, jnp.uint32), jnp.asarray(run, jnp.uint32))
+    return _run_keys(key, np.asarray(traversal, np.uint32), np.asarray(run, np.uint32))
 
 
 def _padded(idx: np.ndarray, size: int) -> np.ndarray:
@@ -649,7 +649,7 @@ def simulate_traversals(
         store(idx, _outputs(lanes, config))
         live = np.flatnonzero(np.asarray(lanes.live)[: len(idx)])
         if len(live):  # at most keep_running: one gather of that many lanes, to the host
-            taken = jax.device_get(_take_lanes(lanes, jnp.asarray(_padded(live, keep_running))))
+            taken = jax.device_get(_take_lanes(lanes, _padded(live, keep_running)))
             n_live = len(live)
             stragglers.append((idx[live], jax.tree.map(lambda x, n=n_live: x[:n], taken)))
         done += len(idx) - len(live)
@@ -663,7 +663,7 @@ def simulate_traversals(
         )
         width = quantum * -(-len(idx) // quantum)
         pick = _padded(np.arange(len(idx)), width)
-        lanes = jax.tree.map(lambda x: place(jnp.asarray(x[pick])), lanes)
+        lanes = jax.tree.map(lambda x: place(x[pick]), lanes)  # NumPy in: nothing compiled
         lanes = _compiled_finish(driver, config)(lanes, world)
         store(idx, _outputs(lanes, config))
         if progress is not None:

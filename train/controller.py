@@ -118,8 +118,7 @@ class GreedyPolicy:
     def __call__(self, key, obs, state, env_params) -> jax.Array:
         """i32[]: argmax of the Q-values of `obs` (the other arguments are not read)."""
         del key, state, env_params
-        q = make_network(self.network_name, self.n_actions).apply(self.params, obs)
-        return jnp.argmax(q, axis=-1).astype(jnp.int32)
+        return Controller(self.network_name, self.params, {"n_actions": self.n_actions}).act(obs)
 
 
 def copy_controller(src: str | Path, dst: str | Path) -> None:
