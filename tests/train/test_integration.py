@@ -56,6 +56,7 @@ def test_trainer_and_evaluation_on_the_intersection(full_run, capsys, monkeypatc
     ctrl = load_controller(path)
     assert isinstance(ctrl, Controller) and ctrl.action_repeat == cfg.action_repeat
     env, params = crowdsim.make("intersection-3way")  # the default, 3-layer params
+    assert params.obs.n_layers == 3  # evaluate_all starts from these and builds the 7 layers
     params = params.replace(obs=ctrl.grid_config)
     obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 3), params)
     a = np.asarray(jax.jit(ctrl.act)(obs))
