@@ -70,6 +70,9 @@ def save_town_png(town: Town, path: str | Path) -> Path:
     return Path(path)
 
 
+_init_run = jax.jit(rollout.init_run)  # one program for every replay's draw
+
+
 def record_run(key, town: Town, path: str, day, time, *, seconds: float | None = None,
                every: int = 3, demand: Demand | None = None,
                config: rollout.SimConfig | None = None, driver=None) -> dict:
@@ -91,25 +94,31 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float | None =
     driver = driver or make_rule_based_driver(config.rule_driver, config.vehicle)
     world = rollout.build_world(town, demand or load_demand(), config)
     p_i = town.path_names.index(path)
-    car, peds, scene = rollout.init_run(key, p_i, day_index(day), time_index(time), world)
-    peds = rollout.compact(peds, rollout.slot_bucket(int(peds.active.sum())))
+    car, peds, scene = _init_run(key, p_i, day_index(day), time_index(time), world)
+    n_slots = rollout.slot_bucket(int(np.asarray(peds.active).sum()))
     horizon = rollout.horizon_seconds(town, config)
     n_seconds = horizon if seconds is None else max(1, min(horizon, math.ceil(seconds)))
 
-    def second(c, _):
-        return rollout.play_second_recorded(
-            c, scene, driver, config, lambda f: (f.car.pos, f.car.yaw, f.car.speed, f.peds.pos,
-                                                 f.car.arrived))
+    def replay(car, peds, scene):
+        peds = rollout.compact(peds, n_slots)
 
-    run = jax.jit(lambda c: jax.lax.scan(second, c, None, length=n_seconds))
-    end, frames = run(rollout.start_carry(car, peds))
+        def second(c, _):
+            return rollout.play_second_recorded(
+                c, scene, driver, config, lambda f: (f.car.pos, f.car.yaw, f.car.speed,
+                                                     f.peds.pos, f.car.arrived))
+
+        end, frames = jax.lax.scan(second, rollout.start_carry(car, peds), None,
+                                   length=n_seconds)
+        return end, frames, peds.active
+
+    end, frames, active = jax.jit(replay)(car, peds, scene)
     xy, yaw, speed, ped_xy, arrived = (np.concatenate(np.asarray(x)) for x in frames)
     n_frames = len(xy) if not arrived.any() else min(
         len(xy), int(np.argmax(arrived)) + config.fps)
     keep = slice(0, n_frames, every)
     return {
         "car_xy": xy[keep], "car_yaw": yaw[keep], "car_speed": speed[keep],
-        "ped_xy": ped_xy[keep], "active": np.asarray(peds.active),
+        "ped_xy": ped_xy[keep], "active": np.asarray(active),
         "fps": config.fps / every, "near_radius_m": config.near_radius_m,
         "collisions": int(end.collisions), "arrived": bool(end.car.arrived),
         "duration_s": float(end.frames) / config.fps,

@@ -125,7 +125,11 @@ def test_controller_action_repeat_meta_and_evaluation(tmp_path):
 
     env, params = crowdsim.make("intersection-3way")
     obs, _ = env.reset(jax.random.key(0), params)
-    net_params = make_network("light", 4).init(jax.random.key(0), obs)
+    # Any weights will do: random normal ones in the network's own tree (nothing to compile).
+    template = jax.eval_shape(make_network("light", 4).init, jax.random.key(0), obs)
+    rng = np.random.default_rng(0)
+    net_params = jax.tree.map(lambda x: (0.1 * rng.standard_normal(x.shape)).astype(x.dtype),
+                              template)
     plain, rep = tmp_path / "plain.msgpack", tmp_path / "rep.msgpack"
     save_controller(plain, "light", net_params, {"n_actions": 4})
     save_controller(rep, "light", net_params, {"n_actions": 4, "action_repeat": 3})
@@ -139,10 +143,14 @@ def test_controller_action_repeat_meta_and_evaluation(tmp_path):
     key = jax.random.fold_in(jax.random.key(5), 0)
     k_reset, k_loop = jax.random.split(key)
     o, s = wrapped.reset(k_reset, params)
-    step, act = jax.jit(wrapped.step), jax.jit(ctrl.act)
-    for k in jax.random.split(k_loop, 225):
-        _, k_step = jax.random.split(k)
-        o, s, _, _, _, info = step(k_step, s, act(o), params)
+    # The step keys of evaluate's loop (the second half of a split of each loop key), as
+    # NumPy key data: one row per step.
+    step_keys = np.asarray(jax.jit(lambda k: jax.random.key_data(jax.vmap(
+        lambda kk: jax.random.split(kk)[1])(jax.random.split(k, 225))))(k_loop))
+    step = jax.jit(lambda kd, s, a: wrapped.step(jax.random.wrap_key_data(kd), s, a, params))
+    act = jax.jit(ctrl.act)
+    for k_step in step_keys:
+        o, s, _, _, _, info = step(k_step, s, act(o))
         if bool(info["done"]):
             break
     assert bool(info["done"])
