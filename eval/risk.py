@@ -48,16 +48,23 @@ def draw_weather(key, n_traversals: int, n_runs: int, weather: str, climate) -> 
     """Weather state i32[T, R]: fixed, or drawn once per run from `climate` ((name, p), ...)."""
     if weather != "climate":
         return np.full((n_traversals, n_runs), weather_state(weather), np.int32)
-    states = jnp.array([weather_state(w) for w, _ in climate], jnp.int32)
-    probs = jnp.array([p for _, p in climate], jnp.float32)
-    # Keys per (traversal, run) so fewer runs are a prefix of more runs.
+    states = np.array([weather_state(w) for w, _ in climate], np.int32)
+    probs = np.array([p for _, p in climate], np.float32)
+    t = np.repeat(np.arange(n_traversals, dtype=np.int32), n_runs).reshape(n_traversals, n_runs)
+    r = np.tile(np.arange(n_runs, dtype=np.int32), (n_traversals, 1))
+    return np.asarray(_draw_climate(key, states, probs, t, r), np.int32)
+
+
+@jax.jit
+def _draw_climate(key, states, probs, t, r):
+    """i32[T, R] states drawn with `probs`; keys per (traversal, run) so that fewer runs are a
+    prefix of more runs."""
+
     def one(t, r):
         k = jax.random.fold_in(jax.random.fold_in(key, t), r)
-        return states[jax.random.choice(k, len(climate), p=probs)]
+        return states[jax.random.choice(k, probs.shape[0], p=probs)]
 
-    t = jnp.arange(n_traversals)[:, None] * jnp.ones(n_runs, jnp.int32)[None]
-    r = jnp.ones(n_traversals, jnp.int32)[:, None] * jnp.arange(n_runs)[None]
-    return np.asarray(jax.vmap(jax.vmap(one))(t, r), np.int32)
+    return jax.vmap(jax.vmap(one))(t, r)
 
 
 def summarise(run_risk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -164,13 +164,17 @@ def test_pedestrian_bin_arrays_numpy_and_jax():
     np.testing.assert_array_equal(jax.vmap(acc.pedestrian_bin)(jnp.asarray(counts)), expected)
 
 
+# The JAX path as one compiled program per shape (eager, each of its ops compiles on its own).
+_pedestrian_bin_jit = jax.jit(acc.pedestrian_bin)
+
+
 @given(st.lists(st.integers(0, 10_000), min_size=1, max_size=50))
 def test_pedestrian_bin_property(counts):
     counts = np.array(counts)
     ref = np.array([max(i for i, e in enumerate(acc.PEDESTRIAN_BIN_EDGES) if c >= e)
                     for c in counts])
     np.testing.assert_array_equal(acc.pedestrian_bin(counts), ref)
-    np.testing.assert_array_equal(acc.pedestrian_bin(jnp.asarray(counts)), ref)
+    np.testing.assert_array_equal(_pedestrian_bin_jit(jax.device_put(counts)), ref)
 
 
 @pytest.mark.parametrize("bad", [-1, np.array([3, -2]), float("nan"), "five", [1, None]])

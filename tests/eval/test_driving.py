@@ -56,7 +56,8 @@ def test_drivers_give_valid_actions_for_a_batch(name, batch_view):
     driver = make_driver(name)
     actions = jax.jit(jax.vmap(driver))(batch_view)
     assert actions.shape == (8,) and actions.dtype == jnp.int32
-    assert bool(jnp.all((actions >= 0) & (actions < 4)))
+    actions = np.asarray(actions)  # checked in NumPy: eager jnp ops compile one by one
+    assert bool(np.all((actions >= 0) & (actions < 4)))
 
 
 def test_dqn_driver_loads_the_shipped_controller_and_acts_greedily(batch_view):

@@ -1,5 +1,7 @@
 """The shipped controller: it loads, acts greedily on a batch, and copies whole."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +10,7 @@ import pytest
 from train.controller import DEFAULT_CONTROLLER, copy_controller, load_controller
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1))  # one program, not one per op
 def _batch(n_layers, n=16):
     from crowdsim.observation import Observation
 
@@ -19,13 +22,13 @@ def _batch(n_layers, n=16):
 def test_the_shipped_controller_acts_greedily_on_a_batch():
     ctrl = load_controller()
     obs = _batch(ctrl.grid_config.n_layers)
-    q = np.asarray(ctrl.q_values(obs))
+    q = np.asarray(jax.jit(ctrl.q_values)(obs))
     assert q.shape == (16, 4) and np.all(np.isfinite(q))
     np.testing.assert_array_equal(np.asarray(jax.jit(ctrl.act)(obs)), np.argmax(q, axis=-1))
-    # Its policy form (what the evaluations call) takes the same actions.
+    # Its policy form (what the evaluations call, under jit) takes the same actions.
     policy = ctrl.policy()
-    np.testing.assert_array_equal(np.asarray(policy(None, obs, None, None)),
-                                  np.argmax(q, axis=-1))
+    actions = jax.jit(lambda pol, obs: pol(None, obs, None, None))(policy, obs)
+    np.testing.assert_array_equal(np.asarray(actions), np.argmax(q, axis=-1))
 
 
 def test_a_copied_controller_is_the_same_controller(tmp_path):

@@ -120,14 +120,15 @@ def test_stored_transitions_keep_termination_and_final_observation(tiny):
     _, _, state = tiny
     s = state.replay.storage
     n = int(state.replay.size)
-    reward, term = np.asarray(s.reward[:n]), np.asarray(s.terminated[:n])
-    action = np.asarray(s.action[:n])
+    s = jax.device_get(s)  # NumPy from here (eager jax slicing compiles per slice)
+    reward, term = s.reward[:n], s.terminated[:n]
+    action = s.action[:n]
     target = np.argmax(np.asarray(s.obs.grid[:n, 0, 0, :], np.float32), axis=-1)
     # In the toy env a wrong action is exactly a termination, and it earns 0.
     np.testing.assert_array_equal(term, action != target)
     np.testing.assert_array_equal(reward, (action == target).astype(np.float32))
     # Every stored next observation shows one lit cell (the final observation, never garbage).
-    np.testing.assert_array_equal(np.asarray(s.next_obs.grid[:n, 0]).sum(axis=(1, 2)), 1.0)
+    np.testing.assert_array_equal(s.next_obs.grid[:n, 0].sum(axis=(1, 2)), 1.0)
 
 
 def test_same_key_same_result_and_vmapped_train_shapes(tiny):
@@ -151,7 +152,7 @@ def test_tiny_config_learns_the_toy_task(tiny):
     ms = []
     for _ in range(cfg.num_chunks - 1):  # the fixture ran the first chunk
         state, m = run_chunk(state)
-        ms.append(m)
+        ms.append(jax.device_get(m))  # NumPy: summing jax arrays would slice them op by op
     first = jax.tree.map(lambda *x: np.sum(x), *ms[:4])
     last = jax.tree.map(lambda *x: np.sum(x), *ms[-4:])
     mean_return = [float(m.return_sum) / max(int(m.episodes), 1) for m in (first, last)]
@@ -159,8 +160,8 @@ def test_tiny_config_learns_the_toy_task(tiny):
     assert mean_return[0] < 1.0
     assert mean_return[-1] > 3.0, mean_return
     env = MatchEnv()
-    obs, _ = jax.vmap(env.reset)(jax.random.split(jax.random.key(5), 64))
-    greedy = tr.act(state.learner.params, obs, jax.random.key(0), 0.0)
+    obs, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(5), 64))
+    greedy = jax.jit(tr.act)(state.learner.params, obs, jax.random.key(0), 0.0)
     target = np.argmax(np.asarray(obs.grid[:, 0, 0, :]), axis=-1)
     assert np.mean(np.asarray(greedy) == target) > 0.95
 

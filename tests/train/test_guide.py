@@ -1,5 +1,7 @@
 """The scripted exploration guide: brakes for someone ahead, creeps near people, else drives."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,19 +11,34 @@ from crowdsim.geometry import to_local
 from train.guide import GuideParams, env_guide
 
 
+@functools.cache
+def _env():
+    """The 3-way env, made once (its jitted reset is compiled per env object)."""
+    return crowdsim.make("intersection-3way")
+
+
 def _state_with_ped(offset_xy, speed_mps):
     """The 3-way env at reset, the car at `speed_mps`, one pedestrian at `offset_xy` metres in
     the car frame (x forward), everyone else switched off."""
-    env, params = crowdsim.make("intersection-3way")
+    env, params = _env()
     _, st = env.reset(jax.random.key(0), params)
-    car = st.car.replace(speed=jnp.float32(speed_mps))
+    return _place_ped(st, np.asarray(offset_xy, np.float32), np.float32(speed_mps)), params
+
+
+# The guide as one compiled program (eager, each of its many ops compiles on its own).
+guide_jit = jax.jit(env_guide, static_argnums=2)
+
+
+@jax.jit  # one program for the set-up (eager, each op would compile on its own)
+def _place_ped(st, offset_xy, speed_mps):
+    car = st.car.replace(speed=speed_mps)
     c, s = jnp.cos(car.yaw), jnp.sin(car.yaw)
     x, y = offset_xy
     world = car.pos + jnp.array([c * x - s * y, s * x + c * y])
     peds = st.peds.replace(
         pos=st.peds.pos.at[0].set(world), dest=st.peds.dest.at[0].set(world),
         active=jnp.zeros_like(st.peds.active).at[0].set(True))
-    return st.replace(car=car, peds=peds), params
+    return st.replace(car=car, peds=peds)
 
 
 def test_guide_actions():
@@ -34,7 +51,7 @@ def test_guide_actions():
              ((0.0, 40.0), 2.0, 3)]  # nobody within near_m: drive on
     for offset, v, want in cases:
         st, params = _state_with_ped(offset, v)
-        assert int(env_guide(st, params, g)) == want, (offset, v)
+        assert int(guide_jit(st, params, g)) == want, (offset, v)
 
 
 def test_guide_corridor_bends_with_the_turn():
@@ -51,11 +68,11 @@ def test_guide_corridor_bends_with_the_turn():
     assert lateral > 1.5  # outside a straight corridor of half width 1.5 m
     peds = st.peds.replace(pos=st.peds.pos.at[0].set(on_path),
                            dest=st.peds.dest.at[0].set(on_path))
-    assert int(env_guide(st.replace(car=car, peds=peds), params)) == 0
+    assert int(guide_jit(st.replace(car=car, peds=peds), params)) == 0
 
 
 def test_guide_runs_batched_in_the_trainer_config():
-    env, params = crowdsim.make("intersection-3way")
+    env, params = _env()
     _, st = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 5), params)
     a = np.asarray(jax.jit(jax.vmap(env_guide, (0, None)))(st, params))
     assert a.shape == (5,) and ((a >= 0) & (a < 4)).all()

@@ -59,11 +59,16 @@ def _small_and_params(n_layers=8, seed=1):
     from train.networks import SmallQNetwork
 
     net = SmallQNetwork()
-    obs = Observation(grid=jnp.zeros((n_layers, 40, 30)), speed=jnp.zeros(()))
-    p = net.init(jax.random.key(seed), obs)
-    # non-zero biases too, so that every term of the fused sum is exercised
-    p = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(seed + 1), x.shape), p)
-    return net, p
+
+    @jax.jit  # one program (eager, every initializer and op compiles on its own)
+    def init(key):
+        obs = Observation(grid=jnp.zeros((n_layers, 40, 30)), speed=jnp.zeros(()))
+        p = net.init(key, obs)
+        # non-zero biases too, so that every term of the fused sum is exercised
+        noise = jax.random.key(seed + 1)
+        return jax.tree.map(lambda x: x + 0.05 * jax.random.normal(noise, x.shape), p)
+
+    return net, init(jax.random.key(seed))
 
 
 def test_small_patch_layer_equals_a_numpy_convolution():
@@ -88,9 +93,13 @@ def test_small_patch_layer_equals_a_numpy_convolution():
             captured["patches"] = args[0]
         return next_fun(*args, **kwargs)
 
-    with nn.intercept_methods(grab):
-        net.apply(p, Observation(grid=jnp.asarray(grid), speed=jnp.zeros(())))
-    np.testing.assert_allclose(np.asarray(captured["patches"])[0], want, rtol=1e-5, atol=1e-5)
+    @jax.jit  # the forward pass in one program; it returns the captured head input
+    def patches(p, grid):
+        with nn.intercept_methods(grab):
+            net.apply(p, Observation(grid=grid, speed=jnp.zeros(())))
+        return captured["patches"]
+
+    np.testing.assert_allclose(np.asarray(patches(p, grid))[0], want, rtol=1e-5, atol=1e-5)
 
 
 def test_small_q_from_cells_equals_the_network_on_the_grid():

@@ -20,6 +20,7 @@ from train.replay import (
 
 set_jit = jax.jit(tree_set)
 find_jit = jax.jit(tree_find)
+rebuild_jit = jax.jit(rebuild)
 
 
 def ref_set(leaves, indices, values):
@@ -60,11 +61,11 @@ def test_tree_matches_float64_reference_and_rebuild(capacity, ops):
         batch = (batch * 6)[:6]
         idx = np.array([i % capacity for i, _ in batch], np.int32)
         val = np.array([v for _, v in batch], np.float32)
-        nodes = set_jit(nodes, jnp.asarray(idx), jnp.asarray(val))
+        nodes = set_jit(nodes, idx, val)
         leaves = ref_set(leaves, idx, val.astype(np.float64))
     got = np.asarray(nodes)
     # The incremental tree is bit-for-bit the full rebuild from its leaves (no drift).
-    np.testing.assert_array_equal(got, np.asarray(rebuild(nodes)))
+    np.testing.assert_array_equal(got, np.asarray(rebuild_jit(nodes)))
     np.testing.assert_array_equal(np.asarray(tree_leaves(nodes, capacity)), leaves)
     sums = ref_prefix_subtree_sums(leaves, n_leaves)
     for size, ref in sums.items():
@@ -81,7 +82,7 @@ def test_duplicate_indices_last_wins():
     np.testing.assert_array_equal(leaves, [0, 6, 0, 4, 0, 5, 0, 0])
     assert float(tree_total(nodes)) == 15.0
     np.testing.assert_array_equal(
-        np.asarray(last_occurrence(idx)), [False, False, False, True, True, True]
+        np.asarray(jax.jit(last_occurrence)(idx)), [False, False, False, True, True, True]
     )
 
 
@@ -96,10 +97,13 @@ def test_find_never_returns_zero_priority_leaf(values, masses):
     if not (values > 0).any():
         values[-1] = 1.0
     cap = len(values)
-    nodes = set_jit(tree_init(cap), jnp.arange(cap, dtype=jnp.int32), jnp.asarray(values))
+    # Set all leaves in one batch of 40 (the largest size drawn; padded by repeating the last
+    # leaf and value, which writes the same value again) so that set_jit sees few shapes.
+    idx = np.minimum(np.arange(40, dtype=np.int32), cap - 1)
+    nodes = set_jit(tree_init(cap), idx, values[idx])
     total = float(tree_total(nodes))
     # Include the worst case: a mass at (or rounding up to) the total.
-    mass = jnp.asarray(np.array(masses + [1.0, 1.0 - 1e-9], np.float32) * np.float32(total))
+    mass = np.array(masses + [1.0, 1.0 - 1e-9], np.float32) * np.float32(total)
     idx = np.asarray(find_jit(nodes, mass))
     assert (idx >= 0).all() and (idx < cap).all()
     assert (values[idx] > 0).all()
@@ -108,13 +112,13 @@ def test_find_never_returns_zero_priority_leaf(values, masses):
 def test_find_matches_cumsum_reference():
     rng = np.random.default_rng(0)
     values = rng.uniform(0.1, 2.0, 13).astype(np.float32)
-    nodes = set_jit(tree_init(13), jnp.arange(13, dtype=jnp.int32), jnp.asarray(values))
+    nodes = set_jit(tree_init(13), np.arange(13, dtype=np.int32), values)
     cdf = np.cumsum(values.astype(np.float64))
     mass = rng.uniform(0, cdf[-1], 500)
     # Away from the bin edges (float32 rounding), the leaf is the one whose prefix range holds it.
     ok = np.min(np.abs(mass[:, None] - cdf[None, :]), axis=1) > 1e-4
     expect = np.searchsorted(cdf, mass, side="right")
-    got = np.asarray(find_jit(nodes, jnp.asarray(mass, jnp.float32)))
+    got = np.asarray(find_jit(nodes, mass.astype(np.float32)))
     np.testing.assert_array_equal(got[ok], expect[ok])
 
 
@@ -122,15 +126,22 @@ def _item(i):
     return {"x": jnp.full((2,), i, jnp.float32), "a": jnp.asarray(i, jnp.int32)}
 
 
+# An empty buffer and batches of items, each built by one compiled program (eager, each op
+# would compile on its own).
+empty_jit = jax.jit(lambda buf: buf.init(_item(0)), static_argnums=0)
+items_jit = jax.jit(jax.vmap(_item))
+
+
 def test_add_wraps_around_and_new_items_get_max_priority():
     buf = PrioritizedReplay(capacity=5, alpha=0.5, eps=0.01)
-    state = buf.init(_item(0))
+    state = empty_jit(buf)
     add = jax.jit(buf.add)
-    state = add(state, jax.vmap(_item)(jnp.arange(3)))
+    state = add(state, items_jit(np.arange(3, dtype=np.int32)))
     assert int(state.size) == 3 and int(state.position) == 3
-    state = jax.jit(buf.update)(state, jnp.array([0, 1]), jnp.array([2.99, 0.0]))
+    td = np.array([2.99, 0.0], np.float32)
+    state = jax.jit(buf.update)(state, np.array([0, 1], np.int32), td)
     # max |delta| + eps = 3.0; new items enter at 3.0 ** 0.5.
-    state = add(state, jax.vmap(_item)(jnp.arange(3, 6)))
+    state = add(state, items_jit(np.arange(3, 6, dtype=np.int32)))
     assert int(state.size) == 5 and int(state.position) == 1
     np.testing.assert_array_equal(np.asarray(state.storage["a"]), [5, 1, 2, 3, 4])
     np.testing.assert_array_equal(np.asarray(state.storage["x"][:, 0]), [5, 1, 2, 3, 4])
@@ -143,21 +154,21 @@ def test_add_wraps_around_and_new_items_get_max_priority():
 def test_sampling_frequencies_match_priorities_chi_square():
     cap, batch, n_draws = 24, 16, 2000
     buf = PrioritizedReplay(capacity=32, alpha=0.6, eps=1e-6)
-    state = buf.init(_item(0))
-    state = buf.add(state, jax.vmap(_item)(jnp.arange(cap)))
     rng = np.random.default_rng(1)
     td = rng.uniform(0.0, 3.0, cap).astype(np.float32)
     td[5] = 0.0  # the smallest priority: eps ** alpha
-    state = buf.update(state, jnp.arange(cap), jnp.asarray(td))
     p = (np.abs(td).astype(np.float64) + 1e-6) ** 0.6
     prob = p / p.sum()
 
-    @jax.jit
-    def draws(key):
+    @jax.jit  # the buffer set-up and the draws in one compiled program
+    def draws(td, key):
+        state = buf.init(_item(0))
+        state = buf.add(state, jax.vmap(_item)(jnp.arange(cap)))
+        state = buf.update(state, jnp.arange(cap), td)
         s = jax.vmap(lambda k: buf.sample(state, k, batch, 0.5))(jax.random.split(key, n_draws))
         return s.indices, s.items["a"], s.probabilities
 
-    idx, a, probs = (np.asarray(x) for x in draws(jax.random.key(7)))
+    idx, a, probs = (np.asarray(x) for x in draws(td, jax.random.key(7)))
     assert (idx < cap).all()  # empty slots are never drawn
     np.testing.assert_array_equal(a, idx)  # items come from their slots
     np.testing.assert_allclose(probs, prob[idx], rtol=1e-5)
@@ -171,12 +182,17 @@ def test_sampling_frequencies_match_priorities_chi_square():
 
 def test_importance_weights_match_reference():
     buf = PrioritizedReplay(capacity=8, alpha=1.0, eps=1e-6)
-    state = buf.init(_item(0))
-    state = buf.add(state, jax.vmap(_item)(jnp.arange(6)))
     td = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0], np.float32) - 1e-6
-    state = buf.update(state, jnp.arange(6), jnp.asarray(td))
     beta = 0.4
-    s = buf.sample(state, jax.random.key(3), 12, beta)
+
+    @jax.jit  # the buffer set-up and the sample in one compiled program
+    def sample(td, key):
+        state = buf.init(_item(0))
+        state = buf.add(state, jax.vmap(_item)(jnp.arange(6)))
+        state = buf.update(state, jnp.arange(6), td)
+        return buf.sample(state, key, 12, beta)
+
+    s = sample(td, jax.random.key(3))
     p = np.arange(1, 7, dtype=np.float64)
     prob = p / p.sum()
     idx = np.asarray(s.indices)
@@ -191,9 +207,10 @@ def test_importance_weights_match_reference():
 
 def test_same_key_same_sample():
     buf = PrioritizedReplay(capacity=16)
-    state = buf.add(buf.init(_item(0)), jax.vmap(_item)(jnp.arange(10)))
-    a = buf.sample(state, jax.random.key(5), 4, 0.4)
-    b = buf.sample(state, jax.random.key(5), 4, 0.4)
+    state = jax.jit(buf.add)(empty_jit(buf), items_jit(np.arange(10, dtype=np.int32)))
+    sample = jax.jit(buf.sample, static_argnums=2)
+    a = sample(state, jax.random.key(5), 4, 0.4)
+    b = sample(state, jax.random.key(5), 4, 0.4)
     np.testing.assert_array_equal(np.asarray(a.indices), np.asarray(b.indices))
 
 

@@ -1,5 +1,6 @@
 """Choosing a run's controller by validation episodes (train.select)."""
 
+import functools
 import json
 
 import chex
@@ -14,14 +15,21 @@ from train.controller import load_controller, save_controller
 from train.networks import make_network
 
 
-def _fake_run(tmp_path, n):
-    """A run folder with `n` snapshots of differently initialised light networks."""
+@functools.cache
+def _light_init():
+    """The light network's init, jitted (eager, flax compiles every initializer on its own),
+    and an observation to init it with; made once for the module."""
     env, params = crowdsim.make("intersection-3way")
     obs, _ = env.reset(jax.random.key(0), params)
-    net = make_network("light", 4)
+    return jax.jit(make_network("light", 4).init), obs
+
+
+def _fake_run(tmp_path, n):
+    """A run folder with `n` snapshots of differently initialised light networks."""
+    init, obs = _light_init()
     for i in range(n):
         save_controller(tmp_path / "snapshots" / f"iter{1000 * (i + 1):08d}_seed0.msgpack",
-                        "light", net.init(jax.random.key(i), obs),
+                        "light", init(jax.random.key(i), obs),
                         {"n_actions": 4, "action_repeat": 3, "env_steps": 8000 * (i + 1),
                          "seed_index": 0})
     return tmp_path
