@@ -29,6 +29,7 @@ from flax import struct
 from crowdsim import pedestrians as ped_lib
 from crowdsim import vehicle as veh_lib
 from crowdsim import world as world_lib
+from crowdsim.arrays import device_array
 from crowdsim.demand import DAYS, TIMES, Demand, day_index, load_demand, time_index
 from crowdsim.driver import Driver, DriverInput, RuleDriverParams, make_rule_based_driver
 from crowdsim.geometry import point_polyline_distance
@@ -175,7 +176,7 @@ def build_world(town: Town, demand: Demand, config: SimConfig) -> World:
     """Pack a town and its demand into padded device arrays."""
     n_route = max(int(math.ceil(p.length_m / veh_lib.ROUTE_SPACING_M)) + 1 for p in town.paths)
     routes = [veh_lib.build_route(p.waypoints, n_route, config.vehicle) for p in town.paths]
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *routes)
+    stacked = jax.tree.map(lambda *xs: device_array(np.stack(xs)), *routes)
     slots = []
     for p in town.paths:
         groups = []
@@ -194,11 +195,11 @@ def build_world(town: Town, demand: Demand, config: SimConfig) -> World:
         n_points[i] = len(lm.spawn_points)
     return World(
         routes=stacked,
-        slot_group=jnp.asarray(slot_group),
-        points=jnp.asarray(points),
-        n_points=jnp.asarray(n_points),
-        presence=jnp.asarray(demand.presence_probability(town), jnp.float32),
-        roads=jnp.asarray(roads_by_group(points, n_points, town_roads(town))),
+        slot_group=device_array(slot_group),
+        points=device_array(points),
+        n_points=device_array(n_points),
+        presence=device_array(demand.presence_probability(town), np.float32),
+        roads=device_array(roads_by_group(points, n_points, town_roads(town))),
     )
 
 
@@ -613,9 +614,9 @@ def simulate_traversals(
         t, r = t_of[idx], r_of[idx]
         return (
             place(run_keys(key, ids[t], r)),
-            place(jnp.asarray(grid.path_idx[t])),
-            place(jnp.asarray(grid.day_idx[t])),
-            place(jnp.asarray(grid.time_idx[t])),
+            place(grid.path_idx[t]),  # NumPy in: nothing compiled to stage it
+            place(grid.day_idx[t]),
+            place(grid.time_idx[t]),
             world,
         )
 

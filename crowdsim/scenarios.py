@@ -40,6 +40,7 @@ import numpy as np
 from flax import struct
 
 from crowdsim import vehicle as veh_lib
+from crowdsim.arrays import device_array
 from crowdsim.demand import Demand, day_index, load_demand, time_index
 from crowdsim.observation import ObsConfig
 from crowdsim.reward import RewardParams
@@ -243,7 +244,7 @@ def _route(waypoints: np.ndarray, vehicle: veh_lib.VehicleParams) -> veh_lib.Rou
 
 
 def _i32(x) -> jax.Array:
-    return jnp.asarray(x, jnp.int32)
+    return device_array(x, np.int32)
 
 
 def layout_roads(layout: Layout) -> np.ndarray:
@@ -289,22 +290,22 @@ def intersection_params(
     n_slots = len(arrival)
     scene = Scene(
         route=_route(layout.waypoints, sim.vehicle),
-        roads=jnp.asarray(roads_by_group(points, [len(p) for p in groups],
-                                         layout_roads(layout))),
-        points=jnp.asarray(points),
+        roads=device_array(roads_by_group(points, [len(p) for p in groups],
+                                          layout_roads(layout))),
+        points=device_array(points),
         n_points=_i32([len(p) for p in groups]),
         n_spawn_points=_i32([len(sp) for _, sp, _ in layout.spawn_areas]),
         spawn_mode=_i32(UNIFORM),
-        group_weight=jnp.full(n_groups, 1.0 / n_groups, jnp.float32),
-        slot_group=jnp.full(n_slots, -1, jnp.int32),
-        slot_presence=jnp.zeros(n_slots, jnp.float32),
+        group_weight=device_array(np.full(n_groups, 1.0 / n_groups, np.float32)),
+        slot_group=device_array(np.full(n_slots, -1, np.int32)),
+        slot_presence=device_array(np.zeros(n_slots, np.float32)),
         slot_arrival_step=_i32(arrival),
         n_initial_min=_i32(lo),
         n_initial_max=_i32(hi),
     )
     return EnvParams(
         scene=scene,
-        waypoints=jnp.asarray(layout.waypoints, jnp.float32),
+        waypoints=device_array(layout.waypoints, np.float32),
         max_steps_in_episode=_i32(max_steps),
         path_i=_i32(-1),
         day_i=_i32(-1),
@@ -341,8 +342,8 @@ def town_params(
     p_i, d_i, t_i = town.path_names.index(path), day_index(day), time_index(time)
     world = build_world(town, demand, sim)
     return EnvParams(
-        scene=world.scene(p_i, d_i, t_i),
-        waypoints=jnp.asarray(resample_n(town.path(path).waypoints, N_WAYPOINTS), jnp.float32),
+        scene=_scene_of(world, p_i, d_i, t_i),
+        waypoints=device_array(resample_n(town.path(path).waypoints, N_WAYPOINTS), np.float32),
         max_steps_in_episode=_i32(horizon_seconds(town, sim) * sim.fps),
         path_i=_i32(p_i),
         day_i=_i32(d_i),
@@ -351,6 +352,10 @@ def town_params(
         sim=sim,
         obs=obs or ObsConfig(),
     )
+
+
+# A traversal's scene from its world, as one compiled program (op by op, each op compiles).
+_scene_of = jax.jit(lambda world, p_i, d_i, t_i: world.scene(p_i, d_i, t_i))
 
 
 LAYOUTS = {"intersection-3way": layout_3way, "intersection-4way": layout_4way}

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from crowdsim.arrays import device_array
 from crowdsim.geometry import resample_polyline, to_local
 
 ACTION_THROTTLE = (-1.0, -0.4, 0.2, 1.0)  # a0 full brake, a1 decelerate, a2, a3 accelerate
@@ -87,11 +88,11 @@ def build_route(waypoints: np.ndarray, pad_to: int, params: VehicleParams) -> Ro
     adv = np.minimum(adv, params.max_speed)
     pad = pad_to - n
     return Route(
-        xy=jnp.asarray(np.concatenate([xy, np.repeat(xy[-1:], pad, 0)]), jnp.float32),
-        n=jnp.asarray(n, jnp.int32),
-        spacing_m=jnp.asarray(spacing, jnp.float32),
-        length_m=jnp.asarray(s[-1], jnp.float32),
-        advisory_speed=jnp.asarray(np.concatenate([adv, np.repeat(adv[-1:], pad)]), jnp.float32),
+        xy=device_array(np.concatenate([xy, np.repeat(xy[-1:], pad, 0)]), np.float32),
+        n=device_array(n, np.int32),
+        spacing_m=device_array(spacing, np.float32),
+        length_m=device_array(s[-1], np.float32),
+        advisory_speed=device_array(np.concatenate([adv, np.repeat(adv[-1:], pad)]), np.float32),
     )
 
 
