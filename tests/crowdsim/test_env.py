@@ -40,7 +40,8 @@ def _alone(state: EnvState) -> EnvState:
     return state.replace(peds=state.peds.replace(active=none, present=none))
 
 
-def _with_pedestrian(state: EnvState, local_xy, params=PARAMS) -> EnvState:
+@jax.jit  # one program rather than one per jnp op
+def _with_pedestrian(state: EnvState, local_xy) -> EnvState:
     """Only slot 0, standing at an ego-frame point, stays (everyone else is gone)."""
     st = _alone(state)
     c, s = jnp.cos(st.car.yaw), jnp.sin(st.car.yaw)
@@ -70,15 +71,18 @@ def _drive(state, policy, n, params=PARAMS, key=0):
 def test_spaces():
     a = ENV.action_space(PARAMS)
     assert a.n == 4 and ENV.num_actions == 4 and a.shape == ()
-    samples = jax.vmap(a.sample)(jax.random.split(jax.random.key(0), 200))
+    samples = jax.jit(jax.vmap(a.sample))(jax.random.split(jax.random.key(0), 200))
     assert set(np.unique(np.asarray(samples))) == {0, 1, 2, 3}
     assert bool(a.contains(jnp.int32(3))) and not bool(a.contains(jnp.int32(4)))
     o = ENV.observation_space(PARAMS)
     assert o.shape == (3, 40, 30) and o.spaces["grid"].shape == (3, 40, 30)
     assert o.spaces["speed"].shape == () and o.dtype == jnp.float32
     obs, _ = RESET(jax.random.key(0), PARAMS)
-    assert bool(o.contains(obs)) and bool(o.contains(o.sample(jax.random.key(1))))
-    assert not bool(o.contains(obs.replace(grid=obs.grid.at[2, 0, 0].set(400.0))))
+    contains = jax.jit(o.contains)  # one program rather than one per jnp op
+    assert bool(contains(obs)) and bool(contains(jax.jit(o.sample)(jax.random.key(1))))
+    bad = np.array(obs.grid)
+    bad[2, 0, 0] = 400.0
+    assert not bool(contains(obs.replace(grid=bad)))
     assert ENV.name == "crowdsim-intersection-3way"
 
 
@@ -192,17 +196,18 @@ def test_late_pedestrians_appear_every_10_seconds():
     assert act[30:35].all() and not act[35:].any() and int(st2.time) == 150
     # they appear on spawn points of their groups
     pts, n_spawn = np.asarray(PARAMS.scene.points), np.asarray(PARAMS.scene.n_spawn_points)
+    group, pos = np.asarray(st2.peds.group), np.asarray(st2.peds.pos)
     for i in range(30, 35):
-        g = int(st2.peds.group[i])
-        d = np.linalg.norm(pts[g, : n_spawn[g]] - np.asarray(st2.peds.pos[i]), axis=1)
+        g = int(group[i])
+        d = np.linalg.norm(pts[g, : n_spawn[g]] - pos[i], axis=1)
         assert d.min() < 1e-5
 
 
 def test_pedestrians_never_walk_into_a_standing_car_and_leave_at_exits():
     # A long wait at the junction mouth: pedestrians cross around the car, none walks into it.
     _, s = RESET(jax.random.key(12), PARAMS)
-    mouth = PARAMS.route.xy[40]  # 40 m along the path, in the south crosswalk band
-    s = s.replace(car=s.car.replace(pos=mouth, seg=jnp.int32(40)))
+    mouth = np.asarray(PARAMS.route.xy)[40]  # 40 m along the path, in the south crosswalk band
+    s = s.replace(car=s.car.replace(pos=mouth, seg=np.int32(40)))
     st, (r, te, tr, info) = _drive(s, lambda x: jnp.int32(0), 600)
     assert not np.asarray(info["collision"]).any()
     assert float(info["min_distance_m"][-1]) > 0.2 - 1e-4  # the body clearance
@@ -219,7 +224,12 @@ def _beside_the_car(dest_local_xy):
     margin) walking towards an ego-frame destination."""
     _, s = RESET(jax.random.key(3), PARAMS)
     half_w = 0.5 * PARAMS.sim.vehicle.width_m
-    st = _with_pedestrian(s, (0.0, half_w + 0.3 + 0.1))
+    return _walking_to(_with_pedestrian(s, (0.0, half_w + 0.3 + 0.1)), dest_local_xy)
+
+
+@jax.jit
+def _walking_to(st: EnvState, dest_local_xy) -> EnvState:
+    """Slot 0 walking at 1.2 m/s towards an ego-frame destination."""
     c, sn = jnp.cos(st.car.yaw), jnp.sin(st.car.yaw)
     x, y = dest_local_xy
     dest = st.car.pos + jnp.array([c * x - sn * y, sn * x + c * y])
@@ -237,7 +247,7 @@ def test_a_pedestrian_beside_a_standing_car_never_steps_towards_it():
 
 def test_a_pedestrian_beside_a_standing_car_may_walk_away():
     st, (_, _, _, info) = _drive(_beside_the_car((0.0, 5.0)), lambda x: jnp.int32(0), 15)
-    local = to_local(st.peds.pos[0], st.car.pos, st.car.yaw)
+    local = jax.jit(to_local)(np.asarray(st.peds.pos)[0], st.car.pos, st.car.yaw)
     assert float(local[1]) > 1.0 + 0.3 + 0.1 + 0.5  # walked about 1 m further left
 
 
@@ -303,9 +313,9 @@ def test_town_scenario_runs_the_same_env():
     env, params = crowdsim.make("town", path="A", day="Sat", time="19:00")
     assert int(params.max_steps_in_episode) > 45 * 15 and params.n_slots == 236
     obs, s = jax.jit(env.reset)(jax.random.key(0), params)
-    np.testing.assert_allclose(np.asarray(s.car.pos), np.asarray(params.route.xy[0]))
+    np.testing.assert_allclose(np.asarray(s.car.pos), np.asarray(params.route.xy)[0])
     step = jax.jit(env.step)
-    pol = ev.rule_based_policy()
+    pol = jax.jit(ev.rule_based_policy())
     for t in range(30):
         obs, s, r, te, tr, info = step(jax.random.key(t), s, pol(None, obs, s, params), params)
     assert int(s.time) == 30 and obs.grid.shape == (3, 40, 30) and float(s.car.speed) > 0

@@ -53,11 +53,13 @@ def test_every_observation_lies_in_the_observation_space(obs_config):
     assert space.shape == obs_config.shape
     rollout = jax.jit(lambda k: _random_rollout(ENV, params, 8, 240, k))
     obs, (_, _, info) = rollout(jax.random.key(3))
-    contains = jax.vmap(jax.vmap(space.contains))(obs)
-    assert bool(jnp.all(contains)), "an observation lies outside the env's own space"
-    assert float(jnp.max(obs.speed)) > 3.0  # the car did move
+    # The checks jitted and read in NumPy: a few programs rather than one per jnp op.
+    contains = jax.jit(jax.vmap(space.contains))
+    in_space = jax.jit(jax.vmap(jax.vmap(space.contains)))
+    assert np.all(np.asarray(in_space(obs))), "an observation lies outside the env's own space"
+    assert float(np.max(np.asarray(obs.speed))) > 3.0  # the car did move
     final = info["final_observation"]
-    assert bool(jnp.all(jax.vmap(jax.vmap(space.contains))(final)))
+    assert np.all(np.asarray(in_space(final)))
     grid = np.asarray(obs.grid)
     assert grid[:, :, 1].max() > 3.0  # relative speeds well above 1 were seen
     if obs_config.velocity:  # walking speeds reach 1.8 m/s: the layers exceed +-0.5
@@ -66,8 +68,9 @@ def test_every_observation_lies_in_the_observation_space(obs_config):
     if obs_config.path:  # the path ahead is always in view
         assert grid[:, :, -1].sum(axis=(-2, -1)).min() > 0
     # and the bounds are tight where they should be: outside them is outside the space
-    bad = obs.replace(grid=obs.grid.at[0, 0, 1].add(400.0))
-    assert not bool(jax.vmap(space.contains)(jax.tree.map(lambda x: x[0], bad))[0])
+    bad = jax.tree.map(lambda x: np.asarray(x)[0].copy(), obs)  # the first step's observations
+    bad.grid[0, 1] += 400.0
+    assert not bool(contains(bad)[0])
 
 
 def test_log_wrapper_in_a_vmapped_scan_reports_the_env_returns():

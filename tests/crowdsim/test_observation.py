@@ -1,5 +1,7 @@
 """The ego-centric grid: cells, relative speed and heading, footprint, ROI edges, duplicates."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,6 +18,16 @@ CFG = ObsConfig()
 FOOT = footprint_mask(CFG, 4.5, 2.0)
 HEADINGS = (0.0, 0.7, np.pi / 2, -2.5, np.pi)
 
+# Jitted, the grids compile once per config and shape rather than once per jnp op.
+_ego_grid = jax.jit(lambda *a, cfg: ego_grid(*a, cfg, FOOT), static_argnames="cfg")
+
+
+@functools.cache
+def _observe(cfg):
+    """jit of observe(car, peds, cfg, footprint of the 4.5 m x 2.0 m car[, route])."""
+    fp = footprint_mask(cfg, 4.5, 2.0)
+    return jax.jit(lambda car, peds, route=None: observe(car, peds, cfg, fp, route))
+
 
 def _world(local, yaw, origin):
     """Ego-frame points f[N, 2] to the world frame of an ego at `origin` with heading `yaw`."""
@@ -31,11 +43,11 @@ def _grid(local, yaw, speed=0.0, ped_vel_local=None, active=None, origin=(3.0, -
     n = len(local)
     vel_local = np.zeros((n, 2)) if ped_vel_local is None else np.asarray(ped_vel_local, float)
     vel = _world(vel_local, yaw, (0.0, 0.0))
-    obs = ego_grid(
-        jnp.asarray(origin, jnp.float32), jnp.float32(yaw), jnp.float32(speed),
-        jnp.asarray(_world(local, yaw, origin), jnp.float32), jnp.asarray(vel, jnp.float32),
-        jnp.asarray(vel, jnp.float32),
-        jnp.ones(n, bool) if active is None else jnp.asarray(active), CFG, FOOT,
+    obs = _ego_grid(
+        np.asarray(origin, np.float32), np.float32(yaw), np.float32(speed),
+        np.asarray(_world(local, yaw, origin), np.float32), np.asarray(vel, np.float32),
+        np.asarray(vel, np.float32),
+        np.ones(n, bool) if active is None else np.asarray(active), cfg=CFG,
     )
     return np.asarray(obs.grid), float(obs.speed)
 
@@ -44,7 +56,7 @@ def test_polynomial_atan2_matches_numpy():
     rng = np.random.default_rng(0)
     y, x = rng.normal(size=(2, 10000)).astype(np.float32)
     y[:4], x[:4] = [0.0, 1.0, -1.0, 0.0], [0.0, 0.0, 0.0, -1.0]  # axes and the origin
-    got = np.asarray(atan2(jnp.asarray(y), jnp.asarray(x)))
+    got = np.asarray(jax.jit(atan2)(y, x))
     want = np.arctan2(y.astype(np.float64), x.astype(np.float64))
     assert np.abs(got - want).max() < 5e-7
     assert got[0] == 0.0 and got[3] == pytest.approx(np.pi)
@@ -168,14 +180,19 @@ def test_matches_a_per_pedestrian_loop_on_random_crowds():
 
 
 _NO_SCENE = make_params("intersection-3way").scene  # group 0 of a scene, for walking()
+_jit_walking = jax.jit(lambda pos, dest, speed: P.walking(pos, dest, speed, _NO_SCENE))
+
+
+def _walking(pos, dest, speed):
+    return _jit_walking(*(np.asarray(a, np.float32) for a in (pos, dest, speed)))
 
 
 def test_observe_reads_walking_direction_from_the_state():
-    car = Vehicle(pos=jnp.zeros(2), yaw=jnp.float32(0.0), speed=jnp.float32(0.0),
-                  seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
-    peds = P.walking([[4.2, 0.2]], [[4.2, -9.8]], [1.0], _NO_SCENE)
-    peds = peds.replace(waiting=jnp.array([True]))
-    g = np.asarray(observe(car, peds, CFG, FOOT).grid)
+    car = Vehicle(pos=np.zeros(2, np.float32), yaw=np.float32(0.0), speed=np.float32(0.0),
+                  seg=np.int32(0), progress_m=np.float32(0.0), arrived=np.asarray(False))
+    peds = _walking([[4.2, 0.2]], [[4.2, -9.8]], [1.0])
+    peds = peds.replace(waiting=np.array([True]))
+    g = np.asarray(_observe(CFG)(car, peds).grid)
     # Waiting: no velocity, but it faces its destination (-90 degrees). Cell (23, 14).
     assert g[0, 23, 14] == 1.0 and g[1, 23, 14] == 0.0
     assert g[2, 23, 14] == pytest.approx(-90.0, abs=1e-4)
@@ -194,8 +211,8 @@ def _subcell_grid(local, yaw=0.4, origin=(1.0, 2.0)):
     n = len(local)
     world = np.zeros((max(_PAD, n), 2))
     world[:n] = _world(local, yaw, origin)
-    grid = _standing_grid(jnp.asarray(origin, jnp.float32), jnp.float32(yaw),
-                          jnp.asarray(world, jnp.float32), jnp.arange(len(world)) < n)
+    grid = _standing_grid(np.asarray(origin, np.float32), np.float32(yaw),
+                          np.asarray(world, np.float32), np.arange(len(world)) < n)
     return np.asarray(grid)
 
 
@@ -253,10 +270,10 @@ def test_velocity_layers_by_hand(subcell, yaw):
     local, vel_local = [[5.8, -0.2], [1.0, 3.4]], np.array([[1.2, -0.5], [0.0, 1.8]])
     vel = _world(vel_local, yaw, (0.0, 0.0))
     origin = (1.0, 2.0)
-    obs = ego_grid(jnp.asarray(origin, jnp.float32), jnp.float32(yaw), jnp.float32(3.0),
-                   jnp.asarray(_world(local, yaw, origin), jnp.float32),
-                   jnp.asarray(vel, jnp.float32), jnp.asarray(vel, jnp.float32),
-                   jnp.ones(2, bool), cfg, FOOT)
+    obs = _ego_grid(np.asarray(origin, np.float32), np.float32(yaw), np.float32(3.0),
+                    np.asarray(_world(local, yaw, origin), np.float32),
+                    np.asarray(vel, np.float32), np.asarray(vel, np.float32),
+                    np.ones(2, bool), cfg=cfg)
     g = np.asarray(obs.grid)
     along = 5 if subcell else 3
     assert cfg.n_layers == along + 2 and g.shape == (along + 2, 40, 30)
@@ -272,12 +289,11 @@ def test_velocity_layers_by_hand(subcell, yaw):
 def test_velocity_layers_read_zero_for_waiting_pedestrians():
     # observe() takes the walking velocity from the state: a waiting pedestrian shows 0.
     cfg = ObsConfig(velocity=True)
-    car = Vehicle(pos=jnp.zeros(2), yaw=jnp.float32(0.0), speed=jnp.float32(4.0),
-                  seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
-    peds = P.walking([[5.0, 0.0], [6.0, 2.0]], [[5.0, 8.0], [6.0, 12.0]], [1.5, 1.0],
-                     _NO_SCENE)
-    peds = peds.replace(waiting=jnp.array([False, True]))
-    g = np.asarray(observe(car, peds, cfg, footprint_mask(cfg, 4.5, 2.0)).grid)
+    car = Vehicle(pos=np.zeros(2, np.float32), yaw=np.float32(0.0), speed=np.float32(4.0),
+                  seg=np.int32(0), progress_m=np.float32(0.0), arrived=np.asarray(False))
+    peds = _walking([[5.0, 0.0], [6.0, 2.0]], [[5.0, 8.0], [6.0, 12.0]], [1.5, 1.0])
+    peds = peds.replace(waiting=np.array([False, True]))
+    g = np.asarray(_observe(cfg)(car, peds).grid)
     r0, c0 = 22, 15  # (5, 0): x in (4.5, 5], y in (-0.5, 0]
     r1, c1 = 20, 11  # (6, 2): x in (5.5, 6], y in (1.5, 2]
     np.testing.assert_allclose(g[3:, r0, c0], [0.0, 1.5], atol=1e-6)
@@ -296,15 +312,16 @@ def test_path_layer_marks_the_route_ahead_and_pedestrians_keep_it():
     cfg = ObsConfig(subcell=True, velocity=True, path=True)
     assert cfg.n_layers == 8 and cfg.n_pedestrian_layers == 7
     env, params = crowdsim.make("intersection-3way", obs=cfg)
-    _, state = env.reset(jax.random.key(0), params)
+    _, state = jax.jit(env.reset)(jax.random.key(0), params)
     route = params.route
     xy = np.asarray(route.xy)
     n = int(route.n)
     fp = footprint_mask(cfg, 4.5, 2.0)
-    nobody = state.peds.replace(active=jnp.zeros_like(state.peds.active))
+    observe_ = _observe(cfg)  # observe(car, peds, cfg, fp, route), jitted
+    nobody = state.peds.replace(active=np.zeros_like(state.peds.active))
     for seg in (0, 40):
-        car = state.car.replace(pos=route.xy[seg], seg=jnp.int32(seg),
-                                yaw=jnp.float32(np.arctan2(*(xy[seg + 1] - xy[seg])[::-1])))
+        car = state.car.replace(pos=xy[seg], seg=np.int32(seg),
+                                yaw=np.float32(np.arctan2(*(xy[seg + 1] - xy[seg])[::-1])))
         want = np.zeros((40, 30), np.float32)
         idx = np.minimum(seg + np.arange(PATH_WAYPOINTS + 1), n - 1)
         pts = [xy[idx[0]]]
@@ -317,17 +334,18 @@ def test_path_layer_marks_the_route_ahead_and_pedestrians_keep_it():
             r, k = int(np.floor((16.0 - x) / 0.5)), int(np.floor((7.5 - y) / 0.5))
             if 0 <= r < 40 and 0 <= k < 30:
                 want[r, k] = 1.0
-        grid = np.asarray(observe(car, nobody, cfg, fp, route).grid)
+        grid = np.asarray(observe_(car, nobody, route).grid)
         np.testing.assert_array_equal(grid[-1], want)
         assert want.sum() >= 20
         np.testing.assert_array_equal(grid[:-1, :, :][1:], 0.0)  # nobody about
     # A pedestrian standing on the path, 6 m ahead: its cell shows it in layers 0-6, and the
     # path layer is unchanged.
-    on_path = route.xy[46]
-    peds = nobody.replace(pos=nobody.pos.at[0].set(on_path), dest=nobody.dest.at[0].set(on_path),
-                          active=nobody.active.at[0].set(True))
-    with_ped = np.asarray(observe(car, peds, cfg, fp, route).grid)
+    on_path = xy[46]
+    pos, dest, active = (np.array(a) for a in (nobody.pos, nobody.dest, nobody.active))
+    pos[0], dest[0], active[0] = on_path, on_path, True
+    peds = nobody.replace(pos=pos, dest=dest, active=active)
+    with_ped = np.asarray(observe_(car, peds, route).grid)
     np.testing.assert_array_equal(with_ped[-1], grid[-1])
     assert with_ped[0].sum() == grid[0].sum() + 1
     with pytest.raises(ValueError, match="path"):
-        observe(car, peds, cfg, fp)
+        jax.jit(lambda car, peds: observe(car, peds, cfg, fp))(car, peds)

@@ -84,9 +84,11 @@ def test_the_env_and_the_engine_share_one_car_trajectory(town):
     params = make_params("town", path="B", day="Fri", time="09:00")
     wld = rollout.build_world(town, crowdsim.load_demand(), params.sim)
     key = jax.random.key(5)
-    car, peds, scene = rollout.init_run(key, 1, 4, 1, wld)
+    # Each set-up jitted on its own (one program each rather than one per jnp op).
+    init_run = jax.jit(rollout.init_run, static_argnums=(1, 2, 3))
+    car, peds, scene = init_run(key, 1, 4, 1, wld)
     env = crowdsim.IntersectionEnv("town")
-    _, state = env.reset_env(key, params)
+    _, state = jax.jit(env.reset_env)(key, params)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(peds),
                                                     jax.tree.leaves(state.peds)))
     driver = crowdsim.make_rule_based_driver()
@@ -106,7 +108,8 @@ def test_the_env_and_the_engine_share_one_car_trajectory(town):
     car_e, car_v, ped_e, ped_v = both(rollout.start_carry(car, peds), state)
     assert np.array_equal(np.asarray(car_e), np.asarray(car_v))
     assert np.array_equal(np.asarray(ped_e), np.asarray(ped_v))
-    assert float(jnp.linalg.norm(car_e[-1] - car_e[0])) > 20.0  # the car did move
+    car_e = np.asarray(car_e)
+    assert float(np.linalg.norm(car_e[-1] - car_e[0])) > 20.0  # the car did move
 
 
 def test_a_mixed_batch_of_params_follows_each_world():
@@ -135,7 +138,7 @@ def test_a_mixed_batch_of_params_follows_each_world():
     for i, params in enumerate(alone):
         single = run(keys, stack([params] * len(alone)))
         for got, want in zip(batched, single):
-            np.testing.assert_array_equal(np.asarray(got[i]), np.asarray(want[i]))
+            np.testing.assert_array_equal(np.asarray(got)[i], np.asarray(want)[i])
     grids = np.asarray(batched[0])
     assert all(grids[i].any() for i in range(len(alone)))  # every world has pedestrians in view
 

@@ -44,6 +44,8 @@ def _stepper(walkers: P.WalkerParams | None = None):
     return jax.jit(lambda peds, car, frame: P.step(peds, car, scene, VP, walkers, frame, DT))
 
 
+# Jitted, the set-up and check helpers compile once per shape rather than once per jnp op.
+@functools.partial(jax.jit, static_argnames=("n", "key"))
 def _spawn(n=64, key=0, present=None):
     group = jnp.zeros(n, jnp.int32)
     present = jnp.ones(n, bool) if present is None else present
@@ -52,9 +54,24 @@ def _spawn(n=64, key=0, present=None):
                    jnp.zeros(n, jnp.int32), _scene())
 
 
+_SCENE_FIELDS = ("roads", "points", "n_points", "n_spawn_points")
+
+
+@jax.jit
+def _walking(pos, dest, speed, scene: dict):
+    return P.walking(pos, dest, speed, types.SimpleNamespace(**scene), seed=[1])
+
+
 def _one(pos, dest, speed=1.5, roads=ROAD, scene=None):
     """One walker (seed 1) of group 0 of `scene` (default: POINTS with `roads`)."""
-    return P.walking([pos], [dest], [speed], scene or _scene(roads), seed=[1])
+    scene = scene or _scene(roads)
+    return _walking(np.asarray([pos], np.float32), np.asarray([dest], np.float32),
+                    np.asarray([speed], np.float32), {k: getattr(scene, k) for k in _SCENE_FIELDS})
+
+
+_velocity = jax.jit(P.velocity)
+_destination_index = jax.jit(P.destination_index)
+_on_carriageway = jax.jit(P.on_carriageway)
 
 
 def test_spawn_at_candidate_points_with_speeds_in_range():
@@ -88,17 +105,17 @@ def test_pedestrians_reach_their_destinations_and_pick_new_ones():
 def test_walking_speed_is_the_drawn_speed():
     peds = _spawn(16)
     nxt, _ = _stepper()(peds, FAR, 1)
-    moved = np.linalg.norm(np.asarray(nxt.pos - peds.pos), axis=1)
-    going = np.linalg.norm(np.asarray(peds.dest - peds.pos), axis=1) > 0.2
+    moved = np.linalg.norm(np.asarray(nxt.pos) - np.asarray(peds.pos), axis=1)
+    going = np.linalg.norm(np.asarray(peds.dest) - np.asarray(peds.pos), axis=1) > 0.2
     np.testing.assert_allclose(moved[going], DT * np.asarray(peds.speed)[going], rtol=1e-4)
-    v = np.linalg.norm(np.asarray(P.velocity(peds)), axis=1)
+    v = np.linalg.norm(np.asarray(_velocity(peds)), axis=1)
     np.testing.assert_allclose(v[going], np.asarray(peds.speed)[going], rtol=1e-5)
 
 
 def test_absent_pedestrians_stay_put_and_late_ones_appear_at_their_frame():
-    peds = _spawn(8, present=jnp.arange(8) < 6)
-    peds = peds.replace(appear_frame=jnp.array([0, 0, 0, 0, 3, 3, 0, 0], jnp.int32))
-    peds = peds.replace(active=peds.present & (peds.appear_frame <= 0))
+    peds = _spawn(8, present=np.arange(8) < 6)
+    peds = peds.replace(appear_frame=np.array([0, 0, 0, 0, 3, 3, 0, 0], np.int32))
+    peds = peds.replace(active=np.asarray(peds.present) & (peds.appear_frame <= 0))
     step = _stepper()
     for f in range(1, 4):
         nxt, gap = step(peds, FAR, f)
@@ -106,7 +123,7 @@ def test_absent_pedestrians_stay_put_and_late_ones_appear_at_their_frame():
         assert list(np.asarray(nxt.active)) == [True] * 4 + [f >= 3] * 2 + [False] * 2
         assert np.all(np.isinf(np.asarray(gap)[~np.asarray(nxt.active)]))
         peds = nxt
-    assert np.all(np.asarray(P.velocity(peds))[6:] == 0.0)
+    assert np.all(np.asarray(_velocity(peds))[6:] == 0.0)
 
 
 def test_pedestrians_leave_at_exit_points():
@@ -116,21 +133,21 @@ def test_pedestrians_leave_at_exit_points():
     peds = _one([10.0, 9.95], [10.0, 10.0], scene=scene)
     peds = peds.replace(seed=jnp.array([_seed_heading_to(2)], jnp.uint32),
                         exit_dest=jnp.array([True]))
-    out, gap = P.step(peds, FAR, scene, VP, P.WalkerParams(), 1, DT)
+    out, gap = jax.jit(lambda p: P.step(p, FAR, scene, VP, P.WalkerParams(), 1, DT))(peds)
     assert not bool(out.active[0]) and not bool(out.present[0]) and np.isinf(float(gap[0]))
 
 
 def _seed_heading_to(index, n=3):
     """A destination-hash seed whose first destination is `index` of n points."""
     for s in range(1000):
-        if int(P.destination_index(jnp.uint32(s), jnp.uint32(0), jnp.int32(n))) == index:
+        if int(_destination_index(np.uint32(s), np.uint32(0), np.int32(n))) == index:
             return s
     raise AssertionError
 
 
 def test_destination_hash_is_uniform():
-    seeds = jnp.arange(20000, dtype=jnp.uint32)
-    idx = np.asarray(P.destination_index(seeds, jnp.zeros_like(seeds), jnp.int32(7)))
+    seeds = np.arange(20000, dtype=np.uint32)
+    idx = np.asarray(_destination_index(seeds, np.zeros_like(seeds), np.int32(7)))
     counts = np.bincount(idx, minlength=7)
     expected = 20000 / 7
     chi2 = np.sum((counts - expected) ** 2 / expected)
@@ -140,11 +157,11 @@ def test_destination_hash_is_uniform():
 def test_on_carriageway_of_rectangles_and_segments():
     from crowdsim.world import segment_road
 
-    roads = jnp.asarray([rectangle_road(-5.0, 5.0, -1.0, 1.0),
-                         segment_road([20.0, 0.0], [20.0, 10.0], 2.0)])
-    pts = jnp.array([[0.0, 0.0], [5.0, 1.0], [5.1, 0.0], [20.0, -1.9], [21.9, 12.0],
-                     [22.1, 5.0], [20.0, 12.1]])
-    assert list(np.asarray(P.on_carriageway(pts, roads))) == [
+    roads = np.asarray([rectangle_road(-5.0, 5.0, -1.0, 1.0),
+                        segment_road([20.0, 0.0], [20.0, 10.0], 2.0)])
+    pts = np.array([[0.0, 0.0], [5.0, 1.0], [5.1, 0.0], [20.0, -1.9], [21.9, 12.0],
+                    [22.1, 5.0], [20.0, 12.1]], np.float32)
+    assert list(np.asarray(_on_carriageway(pts, roads))) == [
         True, True, False, True, True, False, False]
 
 
@@ -162,7 +179,7 @@ def test_walker_at_the_kerb_waits_while_the_car_is_within_the_check_distance():
     assert np.allclose(np.asarray(out.pos), np.asarray(peds.pos)) and bool(out.waiting[0])
     np.testing.assert_allclose(float(gap[0]), np.hypot(3.75, 4.3) - 0.3, rtol=1e-6)
     assert float(out.wait_s[0]) == pytest.approx(DT)
-    assert np.all(np.asarray(P.velocity(out)) == 0.0)
+    assert np.all(np.asarray(_velocity(out)) == 0.0)
 
 
 def test_walker_at_the_kerb_walks_on_when_the_car_is_beyond_the_check_distance():
@@ -187,7 +204,8 @@ def test_walker_gives_up_after_the_timeout_and_takes_its_next_destination():
     np.testing.assert_allclose(waited[:7], DT * np.arange(1, 8), rtol=1e-5)
     assert waited[7] == 0.0 and int(peds.leg[0]) == 1
     assert max(waited) < walkers.timeout_s
-    expected = np.asarray(POINTS[0, int(P.destination_index(jnp.uint32(1), jnp.uint32(1), 4))])
+    next_i = int(_destination_index(np.uint32(1), np.uint32(1), np.int32(4)))
+    expected = np.asarray(POINTS[0, next_i])
     assert np.array_equal(np.asarray(peds.dest[0]), expected)
 
 
@@ -207,15 +225,18 @@ def test_a_car_driving_into_a_walker_is_a_contact():
     params = make_params("intersection-3way")
     scene = params.scene
     # A walker standing still on the ego's lane 4 m ahead of the car's front, the car at 8 m/s.
-    car = world.spawn(jax.random.key(0), scene)[0].replace(speed=jnp.float32(8.0))
-    ahead = car.pos + jnp.array([0.0, 2.25 + 4.0])
-    peds = _one(np.asarray(ahead), np.asarray(ahead), speed=0.2, scene=scene)
+    car = jax.jit(world.spawn)(jax.random.key(0), scene)[0].replace(speed=jnp.float32(8.0))
+    ahead = np.asarray(car.pos) + np.float32([0.0, 2.25 + 4.0])
+    peds = _one(ahead, ahead, speed=0.2, scene=scene)
     step = jax.jit(lambda c, p, f: world.frame_step(c, p, f, 3, scene, SimConfig()))
     gaps = []
     for f in range(15):
         car, peds, gap = step(car, peds, f)
         gaps.append(float(gap[0]))
     assert gaps[0] > 0.0 and min(gaps) <= 0.0  # the car reaches it: a contact
+
+
+_body_gap = jax.jit(lambda pos, car: P.body_gap(pos, car.pos, car.yaw, VP))
 
 
 @settings(max_examples=60, deadline=None)
@@ -231,7 +252,7 @@ def test_nobody_walks_into_a_standing_car(x, y, dx, dy, yaw, speed, on_road):
     standing car closer than it was, so one that starts clear never touches it."""
     car = _car(0.0, 0.0, yaw)
     peds = _one([x, y], [x + dx, y + dy], speed, roads=ROAD if on_road else NO_ROADS)
-    gap0 = float(P.body_gap(peds.pos, car.pos, car.yaw, VP)[0])
+    gap0 = float(_body_gap(peds.pos, car)[0])
     if gap0 <= 0.0:
         return  # starts in contact: nothing to prove
     clearance = P.WalkerParams().body_clearance_m
@@ -263,13 +284,13 @@ def test_a_groups_carriageways_are_all_its_pedestrians_can_reach(seed, scenario)
     from crowdsim.rollout import town_roads
     from crowdsim.scenarios import LAYOUTS, layout_roads, make_params
 
-    scene = make_params(scenario).scene
-    every = jnp.asarray(town_roads(crowdsim.load_town()) if scenario == "town"
-                        else layout_roads(LAYOUTS[scenario]()))
+    scene = jax.tree.map(np.asarray, make_params(scenario).scene)
+    every = np.asarray(town_roads(crowdsim.load_town()) if scenario == "town"
+                       else layout_roads(LAYOUTS[scenario]()), np.float32)
     rng = np.random.default_rng(seed)
     for g in range(scene.points.shape[0]):
         pts = np.asarray(scene.points[g, : int(scene.n_points[g])], np.float64)
         w = rng.dirichlet(np.full(len(pts), 0.3), size=256)  # convex combinations
-        probe = jnp.asarray(np.concatenate([w @ pts, pts]), jnp.float32)
-        np.testing.assert_array_equal(np.asarray(P.on_carriageway(probe, scene.roads[g])),
-                                      np.asarray(P.on_carriageway(probe, every)))
+        probe = np.concatenate([w @ pts, pts]).astype(np.float32)
+        np.testing.assert_array_equal(np.asarray(_on_carriageway(probe, scene.roads[g])),
+                                      np.asarray(_on_carriageway(probe, every)))

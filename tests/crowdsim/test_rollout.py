@@ -1,4 +1,5 @@
 import dataclasses
+import functools
 import os
 import subprocess
 import sys
@@ -111,8 +112,9 @@ def test_numpy_baseline_agrees_with_the_jax_engine(town):
     n_seconds = 40
     grid = crowdsim.traversal_grid(town, paths=["A"], days=["Mon"], times=["17:00"])
     key = rollout.run_keys(jax.random.key(3), np.array([0]), np.array([0]))[0]
-    car, peds, scene = rollout.init_run(key, 0, 0, 5, world)
-    n_slots = rollout.slot_bucket(int(peds.active.sum()))
+    # jitted: one program rather than one per jnp op
+    car, peds, scene = jax.jit(rollout.init_run, static_argnums=(1, 2, 3))(key, 0, 0, 5, world)
+    n_slots = rollout.slot_bucket(int(np.asarray(peds.active).sum()))
     jax_out = jax.jit(
         lambda k: rollout.simulate_one(
             k, 0, 0, 5, world, driver=crowdsim.make_rule_based_driver(), config=config,
@@ -190,8 +192,12 @@ def test_a_decision_interval_holds_each_action_for_its_frames(town):
     world = rollout.build_world(town, crowdsim.load_demand(), config)
     held = _HeldDriver(3)
     key = rollout.run_keys(jax.random.key(4), np.array([0]), np.array([0]))[0]
-    car, peds, scene = rollout.init_run(key, 0, 4, 5, world)  # A Fri 17:00: crowds
-    lane = rollout._init_lane(key, 0, 4, 5, world, n_slots=288, n_seconds=400)
+    # The set-up jitted: one program each rather than one per jnp op.
+    car, peds, scene = jax.jit(rollout.init_run, static_argnums=(1, 2, 3))(
+        key, 0, 4, 5, world)  # A Fri 17:00: crowds
+    init_lane = jax.jit(functools.partial(rollout._init_lane, n_slots=288, n_seconds=400),
+                        static_argnums=(1, 2, 3))
+    lane = init_lane(key, 0, 4, 5, world)
     engine = jax.jit(lambda ln: rollout._lane_second(ln, world, driver=held, config=config))
     step = jax.jit(lambda c, a: rollout.frame_step_with_action(c, a, scene, config))
     decide = jax.jit(
@@ -207,7 +213,7 @@ def test_a_decision_interval_holds_each_action_for_its_frames(town):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     every = jax.jit(lambda ln: rollout._lane_second(
         ln, world, driver=crowdsim.make_rule_based_driver(), config=config))
-    lane1 = rollout._init_lane(key, 0, 4, 5, world, n_slots=288, n_seconds=400)
+    lane1 = init_lane(key, 0, 4, 5, world)
     for _ in range(4):
         lane1 = every(lane1)
     assert not np.array_equal(np.asarray(lane1.carry.car.pos), np.asarray(lane.carry.car.pos))

@@ -1,3 +1,4 @@
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -34,14 +35,23 @@ def test_throttle_of_the_papers_actions():
     np.testing.assert_allclose(vehicle.throttle_of(jnp.arange(4)), [-1.0, -0.4, 0.2, 1.0])
 
 
+# The set-up jitted: one program each rather than one per jnp op.
+_init_run = jax.jit(rollout.init_run, static_argnums=(1, 2, 3))
+
+
+@functools.cache
+def _walking_in_town():
+    scene = make_params("town").scene
+    return jax.jit(lambda xy: P.walking(xy, xy + 1e-3, 0.0, scene))
+
+
 def _standing(xy):
     """Pedestrians that stand still at the given points f[N, 2]."""
-    xy = jnp.asarray(xy, jnp.float32)
-    return P.walking(xy, xy + 1e-3, 0.0, make_params("town").scene)
+    return _walking_in_town()(np.asarray(xy, np.float32))
 
 
 def _drive(world, path_i, peds, driver, config, n_frames):
-    car, _, scene = rollout.init_run(jax.random.key(0), path_i, 0, 0, world)
+    car, _, scene = _init_run(jax.random.key(0), path_i, 0, 0, world)
     carry = rollout.start_carry(car, peds)
 
     def frame(c, _):
@@ -68,12 +78,12 @@ def test_vehicle_reaches_the_end_of_each_path_monotonically(town, world, path_i)
 
 
 def test_rule_driver_brakes_for_a_pedestrian_ahead(world):
-    car, _, scene = rollout.init_run(jax.random.key(0), 0, 0, 0, world)
+    car, _, scene = _init_run(jax.random.key(0), 0, 0, 0, world)
     route = scene.route
     car = car.replace(speed=jnp.float32(8.0))
     ahead = car.pos + 15.0 * jnp.array([jnp.cos(car.yaw), jnp.sin(car.yaw)])
     far = car.pos + 30.0 * jnp.array([jnp.cos(car.yaw), jnp.sin(car.yaw)])
-    drive = make_rule_based_driver()
+    drive = jax.jit(make_rule_based_driver())
     act = lambda peds: int(drive(DriverInput(car=car, route=route, peds=peds)))  # noqa: E731
     assert act(_standing([ahead])) == FULL_BRAKE  # time to collision 1.6 s
     assert act(_standing([far + jnp.array([0.0, 5.0 * 0])])) == DECELERATE  # 3.4 s
@@ -86,7 +96,7 @@ def test_rule_driver_brakes_for_a_pedestrian_ahead(world):
 
 
 def test_collision_is_detected_and_the_rule_driver_avoids_it(world):
-    car, _, _ = rollout.init_run(jax.random.key(0), 0, 0, 0, world)
+    car, _, _ = _init_run(jax.random.key(0), 0, 0, 0, world)
     in_the_way = _standing([car.pos + 25.0 * jnp.array([jnp.cos(car.yaw), jnp.sin(car.yaw)])])
     reckless = lambda view: jnp.int32(ACCELERATE_2)  # noqa: E731
     hit, _ = _drive(world, 0, in_the_way, reckless, CFG, 15 * 8)
