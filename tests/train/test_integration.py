@@ -116,20 +116,25 @@ def test_the_trainer_explores_with_the_guide_of_its_config(full_run):
     np.testing.assert_array_equal(played, expect)
 
 
+def _random_light_params(obs):
+    """Weights of the light network for observations like `obs`: any will do, so random
+    normal ones in the network's own tree, made in NumPy (nothing to compile)."""
+    from train.networks import make_network
+
+    template = jax.eval_shape(make_network("light", 4).init, jax.random.key(0), obs)
+    rng = np.random.default_rng(0)
+    return jax.tree.map(lambda x: (0.1 * rng.standard_normal(x.shape)).astype(x.dtype), template)
+
+
 def test_controller_action_repeat_meta_and_evaluation(tmp_path):
     """action_repeat is read from the controller's JSON (1 when absent) and the evaluation holds
     each decision for that many frames."""
     import crowdsim
-    from train.networks import make_network
     from train.shaping import TrainingEnv
 
     env, params = crowdsim.make("intersection-3way")
     obs, _ = env.reset(jax.random.key(0), params)
-    # Any weights will do: random normal ones in the network's own tree (nothing to compile).
-    template = jax.eval_shape(make_network("light", 4).init, jax.random.key(0), obs)
-    rng = np.random.default_rng(0)
-    net_params = jax.tree.map(lambda x: (0.1 * rng.standard_normal(x.shape)).astype(x.dtype),
-                              template)
+    net_params = _random_light_params(obs)
     plain, rep = tmp_path / "plain.msgpack", tmp_path / "rep.msgpack"
     save_controller(plain, "light", net_params, {"n_actions": 4})
     save_controller(rep, "light", net_params, {"n_actions": 4, "action_repeat": 3})
@@ -165,7 +170,6 @@ def test_subcell_grid_from_config_to_controller_to_drivers(full_run, tmp_path):
     from crowdsim.observation import ObsConfig
     from eval.drivers import make_dqn_driver
     from train.dqn import make_train
-    from train.networks import make_network
 
     # The sub-cell grid alone: the trainer's state (its shapes, traced, nothing compiled) and
     # a controller whose meta is what a run of this config records.
@@ -174,8 +178,7 @@ def test_subcell_grid_from_config_to_controller_to_drivers(full_run, tmp_path):
     assert shapes.replay.storage.obs.grid.shape[-3:] == (5, 40, 30)
     assert shapes.obs.grid.shape[-3:] == (5, 40, 30)
     one_obs = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), shapes.obs)
-    save_controller(tmp_path / "c5.msgpack", "light",
-                    make_network("light", 4).init(jax.random.key(0), one_obs),
+    save_controller(tmp_path / "c5.msgpack", "light", _random_light_params(one_obs),
                     {"n_actions": 4, "grid_shape": list(one_obs.grid.shape),
                      "config": cfg.to_dict()})
     ctrl = load_controller(tmp_path / "c5.msgpack")
