@@ -6,6 +6,12 @@ The cache (``.cache/jax-tests`` in the checkout, or ``RISKAWARE_JAX_CACHE``) is 
 pytest-xdist workers and by the command lines the tests start, so a program that several tests
 compile (the env step, the engine, the Q-network) is compiled once per run on a fresh clone and
 read back after that. A cached executable is the program XLA compiled: results are the same.
+
+Most of the suite's time is compilation. Every JAX op run outside `jax.jit` compiles a program
+of its own (tens of milliseconds each, once per shape and dtype, in every worker), so tests
+build their inputs and run their checks in jitted functions, pass NumPy arrays to compiled
+programs (``jnp.asarray`` of NumPy compiles a staging program per shape; ``jax.device_put`` does
+not), and read results back with ``jax.device_get`` before slicing them.
 """
 
 import os
