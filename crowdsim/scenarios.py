@@ -316,6 +316,10 @@ def intersection_params(
     )
 
 
+# A traversal's scene from its world, as one compiled program (op by op, each op compiles).
+_scene_of = jax.jit(lambda world, p_i, d_i, t_i: world.scene(p_i, d_i, t_i))
+
+
 def town_params(
     path: str = "A",
     day="Mon",
@@ -352,10 +356,6 @@ def town_params(
         sim=sim,
         obs=obs or ObsConfig(),
     )
-
-
-# A traversal's scene from its world, as one compiled program (op by op, each op compiles).
-_scene_of = jax.jit(lambda world, p_i, d_i, t_i: world.scene(p_i, d_i, t_i))
 
 
 LAYOUTS = {"intersection-3way": layout_3way, "intersection-4way": layout_4way}

@@ -50,8 +50,7 @@ def draw_weather(key, n_traversals: int, n_runs: int, weather: str, climate) -> 
         return np.full((n_traversals, n_runs), weather_state(weather), np.int32)
     states = np.array([weather_state(w) for w, _ in climate], np.int32)
     probs = np.array([p for _, p in climate], np.float32)
-    t = np.repeat(np.arange(n_traversals, dtype=np.int32), n_runs).reshape(n_traversals, n_runs)
-    r = np.tile(np.arange(n_runs, dtype=np.int32), (n_traversals, 1))
+    t, r = np.indices((n_traversals, n_runs), dtype=np.int32)
     return np.asarray(_draw_climate(key, states, probs, t, r), np.int32)
 
 
