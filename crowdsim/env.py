@@ -1,7 +1,8 @@
 """The controller's environment, a gymnax 1.0 ``Environment`` with gymnax ``spaces``.
 
 Usage, as with gymnax (and its wrappers: ``LogWrapper``, ``GymnaxToGymWrapper``; with
-:class:`crowdsim.wrappers.ArrayObservationWrapper`, ``FlattenObservationWrapper`` too)::
+``make(..., flat_obs=True)``, :class:`crowdsim.wrappers.ArrayObservationWrapper` of the env,
+``FlattenObservationWrapper`` too)::
 
     env, params = crowdsim.make("intersection-3way")    # or IntersectionEnv(), .default_params
     obs, state = env.reset(key, params)
@@ -13,6 +14,8 @@ Observation
     give ``grid f32[B, 3, 40, 30]`` and ``speed f32[B]``. :meth:`IntersectionEnv.observation_space`
     describes both: a gymnax ``spaces.Dict`` of two ``spaces.Box`` (``.spaces["grid"]``,
     ``.spaces["speed"]``; its ``.shape`` is the grid's), bounds from each layer's definition.
+    With ``make(name, flat_obs=True)``: one f32[L * rows * cols + 1] array (f32[3601]; the grid
+    in C order, then the speed) in a ``spaces.Box`` of the same bounds, flattened alike.
 Action
     i32[] in {0, 1, 2, 3}: throttle -1.0, -0.4, +0.2, +1.0 (:data:`crowdsim.ACTION_THROTTLE`);
     steering follows the scenario's waypoints (pure pursuit in :mod:`crowdsim.vehicle`).
@@ -64,6 +67,7 @@ from crowdsim.observation import ObsConfig, Observation, footprint_mask, observe
 from crowdsim.reward import bumper_distances, conditional_reward
 from crowdsim.scenarios import SCENARIOS, EnvParams, make_params
 from crowdsim.world import frame_step, spawn
+from crowdsim.wrappers import ArrayObservationWrapper
 
 MAX_PED_SPEED = ped_lib.SPEED_RANGE_MPS[1]  # m/s; with the car top speed, bounds relative speed
 
@@ -131,7 +135,10 @@ class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
     keeps gymnax's contract and auto-reset, ``step_env``/``reset_env`` are the env's own.
     scenario: one of :data:`crowdsim.scenarios.SCENARIOS`; scenario_kwargs go to its builder
     (e.g. ``path``, ``day``, ``time`` for "town"; ``episode_s``, ``initial_range`` for an
-    intersection). See the module docstring for observation, action, reward, termination.
+    intersection). Observations are :class:`Observation` pytrees (grid f32[L, rows, cols],
+    speed f32[] m/s; f32[3, 40, 30] by default), or f32[L * rows * cols + 1] arrays through
+    ``make(scenario, flat_obs=True)``. See the module docstring for observation, action,
+    reward, termination.
     """
 
     def __init__(self, scenario: str = "intersection-3way", **scenario_kwargs: Any):
@@ -289,7 +296,23 @@ class IntersectionEnv(gymnax_env.Environment[EnvState, EnvParams]):
         return self.get_obs(new, params), new, reward, terminated, truncated, info
 
 
-def make(scenario: str = "intersection-3way", **scenario_kwargs: Any):
-    """(env, default params) of a named scenario, as ``gymnax.make`` returns them."""
+def make(scenario: str = "intersection-3way", *, flat_obs: bool = False, **scenario_kwargs: Any):
+    """(env, default params) of a named scenario, as ``gymnax.make`` returns them.
+
+    flat_obs: False gives the :class:`IntersectionEnv`, whose observations are
+    :class:`Observation` pytrees ``(grid f32[L, rows, cols], speed f32[])`` (f32[3, 40, 30] and
+    f32[] by default); True gives it wrapped in
+    :class:`crowdsim.wrappers.ArrayObservationWrapper`: observations f32[L * rows * cols + 1]
+    (the grid in C order, then the speed; f32[3601] by default) in a gymnax ``spaces.Box``, for
+    gymnax's ``FlattenObservationWrapper``/``LogWrapper`` and array-based networks
+    (:func:`crowdsim.wrappers.unflatten_observation` gives the pytree back).
+    scenario_kwargs go to the scenario's builder (``obs=ObsConfig(...)``, ``path=``, ...).
+    """
+    if not isinstance(flat_obs, bool):
+        raise TypeError(f"flat_obs: expected True or False, got {flat_obs!r} "
+                        f"({type(flat_obs).__name__})")
     env = IntersectionEnv(scenario, **scenario_kwargs)
-    return env, env.default_params
+    params = env.default_params
+    if flat_obs:
+        env = ArrayObservationWrapper(env)
+    return env, params
