@@ -16,7 +16,7 @@ computation): the runs are then split over one JAX device per core (a warning sa
 ``res`` is a :class:`TraversalResult` of NumPy arrays over traversals x runs
 (``res.collisions`` i32[T, R], ``res.near_counts`` i32[T, R, S] pedestrians near the car at
 each second, ``res.duration_s``, ...), driven by the rule-based driver unless ``driver=`` names
-another (e.g. ``eval.drivers.make_driver("dqn")``).
+another (e.g. the learned controller, ``train.driver.make_dqn_driver()``).
 """
 
 from crowdsim.demand import DAYS, TIMES, Demand, DemandError, load_demand

@@ -1,8 +1,9 @@
-"""Command line: ``python -m crowdsim simulate|render``.
+"""Command line: ``python -m crowdsim simulate|render``, both with the rule driver.
 
 simulate: Monte Carlo runs of one or more traversals, with a printed summary.
 render:   the town map (PNG) and one Monte Carlo run replayed as an animation (GIF): run R of
           a traversal with --seed S is run R of `simulate --seed S` and `python -m eval --seed S`.
+          `python -m eval render` replays a run driven by the learned controller.
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdsim.demand import DAYS, TIMES, DemandError, day_index, load_demand, time_index
+from crowdsim.demand import DAYS, TIMES, DemandError, load_demand
+from crowdsim.paths import UsageError, input_file
+from crowdsim.replay import add_replay_arguments, check_replay_arguments, replay
 from crowdsim.town import TownError, load_town
 
 
@@ -30,24 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--town", type=Path, default=None, help="town JSON (default: shipped)")
     sim.add_argument("--demand", type=Path, default=None, help="demand JSON (default: shipped)")
-    ren = sub.add_parser("render", help="town.png and one Monte Carlo run as traversal.gif")
-    ren.add_argument("--out", type=Path, default=Path("results"))
-    ren.add_argument("--path", default="A")
-    ren.add_argument("--day", default="Sat")
-    ren.add_argument("--time", default="19:00")
-    ren.add_argument("--run", type=int, default=0,
-                     help="which Monte Carlo run of the traversal: run R of `python -m eval "
-                          "--seed S` (and of `simulate --seed S`) is --seed S --run R")
-    ren.add_argument("--seed", type=int, default=0)
-    ren.add_argument("--driver", default="dqn", choices=("dqn", "rule"),
-                     help="who drives: the learned controller (default) or the rule driver")
-    ren.add_argument("--checkpoint", type=Path, default=None,
-                     help="controller.msgpack (or its folder) for --driver dqn "
-                          "(default: the shipped controller)")
-    ren.add_argument("--seconds", type=float, default=None,
-                     help="length of the animation (default: until the car arrives)")
-    ren.add_argument("--town", type=Path, default=None)
-    ren.add_argument("--demand", type=Path, default=None)
+    ren = sub.add_parser("render", help="town.png and one Monte Carlo run as traversal.gif, "
+                                        "rule driver (python -m eval render: the controller)")
+    add_replay_arguments(ren)
     return ap
 
 
@@ -63,7 +51,10 @@ def _simulate(args) -> None:
     from crowdsim.rollout import simulate_traversals, traversal_grid
 
     if args.runs < 1:
-        _fail(f"--runs must be a positive integer (got {args.runs})")
+        _fail(f"--runs: must be a positive integer (got {args.runs})")
+    for opt, path in (("--town", args.town), ("--demand", args.demand)):
+        if path is not None:
+            input_file(opt, path)
     town = load_town(args.town)
     demand = load_demand(args.demand)
     grid = traversal_grid(town, paths=args.path, days=args.day, times=args.time)
@@ -87,61 +78,27 @@ def _simulate(args) -> None:
               f"{np.mean(res.collisions[t] > 0):11.0%} {res.stalled[t].sum():7d}")
 
 
-def _render_driver(args):
-    """The driver of `python -m crowdsim render`: the rule driver, or the learned controller
-    (imported here, at the command line, so that the library crowdsim imports nothing of the
-    project's other packages)."""
-    if args.driver == "rule":
-        return None
-    from eval.drivers import make_dqn_driver
-
-    try:
-        return make_dqn_driver(args.checkpoint)
-    except ValueError as e:  # names --checkpoint
-        _fail(str(e))
-
-
 def _render(args) -> None:
-    import jax
-
-    from crowdsim.render import record_run, save_town_png, save_traversal_gif
-    from crowdsim.rollout import run_key, traversal_grid
-
-    town = load_town(args.town)
-    demand = load_demand(args.demand)
-    if args.path not in town.path_names:
-        _fail(f"--path: unknown path {args.path!r}; this town has {list(town.path_names)}")
-    day_index(args.day, "--day")
-    time_index(args.time, "--time")
-    if args.seconds is not None and not args.seconds > 0:
-        _fail(f"--seconds must be positive (got {args.seconds})")
-    for name in ("run", "seed"):
-        if getattr(args, name) < 0:
-            _fail(f"--{name} must be a non-negative integer (got {getattr(args, name)})")
-    driver = _render_driver(args)
-    png = save_town_png(town, args.out / "town.png")
-    print(f"wrote {png}")
-    t = traversal_grid(town).index(args.path, args.day, args.time)
-    key = run_key(jax.random.key(args.seed), t, args.run)
-    rec = record_run(key, town, args.path, args.day, args.time, seconds=args.seconds,
-                     demand=demand, driver=driver)
-    title = f"path {args.path}, {args.day} {args.time}, run {args.run} ({args.driver} driver)"
-    gif = save_traversal_gif(town, rec, args.out / "traversal.gif", title=title)
-    print(f"{title}: {rec['collisions']} collision(s), "
-          f"{'arrived after' if rec['arrived'] else 'not arrived in'} {rec['duration_s']:.1f} s")
-    print(f"wrote {gif}")
+    for line in replay(args, *check_replay_arguments(args)):
+        print(line)
 
 
 def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["render"] and {"--driver", "--checkpoint"} & {a.split("=")[0] for a in argv}:
+        _fail("render: python -m crowdsim render drives with the rule driver; replay a run "
+              "driven by the learned controller with python -m eval render [--driver dqn] "
+              "[--checkpoint FILE]")
     args = _parser().parse_args(argv)
-    from crowdsim.atomic import enable_compilation_cache
+    from crowdsim.atomic import enable_compilation_cache, exit_on_sigterm
     from crowdsim.rollout import use_all_cpu_cores
 
+    exit_on_sigterm()
     use_all_cpu_cores()  # before JAX starts its backend: one host device per core
     enable_compilation_cache()
     try:
         {"simulate": _simulate, "render": _render}[args.command](args)
-    except (TownError, DemandError) as e:
+    except (TownError, DemandError, UsageError) as e:  # each names the option
         _fail(str(e))
 
 

@@ -1,6 +1,7 @@
 """``python -m eval``: the paper's risk experiment, end to end, on its built-in defaults.
 
 ``python -m eval online --help``: offline-only vs online re-planning at the B/C fork.
+``python -m eval render --help``: one run of the experiment replayed as a GIF, driven as it was.
 
 Simulates every traversal (3 paths x 7 days x 7 times) with Monte Carlo runs, computes its risk
 with the accident network, makes the three leave-one-out decisions and writes risk.csv,
@@ -81,11 +82,17 @@ def _check_inputs(config: ExperimentConfig) -> None:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["online"]:  # python -m eval online ...: offline vs online re-planning
-        from eval.online import main as online_main
+        from eval.online_experiment import main as online_main
 
         return online_main(argv[1:])
+    if argv[:1] == ["render"]:  # python -m eval render ...: replay one run
+        from eval.replay import main as render_main
+
+        return render_main(argv[1:])
+    from crowdsim.atomic import exit_on_sigterm
     from crowdsim.rollout import use_all_cpu_cores
 
+    exit_on_sigterm()
     use_all_cpu_cores()  # before JAX starts its backend: one host device per core
     t_start = time.perf_counter()
     try:

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from bn.accident import WEATHERS
+from crowdsim.paths import PathError, input_file, output_dir
 from eval.drivers import DRIVERS, resolve_checkpoint
 
 # A temperate city's climate (share of days): used when weather = "climate". The default is a
@@ -62,6 +63,14 @@ class ExperimentConfig:
         return Path(self.out_dir)
 
 
+def check_path(check, option: str, path) -> None:
+    """`check(option, path)` of :mod:`crowdsim.paths`, its PathError as a ConfigError."""
+    try:
+        check(option, path)
+    except PathError as e:
+        raise ConfigError(str(e)) from None
+
+
 def _positive_int(name, value):
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise ConfigError(f"{name}: must be a positive integer (got {value!r})")
@@ -105,12 +114,10 @@ def validate(c: ExperimentConfig) -> None:
     ):
         raise ConfigError(f"--w1: must be a positive number of dollars (got {c.w1_dollars!r})")
     for opt, p in (("--bn", c.bn_path), ("--town", c.town_path), ("--demand", c.demand_path)):
-        if p is not None and not Path(p).is_file():
-            raise ConfigError(f"{opt}: no such file {str(p)!r}")
+        if p is not None:
+            check_path(input_file, opt, p)
     if not all(isinstance(n, int) and n >= 1 for n in c.runs_curve):
         raise ConfigError(f"runs_curve: must be positive integers (got {c.runs_curve!r})")
     if not c.spike_factor > 1.0:
         raise ConfigError(f"spike_factor: must be > 1 (got {c.spike_factor!r})")
-    out = Path(c.out_dir)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out: {str(out)!r} exists and is not a directory")
+    check_path(output_dir, "--out", c.out_dir)

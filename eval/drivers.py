@@ -1,90 +1,15 @@
-"""Drivers of the town traversals: the rule-based one and the trained Double DQN controller.
-
-Both are ``crowdsim`` drivers, plain ``DriverInput -> i32[]`` action functions that the Monte
-Carlo engine calls once per decision and per run (it vmaps them over runs): every frame for the
-rule, every ``frames_per_decision`` frames (the controller's ``action_repeat``) for the DQN
-driver, which holds each action in between. The DQN driver sees the
-town exactly as the controller saw its intersections: the ego-centric 40 x 30 grid of
-:mod:`crowdsim.observation` (occupancy, relative speed, relative heading of the pedestrians,
-plus the layers its ``grid_config`` names: sub-cell offsets and/or walking velocities) and the
-ego speed, and picks one of the same four throttle actions greedily (``Controller.act_among``:
-for the ``small`` network without building the grid, its patch layer summed from the
-pedestrians);
-steering still follows the path's waypoints (pure pursuit). It knows nothing of the town's
-turns or speed advice.
-
-``make_driver("rule")`` / ``make_driver("dqn", checkpoint=None)``: the shipped controller by
-default, or a ``controller.msgpack`` file (or a folder holding one) written by ``python -m
-train``.
-"""
+"""Who drives the town traversals of the experiment: the rule-based driver or the trained
+Double DQN controller (:mod:`train.driver`), by name."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-
-import jax
-import numpy as np
-
-from crowdsim.driver import DriverInput, make_rule_based_driver
-from crowdsim.observation import ObsConfig, footprint_mask, observe
+from crowdsim.driver import make_rule_based_driver
 from crowdsim.rollout import SimConfig
+from train.driver import DqnDriver, make_dqn_driver, resolve_checkpoint
 
 DRIVERS = ("rule", "dqn")
 
-
-@dataclass(frozen=True, eq=False)
-class DqnDriver:
-    """A trained controller's greedy action on the town's ego-centric grid
-    (``Controller.act``).
-
-    Hashed by identity: the engine compiles once per driver object, with the weights baked in.
-    """
-
-    controller: object  # train.controller.Controller
-    obs_config: ObsConfig
-    footprint: np.ndarray  # bool[rows, cols], the ego's cells of layer 0
-
-    @property
-    def frames_per_decision(self) -> int:
-        """Frames each action is held: the decision interval the controller was trained with."""
-        return int(getattr(self.controller, "action_repeat", 1))
-
-    def __call__(self, view: DriverInput) -> jax.Array:
-        if self.obs_config == self.controller.grid_config:
-            return self.controller.act_among(view.car, view.peds, self.footprint, view.route)
-        return self.controller.act(observe(view.car, view.peds, self.obs_config, self.footprint,
-                                           view.route))
-
-
-def resolve_checkpoint(checkpoint: str | Path | None) -> Path | None:
-    """The controller weights file for ``--checkpoint`` (a file, or a folder holding
-    ``controller.msgpack``); None for the shipped controller. Raises ValueError naming it."""
-    if checkpoint is None:
-        return None
-    path = Path(checkpoint)
-    if path.is_dir():
-        path = path / "controller.msgpack"
-    if not path.is_file():
-        raise ValueError(f"--checkpoint: no controller weights at {str(path)!r}")
-    if not path.with_suffix(".json").is_file():
-        raise ValueError(
-            f"--checkpoint: {str(path)!r} has no description {path.stem}.json beside it"
-        )
-    return path
-
-
-def make_dqn_driver(checkpoint=None, config: SimConfig | None = None,
-                    obs_config: ObsConfig | None = None) -> DqnDriver:
-    """The DQN driver of the controller at `checkpoint` (default: the shipped one), on the
-    grid it was trained on unless `obs_config` says otherwise."""
-    from train.controller import load_controller
-
-    config = config or SimConfig()
-    controller = load_controller(resolve_checkpoint(checkpoint))
-    obs_config = obs_config or controller.grid_config
-    footprint = footprint_mask(obs_config, config.vehicle.length_m, config.vehicle.width_m)
-    return DqnDriver(controller=controller, obs_config=obs_config, footprint=footprint)
+__all__ = ["DRIVERS", "DqnDriver", "make_driver", "make_dqn_driver", "resolve_checkpoint"]
 
 
 def make_driver(name: str, checkpoint=None, config: SimConfig | None = None):

@@ -301,10 +301,3 @@ def make_online_sim(town: Town, demand, dp: DecisionPoint, *, capacity=None, onl
         return res
 
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
-
-
-def main(argv=None) -> int:
-    """``python -m eval online``: offline-only against online re-planning on the same runs."""
-    from eval.online_experiment import main as _main
-
-    return _main(argv)

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from crowdsim.demand import DAYS, TIMES, DemandError, day_index, time_index
-from eval.config import DEFAULT_CLIMATE, ConfigError
+from crowdsim.paths import output_dir
+from eval.config import DEFAULT_CLIMATE, ConfigError, check_path
 from eval.online import OnlineConfig
 
 DEFAULT_DAYS = ("Mon", "Fri", "Sat", "Sun")
@@ -79,9 +80,7 @@ class OnlineExperimentConfig:
             raise ConfigError(f"--event-prob: must lie in [0, 1] (got {p!r})")
         if not isinstance(self.w1_dollars, (int, float)) or not self.w1_dollars > 0:
             raise ConfigError(f"--w1: must be a positive number (got {self.w1_dollars!r})")
-        out = Path(self.out_dir)
-        if out.exists() and not out.is_dir():
-            raise ConfigError(f"--out: {str(out)!r} exists and is not a directory")
+        check_path(output_dir, "--out", self.out_dir)
         from eval.drivers import DRIVERS, resolve_checkpoint
 
         if self.driver not in DRIVERS:
@@ -357,8 +356,10 @@ def config_from_args(argv=None) -> OnlineExperimentConfig:
 
 
 def main(argv=None) -> int:
+    from crowdsim.atomic import exit_on_sigterm
     from crowdsim.rollout import use_all_cpu_cores
 
+    exit_on_sigterm()
     use_all_cpu_cores()  # before JAX starts its backend: one host device per core
     t_start = time.perf_counter()
     try:

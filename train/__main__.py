@@ -17,7 +17,10 @@ import sys
 import time
 from dataclasses import fields
 
+from crowdsim.paths import UsageError, input_dir, input_file, output_dir, output_file
 from train.config import TrainConfig, load_config
+
+DEFAULT_OUT = "results/train"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,9 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", help="JSON file with any subset of the config fields "
                     "(default: the shipped recipe, train/configs/shipped.json)")
-    ap.add_argument("--out", default="results/train", help="run folder (default results/train)")
+    ap.add_argument("--out", default=None, help=f"run folder (default {DEFAULT_OUT})")
     ap.add_argument("--resume", action="store_true",
-                    help="continue --out from its latest checkpoint, with its saved config")
+                    help="continue --out (required) from its latest checkpoint, with its saved "
+                         "config")
     ap.add_argument("--export", help="also copy the final controller to this .msgpack path")
     group = ap.add_argument_group("config fields (defaults: the shipped recipe)")
     for f in fields(TrainConfig):
@@ -37,6 +41,41 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _resolve(args, overrides: dict) -> TrainConfig:
+    """The run's config after checking every path option; UsageError or ValueError naming the
+    option, before anything is written."""
+    from pathlib import Path
+
+    if args.resume:
+        if args.out is None:
+            raise UsageError("--resume: needs --out RUN, the run folder to continue")
+        out = input_dir("--out", args.out)
+        if _latest_checkpoint(out) is None:
+            raise UsageError(f"--resume: no checkpoint in {str(out / 'checkpoints')!r}; nothing "
+                             "to resume (leave out --resume to start a new run there)")
+        if args.config is not None:
+            raise UsageError(f"--config: a resumed run uses its saved config "
+                             f"({str(out / 'config.json')!r}); leave --config out")
+        source = input_file("--out", Path(out) / "config.json")
+    else:
+        output_dir("--out", DEFAULT_OUT if args.out is None else args.out)
+        source = None if args.config is None else input_file("--config", args.config)
+    if args.export is not None:
+        output_file("--export", args.export)
+    return load_config(source, overrides, option="--out" if args.resume else "--config")
+
+
+def _latest_checkpoint(out) -> int | None:
+    """The newest complete checkpoint's step in run folder `out`, or None; creates nothing."""
+    folder = out / "checkpoints"
+    if not folder.is_dir():
+        return None
+    from train.checkpoint import Checkpointer
+
+    with Checkpointer(folder) as ckpt:
+        return ckpt.latest_step()
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
@@ -44,20 +83,15 @@ def main(argv=None) -> int:
                  if getattr(args, f.name) is not None}
     from pathlib import Path
 
-    saved = Path(args.out) / "config.json"
-    if args.resume and saved.exists():
-        if args.config is not None:
-            print("error: --config: a resumed run uses its saved config "
-                  f"({saved}); leave --config out", file=sys.stderr)
-            return 2
-        source = saved
-    else:
-        source = args.config
+    from crowdsim.atomic import exit_on_sigterm
+
+    exit_on_sigterm()
     try:
-        config = load_config(source, overrides)
+        config = _resolve(args, overrides)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    args.out = DEFAULT_OUT if args.out is None else args.out
 
     from tqdm import tqdm
 

@@ -204,14 +204,23 @@ def parse_value(field: dataclasses.Field, text: str):
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, str] | None = None,
-                base: TrainConfig | None = None) -> TrainConfig:
-    """A config from a JSON file (any subset of fields) and string overrides (``name -> text``)."""
+                base: TrainConfig | None = None, option: str = "config") -> TrainConfig:
+    """A config from a JSON file (any subset of fields) and string overrides (``name -> text``).
+
+    ValueError names the field, or `option` (the command-line option that gave the file) and
+    the file when the file itself cannot be read or is not a JSON object."""
     values: dict[str, Any] = {} if base is None else base.to_dict()
     known = {f.name: f for f in fields(TrainConfig)}
     if path is not None:
-        data = json.loads(Path(path).read_text())
+        try:
+            data = json.loads(Path(path).read_text())
+        except OSError as e:
+            raise ValueError(f"{option}: {str(path)!r} cannot be read ({e.strerror})") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{option}: {str(path)!r} is not valid JSON ({e})") from None
         if not isinstance(data, dict):
-            raise ValueError(f"config: {path} must hold a JSON object (got {type(data).__name__})")
+            raise ValueError(f"{option}: {str(path)!r} must hold a JSON object "
+                             f"(got {type(data).__name__})")
         for k, v in data.items():
             if k not in known:
                 raise ValueError(f"{k}: unknown config field (in {path})")

@@ -176,9 +176,12 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
     ap.add_argument("--policy", nargs="+", default=list(POLICIES), choices=list(POLICIES))
     args = ap.parse_args(argv)
+    from crowdsim.paths import input_file
     from train.controller import load_controller
 
     try:
+        if args.controller is not None:
+            input_file("--controller", args.controller)
         ctrl = load_controller(args.controller) if "dqn" in args.policy else None
         results = evaluate_all(ctrl, args.episodes, args.seed, args.scenario, args.policy)
     except (ValueError, FileNotFoundError) as e:

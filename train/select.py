@@ -153,7 +153,14 @@ def main(argv=None) -> int:
     ap.add_argument("--min-env-steps", type=int, default=0,
                     help="skip snapshots of fewer env steps (default 0: none skipped)")
     args = ap.parse_args(argv)
+    from crowdsim.atomic import exit_on_sigterm
+    from crowdsim.paths import input_dir, output_file
+
+    exit_on_sigterm()
     try:
+        input_dir("run", args.run)
+        if args.export is not None:
+            output_file("--export", args.export)
         result = select(args.run, args.episodes, args.collision_weight, args.export,
                         rescore_top=args.rescore_top, rescore_episodes=args.rescore_episodes,
                         min_env_steps=args.min_env_steps)
