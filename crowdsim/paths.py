@@ -79,8 +79,8 @@ def output_file(option: str, path: str | Path) -> Path:
 def _creatable(option: str, p: Path) -> None:
     """PathError unless the missing folder `p` can be created (its nearest existing ancestor is
     a writable folder)."""
-    ancestor = p.absolute().parent
-    while not ancestor.exists():
+    ancestor = p.parent  # "." ends the walk of a relative path, "/" of an absolute one
+    while not ancestor.exists() and ancestor != ancestor.parent:
         ancestor = ancestor.parent
     if not ancestor.is_dir():
         raise PathError(f"{option}: cannot create {str(p)!r}: {str(ancestor)!r} is not a folder")
