@@ -31,7 +31,7 @@ ENV_NUM_PROCESSES = "JAX_NUM_PROCESSES"
 ENV_PROCESS_ID = "JAX_PROCESS_ID"
 
 _PER_RUN_FIELDS = ("near_counts", "valid", "collisions", "duration_s", "stalled", "min_gap_m",
-                   "max_speed", "n_pedestrians")
+                   "max_speed", "n_pedestrians", "near_miss_s")
 
 
 def _env_int(name: str) -> int | None:
@@ -151,7 +151,8 @@ def assemble(pieces: Sequence[TraversalResult], n_runs: int) -> TraversalResult:
         )
         for name in _PER_RUN_FIELDS
     }
-    return TraversalResult(**fields, grid=pieces[0].grid, fps=pieces[0].fps)
+    return TraversalResult(**fields, grid=pieces[0].grid, fps=pieces[0].fps,
+                           near_miss_ttc_s=pieces[0].near_miss_ttc_s)
 
 
 def gather(local: TraversalResult, n_runs: int) -> TraversalResult:
@@ -179,7 +180,8 @@ def gather(local: TraversalResult, n_runs: int) -> TraversalResult:
         for name in _PER_RUN_FIELDS:
             x = np.asarray(stacked[name][p])
             fields[name] = x.astype(bool) if getattr(local, name).dtype == bool else x
-        pieces.append(TraversalResult(**fields, grid=local.grid, fps=local.fps))
+        pieces.append(TraversalResult(**fields, grid=local.grid, fps=local.fps,
+                                      near_miss_ttc_s=local.near_miss_ttc_s))
     return assemble(pieces, n_runs)
 
 
@@ -226,6 +228,12 @@ def main(argv=None) -> None:
                     help="join the cluster JAX detects (SLURM, Open MPI, Kubernetes) without "
                     "the variables above")
     a = ap.parse_args(argv)
+    from crowdsim.paths import PathError, output_file
+
+    try:
+        output_file("--out", a.out)
+    except PathError as e:
+        ap.exit(2, f"error: {e}\n")
     use_all_cpu_cores()  # CPU only: one host device per core (GPUs are used as they are)
     multi = a.detect_cluster or a.coordinator or a.num_processes or any(
         os.environ.get(v) for v in (ENV_COORDINATOR, ENV_NUM_PROCESSES, ENV_PROCESS_ID)

@@ -100,11 +100,13 @@ def run_traversal(
     collisions, frames = 0, 0
     min_gap, max_speed = F32(np.inf), F32(0.0)
     r2 = F32(config.near_radius_m) ** 2
+    near_miss = 0
     sec = 0
     while sec < n_seconds and not run.arrived:
         d = run.ped_pos - run.car_pos
         near[sec] = int(np.sum(run.ped_active & (np.sum(d * d, axis=-1) <= r2)))
         valid[sec] = True
+        near_miss += int(near_miss_second(run, config))
         for _ in range(config.fps):
             was_arrived = run.arrived
             action = _rule_action(run, route, config)
@@ -123,8 +125,58 @@ def run_traversal(
         "near_counts": near, "valid": valid, "collisions": collisions,
         "duration_s": F32(frames) / F32(config.fps), "stalled": not run.arrived,
         "min_gap_m": min_gap, "max_speed": max_speed,
-        "n_pedestrians": int(run.ped_active.sum()),
+        "n_pedestrians": int(run.ped_active.sum()), "near_miss_s": near_miss,
     }
+
+
+def time_to_collision(car_pos, car_yaw, car_vel, length_m, width_m, ped_pos, ped_vel,
+                      radius_m) -> np.ndarray:
+    """NumPy twin of crowdsim.ttc.time_to_collision: f32[P] seconds until each walker's disc
+    (f32[P, 2] position m, velocity m/s) first touches the car's box, 0 touching, inf never."""
+    p = to_local(ped_pos, car_pos, car_yaw)
+    v = to_local(ped_vel - car_vel, np.zeros(2, F32), car_yaw)
+    hl, hw, r = F32(0.5 * length_m), F32(0.5 * width_m), F32(radius_m)
+    best = np.full(len(p), np.inf, F32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for half in (np.array([hl + r, hw], F32), np.array([hl, hw + r], F32)):  # two slabs
+            t1, t2 = (-half - p) / v, (half - p) / v
+            inside = np.abs(p) <= half
+            lo = np.where(v == 0, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+            hi = np.where(v == 0, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+            enter, leave = lo.max(axis=1), hi.min(axis=1)
+            hit = (enter <= leave) & (leave >= 0)
+            best = np.minimum(best, np.where(hit, np.maximum(enter, F32(0)), np.inf))
+        for corner in ((hl, hw), (hl, -hw), (-hl, hw), (-hl, -hw)):  # four rounded corners
+            d = p - np.array(corner, F32)
+            b = np.sum(d * v, axis=1)
+            c = np.sum(d * d, axis=1) - r * r
+            disc = b * b - np.sum(v * v, axis=1) * c
+            hit = (b < 0) & (disc >= 0)
+            t = c / (-b + np.sqrt(np.maximum(disc, F32(0))))
+            best = np.minimum(best, np.where(hit, np.maximum(t, F32(0)), np.inf))
+    dx = np.maximum(np.abs(p[:, 0]) - hl, F32(0))
+    dy = np.maximum(np.abs(p[:, 1]) - hw, F32(0))
+    return np.where(np.sqrt(dx * dx + dy * dy) <= r, F32(0), best).astype(F32)
+
+
+def near_miss_second(run: NumpyRun, config: SimConfig) -> bool:
+    """Whether some walker in the scene, not touching the car, would be touched by the car's
+    front within config.near_miss_ttc_s (the car at its speed along its yaw, walkers at
+    _velocity)."""
+    vp = config.vehicle
+    heading = np.array([np.cos(run.car_yaw), np.sin(run.car_yaw)], F32)
+    car_vel = run.car_speed * heading
+    ped_vel = _velocity(run)
+    ttc = time_to_collision(run.car_pos, run.car_yaw, car_vel, vp.length_m, vp.width_m,
+                            run.ped_pos, ped_vel, 0.3)
+    # the touch lies beyond the car's front and the car moves forward: the car drives into it
+    p = to_local(run.ped_pos, run.car_pos, run.car_yaw)
+    v = to_local(ped_vel - car_vel, np.zeros(2, F32), run.car_yaw)
+    finite = np.isfinite(ttc)
+    touch_x = p[:, 0] + np.where(finite, ttc, F32(0)) * v[:, 0]
+    driven_into = finite & (np.dot(car_vel, heading) > 0) & (touch_x > F32(0.5 * vp.length_m))
+    return bool(np.any(run.ped_active & driven_into & (ttc > 0)
+                       & (ttc < F32(config.near_miss_ttc_s))))
 
 
 def _velocity(run: NumpyRun) -> np.ndarray:

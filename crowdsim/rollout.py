@@ -4,8 +4,10 @@ A traversal is a (path, day, time) triple. For every traversal and Monte Carlo r
 draws the pedestrians of each landmark from the demand profile, spawns them, and drives the car
 along the path with a driver until it arrives (or a horizon of a few times the free-flow travel
 time passes: such runs are flagged ``stalled``). Once per whole second it samples how many
-pedestrians are within ``near_radius_m`` of the car; collisions and the closest approach are
-reduced inside the loop, so no per-frame history is kept.
+pedestrians are within ``near_radius_m`` of the car, and whether that second is a near-miss
+second (the car's front would reach some walker within ``near_miss_ttc_s``, :mod:`crowdsim.ttc`);
+collisions and the closest approach are reduced inside the loop, so no
+per-frame history is kept.
 
 Only landmarks whose pedestrians can come within ``relevance_margin_m`` of a path are simulated
 for it (pedestrians never leave the disc that holds their landmark's spawn points), which changes
@@ -27,6 +29,7 @@ import numpy as np
 from flax import struct
 
 from crowdsim import pedestrians as ped_lib
+from crowdsim import ttc as ttc_lib
 from crowdsim import vehicle as veh_lib
 from crowdsim import world as world_lib
 from crowdsim.arrays import device_array
@@ -45,6 +48,7 @@ class SimConfig:
     near_radius_m: float = 20.0  # the paper counts pedestrians within 20 m
     horizon_factor: float = 3.0  # horizon = this x the longest free-flow travel time
     relevance_margin_m: float = 40.0  # > near radius and the driver's look-ahead
+    near_miss_ttc_s: float = 1.5  # s: a near-miss second has a walker TTC below this
     walkers: ped_lib.WalkerParams = field(default_factory=ped_lib.WalkerParams)
     vehicle: veh_lib.VehicleParams = field(default_factory=veh_lib.VehicleParams)
     rule_driver: RuleDriverParams = field(default_factory=RuleDriverParams)
@@ -55,6 +59,9 @@ class SimConfig:
             "near_radius_m": self.near_radius_m > 0,
             "horizon_factor": self.horizon_factor >= 1.0,
             "relevance_margin_m": self.relevance_margin_m >= self.near_radius_m,
+            "near_miss_ttc_s": isinstance(self.near_miss_ttc_s, (int, float))
+            and not isinstance(self.near_miss_ttc_s, bool)
+            and math.isfinite(self.near_miss_ttc_s) and self.near_miss_ttc_s > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -69,6 +76,7 @@ class TraversalGrid:
     day_idx: np.ndarray
     time_idx: np.ndarray
     path_names: tuple[str, ...]
+    path_length_m: tuple[float, ...] = ()  # each path's length (town.path(name).length_m)
 
     def __len__(self) -> int:
         return len(self.path_idx)
@@ -100,7 +108,8 @@ def traversal_grid(town: Town, paths=None, days=None, times=None) -> TraversalGr
     d_idx = [day_index(d) for d in (DAYS if days is None else days)]
     t_idx = [time_index(t) for t in (TIMES if times is None else times)]
     mesh = np.array([(p, d, t) for p in p_idx for d in d_idx for t in t_idx], dtype=np.int32)
-    return TraversalGrid(mesh[:, 0], mesh[:, 1], mesh[:, 2], names)
+    lengths = tuple(float(town.path(n).length_m) for n in names)
+    return TraversalGrid(mesh[:, 0], mesh[:, 1], mesh[:, 2], names, lengths)
 
 
 @struct.dataclass
@@ -149,8 +158,11 @@ class TraversalResult:
     min_gap_m: np.ndarray  # f32[T, R]: closest approach of a pedestrian to the car body
     max_speed: np.ndarray  # f32[T, R]: m/s
     n_pedestrians: np.ndarray  # i32[T, R]: pedestrians simulated (relevant landmarks only)
+    # i32[T, R]: seconds sampled with some walker's time to collision under near_miss_ttc_s
+    near_miss_s: np.ndarray
     grid: TraversalGrid
     fps: int
+    near_miss_ttc_s: float = SimConfig.near_miss_ttc_s  # s: the threshold of near_miss_s
 
     @property
     def pedestrian_steps(self) -> int:
@@ -330,6 +342,7 @@ class _Lane:
     sec: jax.Array  # i32[], whole seconds simulated so far
     near: jax.Array  # i32[S]
     valid: jax.Array  # bool[S]
+    near_miss: jax.Array  # i32[]: near-miss seconds so far
 
     @property
     def live(self):
@@ -346,6 +359,7 @@ def _init_lane(key, path_i, day_i, time_i, world: World, *, n_slots, n_seconds) 
         sec=jnp.int32(0),
         near=jnp.zeros(n_seconds, jnp.int32),
         valid=jnp.zeros(n_seconds, bool),
+        near_miss=jnp.int32(0),
     )
 
 
@@ -356,18 +370,41 @@ def near_count(car: veh_lib.Vehicle, peds: ped_lib.Pedestrians, config: SimConfi
     return jnp.sum(inside, dtype=jnp.int32)
 
 
-def advance_second(lane, world: World, driver: Driver, config: SimConfig):
-    """Sample the pedestrians near the car at second `lane.sec`, then simulate `fps` frames.
+def near_miss_second(car: veh_lib.Vehicle, peds: ped_lib.Pedestrians, config: SimConfig):
+    """bool[]: whether some pedestrian in the scene, not touching the car, would be touched by
+    the car's front within ``config.near_miss_ttc_s`` seconds if both kept their velocities
+    (:mod:`crowdsim.ttc`:
+    the car's body moving at its speed along its yaw, each walker's disc of
+    :data:`crowdsim.pedestrians.RADIUS_M` at :func:`crowdsim.pedestrians.velocity`, i.e. its
+    speed toward its destination, zero while it waits)."""
+    vp = config.vehicle
+    car_vel = car.speed * jnp.stack([jnp.cos(car.yaw), jnp.sin(car.yaw)])
+    ped_vel = ped_lib.velocity(peds)
+    ttc = ttc_lib.time_to_collision(car.pos, car.yaw, car_vel, vp.length_m, vp.width_m,
+                                    peds.pos, ped_vel, ped_lib.RADIUS_M)
+    driven_into = ttc_lib.car_drives_into(car.pos, car.yaw, car_vel, vp.length_m, peds.pos,
+                                          ped_vel, ttc)
+    return ttc_lib.near_miss(ttc, driven_into, peds.active, config.near_miss_ttc_s)
 
-    `lane`: any struct with the fields of :class:`_Lane` (carry, path_i, sec, near, valid);
-    returned with those advanced by one second, whether or not it is still live.
+
+def advance_second(lane, world: World, driver: Driver, config: SimConfig):
+    """Sample the pedestrians near the car at second `lane.sec` (and, where the lane counts
+    them, whether it is a near-miss second), then simulate `fps` frames.
+
+    `lane`: any struct with the fields carry, path_i, sec, near, valid of :class:`_Lane`, and
+    optionally its near_miss (i32[], counted only where present); returned with those advanced
+    by one second, whether or not it is still live.
     """
     carry = lane.carry
     scene = world.scene(lane.path_i)
     near = lane.near.at[lane.sec].set(near_count(carry.car, carry.peds, config), mode="drop")
     valid = lane.valid.at[lane.sec].set(True, mode="drop")
+    counted = {}
+    if hasattr(lane, "near_miss"):  # static: the struct's fields
+        hit = near_miss_second(carry.car, carry.peds, config)
+        counted["near_miss"] = lane.near_miss + hit.astype(jnp.int32)
     carry = play_second(carry, scene, driver, config)
-    return lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid)
+    return lane.replace(carry=carry, sec=lane.sec + 1, near=near, valid=valid, **counted)
 
 
 def _lane_second(lane: _Lane, world: World, *, driver, config) -> _Lane:
@@ -389,6 +426,7 @@ def _lane_outputs(lane: _Lane, config: SimConfig) -> dict:
         "min_gap_m": carry.min_gap,
         "max_speed": carry.max_speed,
         "n_pedestrians": jnp.sum(carry.peds.active, dtype=jnp.int32),
+        "near_miss_s": lane.near_miss,
     }
 
 
@@ -671,4 +709,5 @@ def simulate_traversals(
             progress(total, total)
     shape = (len(grid), n_runs)
     res = {k: v.reshape(shape + v.shape[1:]) for k, v in parts.items()}
-    return TraversalResult(**res, grid=grid, fps=config.fps)
+    return TraversalResult(**res, grid=grid, fps=config.fps,
+                           near_miss_ttc_s=config.near_miss_ttc_s)

@@ -139,9 +139,11 @@ def main(argv=None) -> int:
     for name, rep in result.driving.drivers.items():
         st = rep.all_runs
         print(f"{name} driver, all {st.runs} runs: {st.collisions} collisions in "
-              f"{st.runs_with_collision} runs, {st.near_misses} near misses, {st.speeding} "
-              f"speeding, {st.timeouts} time-outs, mean travel time {st.mean_duration_s:.1f} s "
-              "(paper: 0 collisions)")
+              f"{st.runs_with_collision} runs, {st.near_miss_s} near-miss seconds (TTC < "
+              f"{st.near_miss_ttc_s:g} s) in {st.runs_with_near_miss} runs, "
+              f"{st.collisions_per_1000_km:.1f} collisions and {st.near_miss_s_per_1000_km:.1f} "
+              f"near-miss seconds per 1000 km, {st.speeding} speeding, {st.timeouts} time-outs, "
+              f"mean travel time {st.mean_duration_s:.1f} s (paper: 0 collisions)")
     print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items()))
     print(f"wrote {out}/report.md and the tables and figures beside it")
     return 0

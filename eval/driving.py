@@ -2,13 +2,17 @@
 
 The risk table's runs are driven by one driver (``--risk-driver``, the learned controller by
 default, as in the paper). Its report is a view of those very runs, nothing is simulated again:
-collisions with pedestrians, near misses (closest approach of a pedestrian to the car body under
-``NEAR_MISS_M`` = 1 m, no contact), speed-limit violations (top speed above the 10 m/s limit),
-time-outs (the end not reached within the engine's horizon), mean travel time and mean risk
-(the accident network on the per-second pedestrian counts), over all runs and over the
-traversals that a leave-one-out decision chose; and the list of runs with a collision, by
-traversal and run index, so that any of them can be replayed
-(``python -m crowdsim render --path .. --day .. --time .. --run .. --seed ..``).
+collisions with pedestrians; near-miss seconds (the engine's ``near_miss_s``: seconds at whose
+sample the car's front would touch some walker not touching it yet within
+``SimConfig.near_miss_ttc_s`` = 1.5 s, the time-to-collision surrogate safety measure of traffic
+engineering, see :mod:`crowdsim.ttc`) and the runs with one; collisions and near-miss seconds
+per 1000 km driven;
+speed-limit violations (top speed above the 10 m/s limit), time-outs (the end not reached within
+the engine's horizon), mean travel time and mean risk (the accident network on the per-second
+pedestrian counts), over all runs and over the traversals that a leave-one-out decision chose;
+and the list of runs with a collision, by traversal and run index, so that any of them can be
+replayed
+(``python -m eval render --path .. --day .. --time .. --run .. --seed .. --driver ..``).
 With ``--compare`` the other driver drives every traversal on the same keys (so the same
 crowds at the start) and gets the same report.
 """
@@ -21,8 +25,6 @@ import numpy as np
 
 from crowdsim.rollout import TraversalGrid, TraversalResult
 from eval import loo
-
-NEAR_MISS_M = 1.0
 
 
 def chosen_traversals(folds: dict, shape: tuple[int, int, int]) -> np.ndarray:
@@ -41,7 +43,7 @@ def chosen_traversals(folds: dict, shape: tuple[int, int, int]) -> np.ndarray:
 def subgrid(grid: TraversalGrid, idx: np.ndarray) -> TraversalGrid:
     """The traversals `idx` of `grid`, in that order."""
     return TraversalGrid(grid.path_idx[idx], grid.day_idx[idx], grid.time_idx[idx],
-                         grid.path_names)
+                         grid.path_names, grid.path_length_m)
 
 
 def take_runs(sim: TraversalResult, idx: np.ndarray, n_runs: int,
@@ -49,8 +51,24 @@ def take_runs(sim: TraversalResult, idx: np.ndarray, n_runs: int,
     """The first `n_runs` runs of the traversals `idx` of a simulation result."""
     fields = {name: getattr(sim, name)[idx, :n_runs] for name in (
         "near_counts", "valid", "collisions", "duration_s", "stalled", "min_gap_m", "max_speed",
-        "n_pedestrians")}
-    return TraversalResult(**fields, grid=grid, fps=sim.fps)
+        "n_pedestrians", "near_miss_s")}
+    return TraversalResult(**fields, grid=grid, fps=sim.fps, near_miss_ttc_s=sim.near_miss_ttc_s)
+
+
+def run_distance_km(sim: TraversalResult) -> np.ndarray:
+    """f64[T, R] km: each run's route length (its path's ``length_m`` in the town); a run that
+    timed out counts its whole route too, though it stopped short of the end."""
+    lengths = np.asarray(sim.grid.path_length_m, np.float64)
+    if lengths.shape != (len(sim.grid.path_names),):
+        raise ValueError(f"grid.path_length_m: needs one length per path of "
+                         f"{sim.grid.path_names} (got {sim.grid.path_length_m!r})")
+    per_traversal = lengths[sim.grid.path_idx] / 1000.0
+    return np.broadcast_to(per_traversal[:, None], sim.collisions.shape)
+
+
+def per_1000_km(count: float, km: float) -> float:
+    """`count` events over `km` kilometres, per 1000 km (0 when nothing was driven)."""
+    return float(count) * 1000.0 / km if km > 0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -61,7 +79,12 @@ class DrivingStats:
     runs: int
     collisions: int  # pedestrians that started touching the car, all runs together
     runs_with_collision: int
-    near_misses: int  # runs whose closest approach was under NEAR_MISS_M without contact
+    near_miss_s: int  # near-miss seconds (the car's front within near_miss_ttc_s of a walker)
+    runs_with_near_miss: int
+    near_miss_ttc_s: float  # s, the TTC threshold of a near miss
+    distance_km: float  # route length of every run together (a time-out counts its whole route)
+    collisions_per_1000_km: float
+    near_miss_s_per_1000_km: float
     speeding: int  # runs whose top speed exceeded the speed limit
     timeouts: int  # runs that did not reach the end within the horizon
     mean_duration_s: float
@@ -76,14 +99,25 @@ class DrivingStats:
 
 def driving_stats(name: str, sim: TraversalResult, run_risk: np.ndarray,
                   speed_limit: float) -> DrivingStats:
-    """Counts of one driver's runs; `run_risk` f[T, R] dollars of the same runs."""
+    """Counts of one driver's runs; `run_risk` f[T, R] dollars of the same runs.
+
+    Rates per 1000 km divide by the route length of every run (:func:`run_distance_km`: a
+    time-out counts its whole route).
+    """
     touched = sim.collisions > 0
+    collisions, near_miss_s = int(sim.collisions.sum()), int(sim.near_miss_s.sum())
+    km = float(run_distance_km(sim).sum())
     return DrivingStats(
         driver=name,
         runs=int(sim.collisions.size),
-        collisions=int(sim.collisions.sum()),
+        collisions=collisions,
         runs_with_collision=int(touched.sum()),
-        near_misses=int(np.sum((sim.min_gap_m < NEAR_MISS_M) & ~touched)),
+        near_miss_s=near_miss_s,
+        runs_with_near_miss=int(np.sum(sim.near_miss_s > 0)),
+        near_miss_ttc_s=float(sim.near_miss_ttc_s),
+        distance_km=km,
+        collisions_per_1000_km=per_1000_km(collisions, km),
+        near_miss_s_per_1000_km=per_1000_km(near_miss_s, km),
         speeding=int(np.sum(sim.max_speed > speed_limit)),
         timeouts=int(sim.stalled.sum()),
         mean_duration_s=float(sim.duration_s.mean()),

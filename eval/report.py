@@ -172,17 +172,23 @@ def report_markdown(result) -> str:
 DRIVER_NAMES = {"dqn": "learned controller (Double DQN/PER)", "rule": "rule-based driver (TTC)"}
 
 
-STATS_HEADER = ["| driver | runs | collisions | runs with a collision | near misses (< 1 m) | "
-                "speeding runs (> 10 m/s) | time-outs | mean travel time (s) | mean risk ($) |",
-                "|---|---|---|---|---|---|---|---|---|"]
 LISTED_TRAVERSALS = 20  # colliding traversals listed in report.md (all are in driving.json)
+
+
+def stats_header(near_miss_ttc_s: float) -> list[str]:
+    """The two header lines of a driving table (near misses: TTC under `near_miss_ttc_s`)."""
+    return [f"| driver | runs | collisions | runs with a collision | near-miss seconds (TTC < "
+            f"{near_miss_ttc_s:g} s) | runs with a near miss | collisions per 1000 km | "
+            "near-miss seconds per 1000 km | speeding runs (> 10 m/s) | time-outs | "
+            "mean travel time (s) | mean risk ($) |", "|---" * 12 + "|"]
 
 
 def _stats_row(st) -> str:
     return (f"| {DRIVER_NAMES.get(st.driver, st.driver)} | {st.runs} | {st.collisions} | "
-            f"{st.runs_with_collision} | {st.near_misses} | {st.speeding} | {st.timeouts} "
-            f"({st.timeouts / max(st.runs, 1):.1%}) | {st.mean_duration_s:.1f} | "
-            f"{st.mean_risk:,.0f} |")
+            f"{st.runs_with_collision} | {st.near_miss_s} | {st.runs_with_near_miss} | "
+            f"{st.collisions_per_1000_km:,.1f} | {st.near_miss_s_per_1000_km:,.1f} | "
+            f"{st.speeding} | {st.timeouts} ({st.timeouts / max(st.runs, 1):.1%}) | "
+            f"{st.mean_duration_s:.1f} | {st.mean_risk:,.0f} |")
 
 
 def driving_section(result) -> list[str]:
@@ -190,6 +196,7 @@ def driving_section(result) -> list[str]:
     paper's zero collisions; the runs with a collision, with the command that replays one."""
     c, d = result.config, result.driving
     reports = list(d.drivers.values())
+    ttc_s = reports[0].all_runs.near_miss_ttc_s
     also = ""
     if len(reports) > 1:
         also = (f"; with `--compare`, the {DRIVER_NAMES.get(reports[1].driver)} drove every "
@@ -197,12 +204,22 @@ def driving_section(result) -> list[str]:
     lines = ["## Driving (paper: zero collisions)", "",
              f"Every run of the risk table was driven by the "
              f"{DRIVER_NAMES.get(c.risk_driver, c.risk_driver)} (`--risk-driver "
-             f"{c.risk_driver}`){also}.", "", "All runs:", ""]
-    lines += STATS_HEADER + [_stats_row(r.all_runs) for r in reports]
-    lines += ["| paper (its trained controller) | 147 x 100 | 0 | 0 | - | - | - | - | - |", "",
+             f"{c.risk_driver}`){also}.", "",
+             "A near-miss second is a second at whose sample (once per simulated second) the "
+             "car's front would touch some pedestrian not touching it yet within "
+             f"{ttc_s:g} s if both kept their velocities (time to collision, TTC, the surrogate "
+             "safety measure of traffic engineering, counted where the car drives into the "
+             "pedestrian: walkers never walk into a vehicle's body, so one walking at a standing "
+             "car or into the side of a passing one is none); a pedestrian already touching it "
+             "is a collision. Rates "
+             "per 1000 km divide by the route length of every run (a time-out counts its whole "
+             "route).", "", "All runs:", ""]
+    header = stats_header(ttc_s)
+    lines += header + [_stats_row(r.all_runs) for r in reports]
+    lines += ["| paper (its trained controller) | 147 x 100 | 0 | 0 |" + " - |" * 8, "",
               f"The {len(d.chosen)} distinct traversals chosen by the leave-one-out decisions "
               "(the same runs):", ""]
-    lines += STATS_HEADER + [_stats_row(r.chosen) for r in reports]
+    lines += header + [_stats_row(r.chosen) for r in reports]
     for r in reports:
         lines += ["", f"Runs with a collision, {r.driver} driver: " + (
             "none." if not r.collision_runs else
@@ -215,7 +232,7 @@ def driving_section(result) -> list[str]:
                       f"{sum(x['collisions'])} |" for x in r.collision_runs[:LISTED_TRAVERSALS]]
             x = r.collision_runs[0]
             lines += ["", "Replay one as a GIF (the same run, the same driver): `python -m "
-                      f"crowdsim render --path {x['path']} --day {x['day']} --time {x['time']} "
+                      f"eval render --path {x['path']} --day {x['day']} --time {x['time']} "
                       f"--seed {c.seed} --run {x['runs'][0]} --driver {r.driver}`"
                       + (f" --checkpoint {c.checkpoint}" if c.checkpoint and r.driver == "dqn"
                          else "") + "."]

@@ -49,6 +49,8 @@ CASES = [
     ("crowdsim.__main__", ["simulate", "--town", "{d}"], ["--town", "is a folder"]),
     ("crowdsim.__main__", ["simulate", "--demand", "{d}/missing.json"],
      ["--demand", "no such file"]),
+    ("crowdsim.distributed", ["--out", "{d}/file.txt/t.npz"], ["--out", "cannot write"]),
+    ("crowdsim.distributed", ["--out", "{d}"], ["--out", "is a folder"]),
     ("train.select", ["{d}/missing"], ["run", "{d}/missing", "no such folder"]),
     ("train.select", ["{d}/file.txt"], ["run", "{d}/file.txt", "expected a folder"]),
     ("train.select", ["{d}/empty", "--export", "{d}/file.txt/c.msgpack"], ["--export"]),

@@ -13,7 +13,7 @@ import pytest
 import crowdsim
 from crowdsim import distributed
 
-FIELDS = ("near_counts", "valid", "collisions", "duration_s", "stalled", "min_gap_m",
+FIELDS = ("near_counts", "near_miss_s", "valid", "collisions", "duration_s", "stalled", "min_gap_m",
           "max_speed", "n_pedestrians")
 N_RUNS = 5
 CHUNK = 32  # one chunk size for every call, so the calls share their compiled programs

@@ -1,5 +1,7 @@
 """Driving the decisions: the chosen traversals, the driver interface, same runs for a subset."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -91,25 +93,61 @@ def test_a_subset_with_its_traversal_ids_repeats_the_full_grids_runs():
     sub = crowdsim.simulate_traversals(key, town, subgrid(grid, idx), 3, chunk_size=32,
                                        traversal_ids=idx)
     picked = take_runs(full, idx, 3, subgrid(grid, idx))
-    for name in ("near_counts", "collisions", "duration_s", "min_gap_m", "n_pedestrians"):
+    for name in ("near_counts", "collisions", "duration_s", "min_gap_m", "n_pedestrians",
+                 "near_miss_s"):
         np.testing.assert_array_equal(getattr(sub, name), getattr(picked, name))
     with pytest.raises(ValueError, match="traversal_ids"):
         crowdsim.simulate_traversals(key, town, grid, 1, traversal_ids=[0])
 
 
 def test_driving_stats_count_by_hand():
-    class Sim:  # two traversals x two runs
+    class Sim:  # two traversals (paths 1 and 0: 600 m and 250 m) x two runs
         collisions = np.array([[0, 2], [0, 0]])
+        near_miss_s = np.array([[3, 1], [0, 4]], np.int32)
+        near_miss_ttc_s = 1.5
         min_gap_m = np.array([[0.5, -0.1], [3.0, 0.9]])
         max_speed = np.array([[8.0, 10.5], [9.9, 12.0]])
         stalled = np.array([[False, False], [True, False]])
         duration_s = np.array([[100.0, 110.0], [300.0, 90.0]])
+        grid = crowdsim.TraversalGrid(np.array([1, 0]), np.array([0, 0]), np.array([0, 1]),
+                                      ("P", "Q"), (250.0, 600.0))
 
     st = driving_stats("x", Sim, np.array([[1.0, 3.0], [5.0, 7.0]]), speed_limit=10.0)
     assert (st.runs, st.collisions, st.runs_with_collision) == (4, 2, 1)
-    assert (st.near_misses, st.speeding, st.timeouts) == (2, 2, 1)
+    assert (st.near_miss_s, st.runs_with_near_miss, st.near_miss_ttc_s) == (8, 3, 1.5)
+    assert (st.speeding, st.timeouts) == (2, 1)
+    # 2 x 0.6 km + 2 x 0.25 km = 1.7 km, the time-out's whole route included.
+    assert st.distance_km == pytest.approx(1.7)
+    assert st.collisions_per_1000_km == pytest.approx(2 / 1.7 * 1000)  # 1176.5
+    assert st.near_miss_s_per_1000_km == pytest.approx(8 / 1.7 * 1000)  # 4705.9
     assert st.mean_duration_s == pytest.approx(150.0) and st.mean_risk == pytest.approx(4.0)
     np.testing.assert_allclose(st.risk, [2.0, 6.0])
+    d = st.to_dict()
+    assert d["near_miss_s"] == 8 and d["near_miss_s_per_1000_km"] == pytest.approx(4705.882, 1e-6)
+    assert "near_misses" not in d
+
+    class Lengthless(Sim):  # a grid made without the town's path lengths
+        grid = dataclasses.replace(Sim.grid, path_length_m=())
+
+    with pytest.raises(ValueError, match="grid.path_length_m"):
+        driving_stats("x", Lengthless, np.ones((2, 2)), speed_limit=10.0)
+
+
+def test_driving_stats_are_the_engines_near_miss_seconds():
+    """The per-run count in the driving stats is the engine's field; rates use the town's
+    path lengths."""
+    town = crowdsim.load_town()
+    grid = crowdsim.traversal_grid(town, paths=["B"], days=["Fri"], times=["17:00"])
+    sim = crowdsim.simulate_traversals(jax.random.key(2), town, grid, 2, chunk_size=32)
+    assert grid.path_length_m == tuple(p.length_m for p in town.paths)
+    st = driving_stats("rule", sim, np.zeros((1, 2)), speed_limit=10.0)
+    assert sim.near_miss_s.sum() > 0  # the Friday 17:00 crowd: something to count
+    assert st.near_miss_s == int(sim.near_miss_s.sum())
+    assert st.runs_with_near_miss == int((sim.near_miss_s > 0).sum())
+    km = 2 * town.path("B").length_m / 1000.0
+    assert st.distance_km == pytest.approx(km)
+    assert st.near_miss_s_per_1000_km == pytest.approx(sim.near_miss_s.sum() / km * 1000.0)
+    assert st.collisions_per_1000_km == pytest.approx(sim.collisions.sum() / km * 1000.0)
 
 
 def _hand_result(collisions):
@@ -123,7 +161,8 @@ def _hand_result(collisions):
         near_counts=np.zeros((T, R, 4), np.int32), valid=np.ones((T, R, 4), bool),
         collisions=collisions, duration_s=zeros + 100.0, stalled=zeros.astype(bool),
         min_gap_m=np.where(collisions > 0, -0.1, 2.0), max_speed=zeros + 8.0,
-        n_pedestrians=zeros.astype(np.int32), grid=grid, fps=15)
+        n_pedestrians=zeros.astype(np.int32), near_miss_s=(collisions + 1).astype(np.int32),
+        grid=grid, fps=15)
 
 
 def test_collision_runs_list_each_colliding_run_by_hand():
@@ -144,6 +183,11 @@ def test_a_driver_report_is_a_view_of_the_tables_runs():
     assert (rep.all_runs.runs, rep.all_runs.collisions, rep.all_runs.runs_with_collision) == (
         12, 6, 3)
     assert (rep.chosen.runs, rep.chosen.collisions, rep.chosen.runs_with_collision) == (6, 3, 2)
+    # near_miss_s = collisions + 1 per run; the first four traversals are all on path A.
+    assert (rep.all_runs.near_miss_s, rep.chosen.near_miss_s) == (18, 9)
+    km_a = crowdsim.load_town().path("A").length_m / 1000.0
+    assert rep.chosen.distance_km == pytest.approx(6 * km_a)
+    assert rep.chosen.near_miss_s_per_1000_km == pytest.approx(9 / (6 * km_a) * 1000.0)
     assert rep.chosen.mean_risk == pytest.approx(run_risk[1:3].mean())
     np.testing.assert_allclose(rep.chosen.risk, run_risk[1:3].mean(axis=1))
     assert rep.collision_runs == collision_runs(sim)

@@ -114,7 +114,7 @@ def test_end_to_end_outputs_exist_and_parse(tmp_path):
     for k, x in listed.items():
         assert sum(x["collisions"]) == int(label[k]["collisions"])
         assert len(x["runs"]) == int(label[k]["runs_with_collision"])
-    assert "zero collisions" in report and "crowdsim render" in report
+    assert "zero collisions" in report and "python -m eval render" in report
 
     # The table's runs are simulate_traversals' runs with the dqn driver and the same key ...
     import jax
