@@ -175,3 +175,108 @@ def test_every_world_runs_one_walker_model():
     counts = jax.vmap(waits)(jax.random.split(jax.random.key(0), 8))
     assert int(counts.max()) > 0
     assert world.UNIFORM != world.DEMAND
+
+
+# Runs the shipped learned controller drives into pedestrians (found by simulating: of the
+# first runs of the engine fixture's grid, C Sat 17:00 run 0 first touches one in its 16th
+# second); its first N_SECONDS seconds hold that contact. Run 1 of the same traversal
+# touches nobody in them.
+LEARNED_TRAVERSAL, LEARNED_RUNS, N_SECONDS = ("C", "Sat", "17:00"), (0, 1), 20
+
+
+def _frame_record(car, peds):
+    """What is compared frame by frame: the car's state and every pedestrian's."""
+    return {"car_pos": car.pos, "car_yaw": car.yaw, "car_speed": car.speed,
+            "car_progress": car.progress_m, "arrived": car.arrived, "pos": peds.pos,
+            "speed": peds.speed, "dest": peds.dest, "active": peds.active,
+            "waiting": peds.waiting, "wait_s": peds.wait_s, "leg": peds.leg}
+
+
+def test_env_episode_and_engine_run_agree_frame_by_frame_under_the_learned_controller(town):
+    """The env episode of a run key, the controller deciding on the env's own observation
+    every action_repeat frames, and the engine's run of that key (its lane: the compacted
+    pedestrian slots, its second loop, the DQN driver of the experiment) are one trajectory:
+    car and pedestrian states equal, bit for bit, at every frame, and the same contacts at
+    the same frames, with at least one contact among them."""
+    from eval.drivers import make_dqn_driver
+
+    driver = make_dqn_driver()  # the shipped controller, as the experiment drives with it
+    ctrl, hold = driver.controller, driver.frames_per_decision
+    assert hold == ctrl.action_repeat == 3
+    path, day, time = LEARNED_TRAVERSAL
+    grid = crowdsim.traversal_grid(town, paths=["A", "C"], days=["Mon", "Sat"],
+                                   times=["13:00", "17:00"])  # the engine fixture's grid
+    t = grid.index(path, day, time)
+    params = make_params("town", path=path, day=day, time=time, obs=ctrl.grid_config)
+    config = params.sim
+    world_ = rollout.build_world(town, crowdsim.load_demand(), config)
+    p_i, d_i, h_i = int(grid.path_idx[t]), int(grid.day_idx[t]), int(grid.time_idx[t])
+    env = crowdsim.IntersectionEnv("town")
+    n_frames = N_SECONDS * config.fps
+
+    def episode(key):
+        obs, state = env.reset_env(key, params)
+
+        # The controller decides on the env's observation, its action is held for `hold`
+        # frames. Written as the engine's second is (a scan over decisions of a scan over
+        # held frames): as one flat scan over frames, XLA contracts the car's speed update
+        # (speed + accel * dt) into a fused multiply-add, and the car speed differs from the
+        # engine's by 1 ulp in frames 4-9 (nothing else does).
+        def decision(c, _):
+            obs, state = c
+            action = ctrl.act(obs)
+
+            def frame(c, _):
+                obs, state, _, _, info = env.step_env(key, c[1], action, params)
+                return (obs, state), (_frame_record(state.car, state.peds), info["contacts"])
+
+            return jax.lax.scan(frame, (obs, state), None, length=hold)
+
+        out = jax.lax.scan(decision, (obs, state), None, length=n_frames // hold)[1]
+        return state.peds.active, jax.tree.map(
+            lambda x: x.reshape((n_frames,) + x.shape[2:]), out)
+
+    def engine(key, n_slots):
+        lane = rollout._init_lane(key, p_i, d_i, h_i, world_, n_slots=n_slots,
+                                  n_seconds=N_SECONDS)
+        scene = world_.scene(lane.path_i)
+
+        def second(lane, _):
+            _, frames = rollout.play_second_recorded(
+                lane.carry, scene, driver, config,
+                lambda c: (_frame_record(c.car, c.peds), c.collisions))
+            nxt = rollout._lane_second(lane, world_, driver=driver, config=config)
+            return nxt, (frames, nxt.carry)
+
+        _, (frames, ends) = jax.lax.scan(second, lane, None, length=N_SECONDS)
+        return jax.tree.map(lambda x: x.reshape((n_frames,) + x.shape[2:]), frames), ends
+
+    both = jax.jit(lambda key, n_slots: (episode(key), engine(key, n_slots)), static_argnums=1)
+    count = jax.jit(lambda k: jnp.sum(rollout.init_run(k, p_i, d_i, h_i, world_)[1].active))
+    contacts_seen = 0
+    for r in LEARNED_RUNS:
+        key = rollout.run_keys(KEY, np.array([t]), np.array([r]))[0]
+        n_active = int(count(key))
+        n_slots = rollout.slot_bucket(n_active)  # as the engine picks it for this run
+        (active0, (env_rec, contacts)), ((eng_rec, collisions), ends) = jax.device_get(
+            both(key, n_slots))
+        # The frames recorded are the engine's: its lane's state at the end of each second.
+        last = np.arange(1, N_SECONDS + 1) * config.fps - 1
+        for name, rec in _frame_record(ends.car, ends.peds).items():
+            np.testing.assert_array_equal(eng_rec[name][last], rec, err_msg=name)
+        # The engine keeps the pedestrians in the scene at the start, in slot order, first (and
+        # nobody else enters a town run).
+        order = np.argsort(~active0, kind="stable")[:n_active]
+        assert n_active > 0 and active0.sum() == n_active
+        assert not np.delete(env_rec["active"], order, axis=1).any()
+        assert not eng_rec["active"][:, n_active:].any()
+        for name in env_rec:
+            want, got = env_rec[name], eng_rec[name]
+            if not name.startswith("car") and name != "arrived":  # per pedestrian
+                want, got = want[:, order], got[:, :n_active]
+            np.testing.assert_array_equal(got, want, err_msg=f"run {r}: {name}")
+        per_frame = np.diff(collisions, prepend=0)
+        np.testing.assert_array_equal(per_frame, contacts, err_msg=f"run {r}: contacts")
+        assert float(np.linalg.norm(env_rec["car_pos"][-1] - env_rec["car_pos"][0])) > 20.0
+        contacts_seen += int(contacts.sum())
+    assert contacts_seen > 0  # a collision is among the compared frames: not just 0 == 0

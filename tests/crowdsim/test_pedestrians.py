@@ -294,3 +294,94 @@ def test_a_groups_carriageways_are_all_its_pedestrians_can_reach(seed, scenario)
         probe = np.concatenate([w @ pts, pts]).astype(np.float32)
         np.testing.assert_array_equal(np.asarray(_on_carriageway(probe, scene.roads[g])),
                                       np.asarray(_on_carriageway(probe, every)))
+
+
+# The walker's defaults, pinned on either side (the kerb cases above sit at 5.41 m and 8.56 m,
+# where any check distance between them passes). A car heading east in the far lane (centre
+# y = 1.75, near side y = 0.75) seen from the kerb walker (centre y = -3.55): 4.3 m across to
+# the body's side, so with its front dx metres west of the walker, the walker's edge is
+# hypot(dx, 4.3) - 0.3 from the body, and a gap g needs dx = sqrt((g + 0.3)^2 - 4.3^2).
+@pytest.mark.parametrize("gap, waits", [(5.95, True), (6.05, False)])
+def test_the_default_check_distance_is_6_m(gap, waits):
+    assert P.WalkerParams().check_distance_m == 6.0  # CARLA's HasVehicleNear(walker, 6.0)
+    dx = np.sqrt((gap + 0.3) ** 2 - 4.3**2)  # 4.536 m for 5.95 m, 4.682 m for 6.05 m
+    car = _car(-(dx + 0.5 * VP.length_m), 1.75)
+    peds = _one(*KERB)
+    assert float(_body_gap(peds.pos, car)[0]) == pytest.approx(gap, abs=1e-4)  # at the kerb
+    out, _ = _stepper()(peds, car, 1)  # the default WalkerParams
+    assert bool(out.waiting[0]) == waits
+    y = float(out.pos[0, 1])
+    assert y == pytest.approx(-3.55 if waits else -3.55 + 1.5 * DT, abs=1e-6)
+
+
+@functools.cache
+def _walk_past():
+    """jit: one walker stepped, with the default WalkerParams, past a car at (x[f], y) facing
+    east at frame f (a scripted car: nothing else moves it); per frame the walker's position,
+    waiting flag, seconds waited and legs walked."""
+    step = _stepper()
+
+    def run(peds, car_x, car_y):
+        def frame(peds, xf):
+            x, f = xf
+            peds, _ = step(peds, _car_at(x, car_y), f)
+            return peds, (peds.pos[0], peds.waiting[0], peds.wait_s[0], peds.leg[0])
+
+        frames = jnp.arange(1, car_x.shape[0] + 1, dtype=jnp.int32)
+        return jax.lax.scan(frame, peds, (car_x, frames))[1]
+
+    return jax.jit(run)
+
+
+def _car_at(x, y):
+    return Vehicle(pos=jnp.stack([x, y]).astype(jnp.float32), yaw=jnp.float32(0.0),
+                   speed=jnp.float32(0.0), seg=jnp.int32(0), progress_m=jnp.float32(0.0),
+                   arrived=jnp.asarray(False))
+
+
+N_WAIT_FRAMES = 915  # a little over 60 s at 15 frames a second
+
+
+def test_the_default_timeout_is_60_s():
+    """A walker held at the kerb by a standing car gives up after 60 s of waiting (the real
+    default, not an override): still waiting at 59.9 s, re-routed at 60 s."""
+    assert P.WalkerParams().timeout_s == 60.0  # CARLA 0.9
+    car_x = np.full(N_WAIT_FRAMES, -6.0, np.float32)  # gap 5.41 m (the case above): it waits
+    pos, waiting, wait_s, leg = jax.device_get(
+        _walk_past()(_one(*KERB), car_x, np.float32(1.75)))
+    # The wait is summed in float32, a frame (1/15 s) at a time, and compared with 60 s.
+    acc, give_up = np.float32(0.0), None
+    for f in range(1, N_WAIT_FRAMES + 1):
+        acc = np.float32(acc + np.float32(DT))
+        if acc >= np.float32(60.0):
+            give_up = f
+            break
+    assert give_up in (900, 901)  # 60 s = 900 frames, give or take the float32 sum
+    before = give_up - 1  # frames 1 .. before: waiting, on its first leg, at the kerb
+    assert waiting[:before].all() and (leg[:before] == 0).all()
+    np.testing.assert_allclose(wait_s[:before], DT * np.arange(1, before + 1), rtol=1e-4)
+    assert 59.9 < wait_s[before - 1] < 60.0
+    np.testing.assert_array_equal(pos[:before], np.tile(np.float32(KERB[0]), (before, 1)))
+    # Frame give_up: it gives up (its wait is reset) and takes its next destination.
+    assert leg[give_up - 1] == 1 and wait_s[give_up - 1] == 0.0
+
+
+def test_walker_waits_while_the_car_passes_and_walks_on_once_it_has():
+    """The kerb walker and a car in the far lane driving east at 5 m/s (1/3 m a frame), its
+    centre at x = -6 + f/3 at frame f: the walker waits while the body is within 6 m and steps
+    onto the carriageway at the first frame it is not.
+
+    Front 3.75 m west at the start: within 6 m (5.41 m). Alongside (|x| <= 2.25): 4.3 - 0.3 =
+    4.0 m. Past it, the rear corner is x - 2.25 east: the gap hypot(x - 2.25, 4.3) - 0.3 is
+    <= 6 m up to x - 2.25 = sqrt(6.3^2 - 4.3^2) = 4.536 m, x = 6.786 m. Frame 38: x = 6.667,
+    gap 5.86 m, waits; frame 39: x = 7.0, gap hypot(4.75, 4.3) - 0.3 = 6.107 m, walks."""
+    f = np.arange(1, N_WAIT_FRAMES + 1)
+    car_x = (-6.0 + f / 3.0).astype(np.float32)
+    pos, waiting, wait_s, _ = jax.device_get(_walk_past()(_one(*KERB), car_x, np.float32(1.75)))
+    assert waiting[:38].all() and not waiting[38:60].any()
+    np.testing.assert_allclose(wait_s[:38], DT * np.arange(1, 39), rtol=1e-5)
+    assert (wait_s[38:60] == 0.0).all()
+    np.testing.assert_array_equal(pos[:38], np.tile(np.float32(KERB[0]), (38, 1)))
+    # From frame 39 on it walks north at 1.5 m/s: 0.1 m a frame.
+    np.testing.assert_allclose(pos[38:60, 1], -3.55 + 0.1 * np.arange(1, 23), atol=1e-5)
+    assert (pos[38:60, 0] == 0.0).all()

@@ -49,6 +49,7 @@ def test_trainer_and_evaluation_on_the_intersection(full_run, capsys, monkeypatc
     grid = np.asarray(state.obs.grid)
     np.testing.assert_allclose(grid.astype(np.float16).astype(np.float32), grid, rtol=1e-3,
                                atol=0.07)
+    _check_stored_observations(state)
     assert all(np.isfinite(r["mean_loss"]) for r in records)
 
     # The exported controller (seed 0) acts on its own grid, and is evaluated on it.
@@ -80,10 +81,66 @@ def test_trainer_and_evaluation_on_the_intersection(full_run, capsys, monkeypatc
     assert "collision-free" in ev.table(res)
 
 
-def test_the_command_line_resumes_a_cut_run_with_its_saved_config(full_run, tmp_path, capsys):
+def _check_stored_observations(state):
+    """What the replay stored is the env's observation of each transition, rounded to float16
+    once. The 32 iterations of 2 envs fill the 64 slots once (slot = 2 x iteration + env), so
+    every transition of the run is there. From the run's initial env states, crowdsim's env
+    itself (not the trainer's wrapper) replays each env's stored actions, each held for
+    action_repeat frames, and builds the grid before and after each in float32: up to the
+    first episode end (after it the trainer's auto-reset draws a new episode), the stored
+    grids are those, cast by NumPy, and the stored speeds are equal."""
+    from crowdsim.observation import ObsConfig
+    from train.run import _compiled
+
+    cfg = RUN_CFG
+    n_it, n_envs = cfg.iterations_per_chunk * cfg.num_chunks, cfg.num_envs
+    assert n_it * n_envs == cfg.buffer_size
+    stored = jax.device_get(state.replay.storage)  # leaves [seeds, slots, ...]
+    assert stored.obs.grid.dtype == np.float16 and stored.next_obs.grid.dtype == np.float16
+    _, init, _ = _compiled(cfg, None, None)  # the run's own init: its initial env states
+    first = init(jax.random.split(jax.random.key(cfg.seed), cfg.num_seeds))
+    env, params = crowdsim.make(cfg.scenario, obs=ObsConfig(subcell=True, velocity=True))
+
+    def replay_env(inner, actions):  # one env: actions i32[n_it]
+        def iteration(inner, a):
+            obs0, ended = env.get_obs(inner, params), jnp.asarray(False)
+            for _ in range(cfg.action_repeat):
+                obs1, inner, _, terminated, info = env.step_env(jax.random.key(0), inner, a,
+                                                                params)
+                ended = ended | terminated | info["truncated"]
+            return inner, (obs0, obs1, ended)
+
+        return jax.lax.scan(iteration, inner, actions)[1]
+
+    actions = stored.action.reshape(cfg.num_seeds, n_it, n_envs).swapaxes(1, 2)
+    obs0, obs1, ended = jax.device_get(jax.jit(jax.vmap(jax.vmap(replay_env)))(
+        first.env_state.inner, jax.device_put(actions)))  # [seeds, envs, iterations, ...]
+    assert obs0.grid.dtype == np.float32
+    # Transitions before each env's first episode end, as [seeds, envs, iterations].
+    before_end = np.cumsum(ended, axis=-1) == 0
+    assert before_end[..., :2].all() and before_end.sum() >= 0.5 * before_end.size
+
+    def by_env(x):  # stored [seeds, slots, ...] -> [seeds, envs, iterations, ...]
+        x = x.reshape((cfg.num_seeds, n_it, n_envs) + x.shape[2:])
+        return x.swapaxes(1, 2)
+
+    rounded = 0
+    for got, want in ((stored.obs, obs0), (stored.next_obs, obs1)):
+        got_grid, want_grid = by_env(got.grid)[before_end], want.grid[before_end]
+        np.testing.assert_array_equal(got_grid, want_grid.astype(np.float16))
+        np.testing.assert_allclose(got_grid.astype(np.float32), want_grid, rtol=2**-11,
+                                   atol=2**-24)
+        np.testing.assert_array_equal(by_env(got.speed)[before_end], want.speed[before_end])
+        rounded += int((want_grid.astype(np.float16) != want_grid).sum())
+    assert rounded > 0  # grids with values float16 rounds: the comparison is not 0/1 only
+
+
+def test_the_command_line_resumes_a_cut_run_with_its_saved_config(full_run, tmp_path, capsys,
+                                                                  monkeypatch):
     """A run cut after one of two chunks, continued by ``python -m train --out RUN --resume``
     (no other option: the config is the one saved in RUN), ends with the parameters of the
     uninterrupted run; an option that changes the saved config is refused by name."""
+    import train.run as train_run
     from train.__main__ import main
 
     full, _, _ = full_run
@@ -92,7 +149,28 @@ def test_the_command_line_resumes_a_cut_run_with_its_saved_config(full_run, tmp_
     assert "gamma" in capsys.readouterr().err
     assert main(["--out", str(tmp_path / "cut"), "--resume", "--config", "x.json"]) == 2
     assert "--config" in capsys.readouterr().err
+    # Count the chunks the resumed run trains, and the iteration each one starts from: it
+    # loads the checkpoint written after the first chunk and trains the second only (a
+    # resume that restarted from chunk 0 would reach the same parameters, training being
+    # deterministic, but in two chunks, the first from iteration 0).
+    started = []
+    compiled = train_run._compiled
+
+    def counting(config, env, env_params):
+        trainer, init, chunk_fn = compiled(config, env, env_params)
+
+        def chunk(state):
+            started.append(int(np.asarray(state.iteration)[0]))
+            return chunk_fn(state)
+
+        return trainer, init, chunk
+
+    monkeypatch.setattr(train_run, "_compiled", counting)
     assert main(["--out", str(tmp_path / "cut"), "--resume"]) == 0
+    assert started == [RUN_CFG.iterations_per_chunk]
+    lines = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
+    seeds = RUN_CFG.num_seeds  # one record per chunk and seed; chunk 1's appended once
+    assert [json.loads(x)["chunk"] for x in lines] == [0] * seeds + [1] * seeds
     ctrl = load_controller(tmp_path / "cut" / "controller.msgpack")
     chex.assert_trees_all_equal(ctrl.params, jax.tree.map(lambda x: x[0], full.learner.params))
 

@@ -21,12 +21,23 @@ ENV = MatchEnv()
 
 def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
     cfg = TrainConfig(**CFG)
-    full, rec_full = run(cfg, tmp_path / "full", env=ENV, make_figure=False)
+    trained = {"full": [], "cut": []}  # the chunks each run trained, as its progress says
+    full, rec_full = run(cfg, tmp_path / "full", env=ENV, make_figure=False,
+                         progress=lambda r: trained["full"].append(r["chunk"]))
     # "Killed" after 2 of 3 chunks (the checkpoint of chunk 2 is on disk), then resumed.
-    cut, _ = run(cfg, tmp_path / "cut", env=ENV, max_chunks=2, make_figure=False)
+    cut, _ = run(cfg, tmp_path / "cut", env=ENV, max_chunks=2, make_figure=False,
+                 progress=lambda r: trained["cut"].append(r["chunk"]))
+    assert trained == {"full": [0, 1, 2], "cut": [0, 1]}  # one call per chunk trained
     assert int(np.asarray(cut.iteration)[0]) == 2 * cfg.iterations_per_chunk
     assert not (tmp_path / "cut" / "controller.msgpack").exists()
-    resumed, rec_res = run(cfg, tmp_path / "cut", env=ENV, resume=True)
+    # The resumed run loads the checkpoint and trains only the chunk that is left: a resume
+    # that restarted from chunk 0 would end with the same parameters (training is
+    # deterministic), but would train (and report) chunks 0, 1 and 2 again.
+    progress = []
+    resumed, rec_res = run(cfg, tmp_path / "cut", env=ENV, resume=True,
+                           progress=progress.append)
+    assert [r["chunk"] for r in progress] == [2]
+    assert progress[0]["env_steps"] == 3 * cfg.chunk_steps
     chex.assert_trees_all_equal(full.learner.params, resumed.learner.params)
     chex.assert_trees_all_equal(full.learner.target_params, resumed.learner.target_params)
     chex.assert_trees_all_equal(full.replay, resumed.replay)
