@@ -57,6 +57,15 @@ CASES = [
     ("train.evaluate", ["--controller", "{d}/missing.msgpack", "--episodes", "1"],
      ["--controller", "{d}/missing.msgpack", "no such file"]),
     ("train.evaluate", ["--controller", "{d}", "--episodes", "1"], ["--controller", "folder"]),
+    ("train.diagnose", ["--out", "{d}/file.txt"], ["--out", "{d}/file.txt", "not a folder"]),
+    ("train.diagnose", ["--out", "{d}/file.txt/res"], ["--out", "cannot create"]),
+    ("train.diagnose", ["--checkpoint", "{d}/missing.msgpack", "--out", "{d}/res"],
+     ["--checkpoint", "{d}/missing.msgpack", "no such file"]),
+    ("train.diagnose", ["--checkpoint", "{d}/empty", "--out", "{d}/res"],
+     ["--checkpoint", "{d}/empty/controller.msgpack"]),
+    ("train.diagnose", ["--paths", "Z", "--out", "{d}/res"], ["--paths", "'Z'"]),
+    ("train.diagnose", ["--days", "Caturday", "--out", "{d}/res"], ["--days", "Caturday"]),
+    ("train.diagnose", ["--seed", "0", "--out", "{d}/res"], ["--seed", "experiment"]),
 ]
 
 

@@ -98,7 +98,12 @@ def main(argv=None) -> int:
     from train.run import run
 
     command = "python -m train " + " ".join(shlex.quote(a) for a in argv)
-    bar = tqdm(total=config.num_chunks, unit="chunk", desc="train")
+    # a resumed run starts at the chunk after its latest checkpoint (checkpoint steps are
+    # iterations)
+    done = 0
+    if args.resume:
+        done = _latest_checkpoint(Path(args.out)) // config.iterations_per_chunk
+    bar = tqdm(total=config.num_chunks, initial=done, unit="chunk", desc="train")
     t0 = time.time()
 
     def progress(r):
