@@ -44,6 +44,7 @@ from crowdsim.numpy_baseline import (  # noqa: E402
     to_local,
     vehicle_step,
 )
+from crowdsim.paths import check_or_exit, output_file
 
 F32 = np.float32
 THROTTLE = np.array(crowdsim.ACTION_THROTTLE, F32)
@@ -300,6 +301,8 @@ def main(argv=None) -> None:
     ap.add_argument("--scenario", default="intersection-3way")
     ap.add_argument("--out", default=None, help="also write the figures as JSON here")
     args = ap.parse_args(argv)
+    if args.out is not None:
+        check_or_exit(output_file, "--out", args.out)  # before any measurement
     doc = run(args.work, args.batches, args.numpy_steps, args.scenario)
     if args.out:
         write_text(args.out, json.dumps(doc, indent=2) + "\n")

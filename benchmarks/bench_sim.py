@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 import crowdsim  # noqa: E402
 from crowdsim import numpy_baseline, rollout  # noqa: E402
 from crowdsim.atomic import write_text  # noqa: E402
+from crowdsim.paths import check_or_exit, output_file
 
 
 def machine() -> dict:
@@ -132,6 +133,7 @@ def main() -> None:
     ap.add_argument("--one-device", action="store_true",
                     help="do not split the CPU into one JAX device per core")
     args = ap.parse_args()
+    check_or_exit(output_file, "--out", args.out)  # before any measurement
     if not args.one_device:
         rollout.use_all_cpu_cores()
     doc = run(args.runs, args.numpy_runs)

@@ -38,6 +38,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from crowdsim.atomic import write_text  # noqa: E402
+from crowdsim.paths import check_or_exit, output_file
 from train.config import TrainConfig  # noqa: E402
 from train.dqn import (  # noqa: E402
     Transition,
@@ -216,6 +217,7 @@ def main() -> None:
     ap.add_argument("--plain-steps", type=int, default=600, help="timed env steps of loop (b)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_train.json"))
     args = ap.parse_args()
+    check_or_exit(output_file, "--out", args.out)  # before any measurement
     n = args.iterations
     cfg = TrainConfig(network=args.network, num_envs=args.num_envs,
                       action_repeat=args.action_repeat, total_steps=n * args.num_envs,

@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from crowdsim.paths import check_or_exit, output_dir  # noqa: E402
 from crowdsim.rollout import use_all_cpu_cores  # noqa: E402  (imports jax, starts no backend)
 
 use_all_cpu_cores()  # before any JAX computation: one host device per core
@@ -335,6 +336,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks",
                     help="folder for results.json and results.md")
     a = ap.parse_args(argv)
+    check_or_exit(output_dir, "--out", a.out)  # before any measurement
     mode = "quick" if a.quick else "full" if a.full else "default"
     names = [n for n in ORDER if n in a.only]
     doc = {"date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),

@@ -10,6 +10,7 @@ or writes anything.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 
@@ -87,3 +88,13 @@ def _creatable(option: str, p: Path) -> None:
     if not os.access(ancestor, os.W_OK | os.X_OK):
         raise PathError(f"{option}: cannot create {str(p)!r}: folder {str(ancestor)!r} "
                         "is not writable")
+
+
+def check_or_exit(check, option: str, path: str | Path) -> Path:
+    """For a command's main: ``check(option, path)`` (one of the checks above), or its one-line
+    error on stderr and exit status 2."""
+    try:
+        return check(option, path)
+    except PathError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
