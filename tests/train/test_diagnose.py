@@ -1,0 +1,120 @@
+"""The collision diagnosis: its NumPy classifier on hand-made trajectories, and the command on a
+tiny sample (its records are the engine's and the env's collisions)."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from crowdsim.observation import ObsConfig
+from crowdsim.vehicle import VehicleParams
+from train import diagnose as dg
+
+FPS = 15
+# The paper's grid, 16 m ahead of the car's centre; stopping time = v / 6 + 3 / 15 s.
+GEO = dg.geometry(VehicleParams(), FPS, 3, ObsConfig())
+
+
+def _straight(x0, speed, n_frames):
+    """A car driving along +x at `speed` m/s: (xy f64[F, 2], yaw f64[F], speed f64[F])."""
+    x = x0 + speed * np.arange(n_frames) / FPS
+    return np.stack([x, np.zeros(n_frames)], 1), np.zeros(n_frames), np.full(n_frames, speed)
+
+
+def _touching(car_xy, walker_xy):
+    """bool[F, 1]: the walker's disc overlaps the car body (the engine's contact test)."""
+    local = dg.to_local(walker_xy, car_xy, np.zeros(len(car_xy)))
+    return (dg._box_distance(local, 2.25, 1.0) <= 0.3)[:, None]
+
+
+def _classify(car, walker_xy):
+    xy, yaw, speed = car
+    touching = _touching(xy, walker_xy)
+    f = len(xy)
+    recs = dg.classify_contacts(xy, yaw, speed, walker_xy[:, None], np.ones((f, 1), bool),
+                                touching, np.ones((f, 1), bool), GEO)
+    assert len(recs) == 1
+    return recs[0]
+
+
+def test_a_walker_standing_in_the_lane_ahead_is_avoidable():
+    car = _straight(0.0, 5.0, 80)  # car centre at x = k / 3 m after frame k
+    walker = np.tile([20.0, 0.0], (80, 1))
+    rec = _classify(car, walker)
+    # Contact when the bumper (x + 2.25) is within 0.3 m: x >= 17.45, frame 53. In the grid
+    # from 16 m ahead of the centre: x >= 4, frame 12; in the swept path all along.
+    assert rec["contact_frame"] == 53 and rec["t0_frame"] == 12
+    assert rec["lead_s"] == pytest.approx(41 / 15)
+    assert rec["stopping_s"] == pytest.approx(5 / 6 + 0.2)
+    assert rec["class"] == dg.AVOIDABLE
+    assert rec["at"] == "front" and rec["car_speed_mps"] == 5.0
+
+
+def test_a_walker_stepping_in_just_ahead_of_the_bumper_is_the_speed_choice():
+    car = _straight(1.25, 8.0, 40)  # bumper at 19.5 m, 0.5 m short of the walker, at frame 30
+    k = np.arange(40)
+    walker = np.stack([np.full(40, 20.0), np.maximum(1.25 - 0.1 * (k - 30), 1.15)], 1)
+    rec = _classify(car, walker)
+    # Frame 29: 1.35 m left of the centre line, 0.35 m from any box: not in the path. Frame 30:
+    # 1.25 m, within 0.3 m of the later boxes (not yet touching); frame 31: touching.
+    assert rec["contact_frame"] == 31 and rec["t0_frame"] == 30
+    assert rec["lead_s"] == pytest.approx(1 / 15)
+    assert rec["stopping_s"] == pytest.approx(8 / 6 + 0.2)
+    assert rec["class"] == dg.SPEED
+
+
+def test_a_walker_walking_into_the_side_of_the_car_is_other():
+    car = _straight(0.0, 5.0, 60)
+    k = np.arange(60)
+    # Walks toward the centre line at 1.5 m/s (0.1 m a frame) at x = 10, beside the car's
+    # middle when it reaches y = 1.25 (frame 30: car centre x = 10).
+    walker = np.stack([np.full(60, 10.0), 1.25 + 0.1 * (30 - k)], 1)
+    rec = _classify(car, walker)
+    # At frame 29 it is 1.35 m out, 0.35 m from every box up to the contact: never in the way.
+    assert rec["contact_frame"] == 30 and rec["t0_frame"] == 30
+    assert rec["lead_s"] == 0.0 and rec["class"] == dg.OTHER
+    assert rec["at"] == "side"
+
+
+def test_a_walker_counts_from_when_it_entered_the_grid():
+    car = _straight(0.0, 10.0, 70)  # x = 2k / 3
+    walker = np.tile([40.1, 0.0], (70, 1))  # in the swept path from frame 0
+    rec = _classify(car, walker)
+    # In the grid once 40.1 - x <= 16: frame 37; contact once x >= 37.55: frame 57. In the
+    # path for 3.8 s, but in view for 20 frames, less than the stopping time at 10 m/s.
+    assert rec["t0_frame"] == 37 and rec["contact_frame"] == 57
+    assert rec["lead_s"] == pytest.approx(20 / 15)
+    assert rec["stopping_s"] == pytest.approx(10 / 6 + 0.2)
+    assert rec["class"] == dg.SPEED
+    # Outside the grid sideways too: the same walker 8 m to the left never enters it.
+    assert not dg.in_grid(np.array([[5.0, 7.6]]), ObsConfig())[0]
+    assert dg.in_grid(np.array([[5.0, 7.4], [-3.9, 0.0]]), ObsConfig()).all()
+
+
+@pytest.mark.filterwarnings("ignore:crowdsim. the Monte Carlo runs go to 1 CPU device")
+def test_the_command_classifies_every_collision_of_the_sample(tmp_path, capsys):
+    from crowdsim import make
+    from crowdsim.evaluate import evaluate, rule_based_policy
+
+    seed = 20261222  # a validation seed whose first 8 3-way episodes hold collisions
+    code = dg.main(["--runs", "1", "--paths", "C", "--days", "Sun", "--times", "07:00",
+                    "--episodes", "8", "--driver", "rule", "--seed", str(seed),
+                    "--out", str(tmp_path)])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "(a) avoidable" in out and "intersection-3way" in out
+    doc = json.loads((tmp_path / "diagnosis.json").read_text())
+    recs = doc["collisions"]
+    town = [r for r in recs if r["world"] == "town"]
+    assert len(town) == doc["town"]["collisions"]  # the engine's count
+    for scen in dg.SCENARIOS:
+        mine = [r for r in recs if r.get("scenario") == scen]
+        assert len(mine) == doc["intersections"][scen]["contacts"]  # the env's count
+    env, params = make("intersection-3way")
+    res = evaluate(env, params, rule_based_policy(), jax.random.key(seed), 8, chunk_size=8)
+    episodes = sorted({r["episode"] for r in recs if r.get("scenario") == "intersection-3way"})
+    assert episodes == np.flatnonzero(res.collision).tolist() and episodes
+    for r in recs:
+        assert r["class"] in ("a", "b", "c") and r["at"] in ("front", "side")
+        assert isinstance(r["on_carriageway"], bool) and r["car_speed_mps"] >= 0

@@ -1,0 +1,573 @@
+"""Why the car hits walkers: every collision of a driver, in town runs and intersection episodes,
+sorted into the policy's fault, the speed choice's fault, or something else.
+
+For each contact (a walker that starts touching the car, as the engine counts collisions) at
+recorded frame ``f_c`` (frame k is the state after k + 1 steps of 1 / fps s), scan back from the
+contact for the earliest frame ``t0`` of the unbroken stretch, ending at the contact, in which
+the walker was in the scene and
+
+- in the controller's grid: its centre lies inside the ego-centric grid of
+  :mod:`crowdsim.observation` (``grid_config`` of the controller: rows ``0 <= floor((ahead_m -
+  x) / cell_m) < n_rows``, columns ``0 <= floor((width_m / 2 - y) / cell_m) < n_cols``, x ahead
+  and y to the left in the car frame at that frame), and
+- in the car's swept path: its centre at frame t lies within ``crowdsim.pedestrians.RADIUS_M``
+  of one of the car's body boxes (``VehicleParams.length_m`` x ``width_m`` at the recorded pose)
+  of frames t .. f_c (the region the body sweeps until the contact, inflated by the walker's
+  radius). At the contact frame itself the walker touches the body, so it is in the path there.
+
+With ``lead = (f_c - t0) / fps`` and the stopping time ``speed(t0) / brake_max + decision_s``
+(``speed(t0)`` the car's speed at t0, ``brake_max`` the full brake of ``VehicleParams``, 6 m/s^2,
+``decision_s`` the driver's decision interval, its ``frames_per_decision`` / fps: 3 / 15 s for
+the controller and the guide, 1 / 15 s for the rule driver, which decides every frame):
+
+- (a) AVOIDABLE, the policy's fault: ``lead >= stopping time``: the walker was in view and in
+  the way early enough to stop in time;
+- (b) SPEED, the speed choice's fault: ``0 < lead < stopping time``: it came into the way (in
+  view) within the stopping distance of the speed the car had;
+- (c) OTHER: no frame before the contact (``t0 = f_c``, lead 0): it was never in the way before
+  it touched the car (a walker walking into the car's side), or not in the grid at contact.
+
+Beside the class each collision records where the walker stood at contact (on a carriageway of
+its scene or not, by the walker model's own test, :func:`crowdsim.pedestrians.on_carriageway`
+of its position and its scene's road rectangles), the car's speed at contact, and whether the
+contact was at the car's front (the walker's centre ahead of the front bumper in the car frame)
+or its side. One NumPy classifier, :func:`classify_contacts`, serves both worlds:
+
+- town: the engine (:func:`crowdsim.simulate_traversals`) finds the runs with a collision; each
+  is replayed frame by frame with the engine's own step (:func:`crowdsim.render.record_run`,
+  ``every=1``, the run's key :func:`crowdsim.rollout.run_key`), the same run;
+- intersections: episode i of a scenario starts from ``fold_in(key(seed), i)`` as in
+  :func:`crowdsim.evaluate.evaluate` (the same episodes), the driver deciding every
+  ``frames_per_decision`` frames and holding its action in between (as
+  :func:`train.evaluate.evaluate_controller` holds the controller's); the frames of every
+  episode are recorded in a jitted ``lax.scan`` and those with a collision classified.
+
+Drivers: ``dqn`` (the shipped controller or ``--checkpoint``), ``rule`` (crowdsim's
+time-to-collision driver) and ``guide`` (:func:`train.guide.guide_action`, privileged: it reads
+the true state; held for the controller's decision interval and with the training config's
+``guide_gap_m`` / ``guide_predict_s``, as in training). The grid of "in the grid" is always the
+controller's (``--checkpoint``, default the shipped one).
+
+Command line (prints the table, writes ``DIR/diagnosis.json`` with one record per collision;
+default ``DIR``: ``results/diagnose/DRIVER``)::
+
+    python -m train.diagnose [--driver dqn|rule|guide] [--checkpoint FILE] [--seed S]
+                             [--runs R] [--paths A B C] [--days ...] [--times ...]
+                             [--episodes N] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import sys
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from crowdsim import pedestrians as ped_lib
+from crowdsim.driver import DriverInput
+from crowdsim.observation import ObsConfig
+from crowdsim.vehicle import VehicleParams
+
+VALIDATION_SEED = 20261221  # never the experiment's seed 0
+DRIVERS = ("dqn", "rule", "guide")
+SCENARIOS = ("intersection-3way", "intersection-4way")
+AVOIDABLE, SPEED, OTHER = "a", "b", "c"
+CLASS_NAMES = {AVOIDABLE: "avoidable (policy)", SPEED: "speed choice", OTHER: "other"}
+DEFAULT_TIMES = ("07:00", "17:00")
+DEFAULT_RUNS = 3
+DEFAULT_EPISODES = 256
+DEFAULT_OUT = "results/diagnose"  # a folder per driver below it
+_BACK_CHUNK = 64  # frames scanned back at a time (each against every box up to the contact)
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """What the classifier needs besides the trajectories (Hz, seconds, m/s^2, metres)."""
+
+    fps: int
+    decision_s: float  # the driver's decision interval
+    brake_mps2: float  # full-brake deceleration (VehicleParams.brake_max)
+    length_m: float  # car body
+    width_m: float
+    radius_m: float  # walker radius (crowdsim.pedestrians.RADIUS_M)
+    grid: ObsConfig  # the controller's grid
+
+
+def geometry(vehicle: VehicleParams, fps: int, frames_per_decision: int,
+             grid: ObsConfig) -> Geometry:
+    """The :class:`Geometry` of a car, a frame rate, a decision interval (frames) and a grid."""
+    return Geometry(fps=int(fps), decision_s=frames_per_decision / fps,
+                    brake_mps2=float(vehicle.brake_max), length_m=float(vehicle.length_m),
+                    width_m=float(vehicle.width_m), radius_m=float(ped_lib.RADIUS_M), grid=grid)
+
+
+def to_local(points, origin, yaw) -> np.ndarray:
+    """f64[..., 2]: world points f[..., 2] in the frame of a body at `origin` f[..., 2] with
+    heading `yaw` f[...] (x forward, y left; :func:`crowdsim.geometry.to_local` in NumPy, with
+    origin and yaw broadcast against the points)."""
+    d = np.asarray(points, np.float64) - np.asarray(origin, np.float64)
+    c, s = np.cos(np.asarray(yaw, np.float64)), np.sin(np.asarray(yaw, np.float64))
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+def in_grid(local, grid: ObsConfig) -> np.ndarray:
+    """bool[...]: car-frame points f[..., 2] (metres) that fall in a cell of `grid`
+    (:func:`crowdsim.observation.cell_index`'s rule)."""
+    local = np.asarray(local, np.float64)
+    row = np.floor((grid.ahead_m - local[..., 0]) / grid.cell_m)
+    col = np.floor((0.5 * grid.width_m - local[..., 1]) / grid.cell_m)
+    return (row >= 0) & (row < grid.n_rows) & (col >= 0) & (col < grid.n_cols)
+
+
+def _box_distance(local, half_length, half_width) -> np.ndarray:
+    """f64[...]: distance from car-frame points to the body box (0 inside)."""
+    dx = np.maximum(np.abs(local[..., 0]) - half_length, 0.0)
+    dy = np.maximum(np.abs(local[..., 1]) - half_width, 0.0)
+    return np.hypot(dx, dy)
+
+
+def _in_swept_path(walker_xy, frames, car_xy, car_yaw, contact, geo: Geometry) -> np.ndarray:
+    """bool[n]: whether the walker's centre at each of `frames` i64[n] (walker_xy f[n, 2])
+    lies within the walker radius of a car box of some frame from that frame to `contact`."""
+    first = int(frames.min())
+    boxes = np.arange(first, contact + 1)
+    local = to_local(walker_xy[:, None, :], car_xy[None, boxes], car_yaw[None, boxes])
+    near = _box_distance(local, 0.5 * geo.length_m, 0.5 * geo.width_m) <= geo.radius_m
+    return np.any(near & (boxes[None, :] >= frames[:, None]), axis=1)
+
+
+def classify_contact(car_xy, car_yaw, car_speed, walker_xy, walker_active, contact: int,
+                     geo: Geometry) -> dict:
+    """Class of one contact at recorded frame `contact` (module docstring).
+
+    car_xy f[F, 2], car_yaw f[F], car_speed f[F] (m/s): the car after each frame; walker_xy
+    f[F, 2], walker_active bool[F]: the walker's. Returns {"class": "a" | "b" | "c",
+    "t0_frame": the first frame of the stretch (None when the walker is not in the grid at
+    contact), "lead_s", "stopping_s" (the stopping time at t0; None without t0),
+    "speed_t0_mps"}.
+    """
+    car_xy, car_yaw = np.asarray(car_xy, np.float64), np.asarray(car_yaw, np.float64)
+    walker_xy = np.asarray(walker_xy, np.float64)
+    f = np.arange(contact + 1)
+    seen = np.asarray(walker_active, bool)[f] & in_grid(
+        to_local(walker_xy[f], car_xy[f], car_yaw[f]), geo.grid)
+    if not seen[contact]:
+        return {"class": OTHER, "t0_frame": None, "lead_s": 0.0, "stopping_s": None,
+                "speed_t0_mps": None}
+    t0, end = contact, contact  # frames end .. contact are in the stretch
+    while end > 0:
+        lo = max(0, end - _BACK_CHUNK)
+        frames = np.arange(lo, end)
+        ok = seen[lo:end] & _in_swept_path(walker_xy[frames], frames, car_xy, car_yaw,
+                                           contact, geo)
+        broken = np.flatnonzero(~ok)
+        if len(broken):
+            t0 = lo + int(broken[-1]) + 1
+            break
+        t0 = end = lo
+    speed = float(np.asarray(car_speed)[t0])
+    stopping = speed / geo.brake_mps2 + geo.decision_s
+    lead = (contact - t0) / geo.fps
+    cls = OTHER if t0 == contact else (AVOIDABLE if lead >= stopping else SPEED)
+    return {"class": cls, "t0_frame": int(t0), "lead_s": lead, "stopping_s": stopping,
+            "speed_t0_mps": speed}
+
+
+def contact_events(touching, fps: int):
+    """(frame i64[C], slot i64[C], time f64[C] s) of each walker that starts touching the car
+    (``touching`` bool[F, P] after each frame; nobody touches before the first)."""
+    from crowdsim.render import contact_events as events
+
+    return events(touching, fps)
+
+
+def classify_contacts(car_xy, car_yaw, car_speed, ped_xy, ped_active, touching, on_road,
+                      geo: Geometry) -> list[dict]:
+    """One record per contact of a recorded run or episode (F frames, P walker slots).
+
+    car_xy f[F, 2], car_yaw f[F], car_speed f[F] m/s; ped_xy f[F, P, 2]; ped_active bool[F, P]
+    (in the scene); touching bool[F, P] (touching the car after that frame); on_road bool[F, P]
+    (on a carriageway). Returns per contact, in frame order: "slot", "contact_frame",
+    "contact_t_s", "car_speed_mps" (at contact), "on_carriageway", "at" ("front": the walker's
+    centre ahead of the front bumper, else "side"), and :func:`classify_contact`'s fields.
+    """
+    car_xy, car_yaw = np.asarray(car_xy, np.float64), np.asarray(car_yaw, np.float64)
+    ped_xy, ped_active = np.asarray(ped_xy), np.asarray(ped_active, bool)
+    frames, slots, times = contact_events(touching, geo.fps)
+    out = []
+    for fc, j, t in zip(frames, slots, times):
+        fc, j = int(fc), int(j)
+        local = to_local(ped_xy[fc, j], car_xy[fc], car_yaw[fc])
+        rec = {"slot": j, "contact_frame": fc, "contact_t_s": float(t),
+               "car_speed_mps": float(np.asarray(car_speed)[fc]),
+               "on_carriageway": bool(np.asarray(on_road)[fc, j]),
+               "at": "front" if local[0] > 0.5 * geo.length_m else "side"}
+        rec |= classify_contact(car_xy, car_yaw, car_speed, ped_xy[:, j], ped_active[:, j],
+                                fc, geo)
+        out.append(rec)
+    return out
+
+
+# ----------------------------------------------------------------------------------- drivers
+
+
+@dataclass(frozen=True)
+class GuideDriver:
+    """:func:`train.guide.guide_action` as a crowdsim driver (``DriverInput -> i32[]``),
+    deciding every `frames_per_decision` frames (privileged: it reads the true state)."""
+
+    vehicle: VehicleParams
+    params: object  # train.guide.GuideParams
+    frames_per_decision: int = 1
+
+    def __call__(self, view: DriverInput) -> jax.Array:
+        from train.guide import guide_action
+
+        return guide_action(view.car, view.peds, view.route, self.vehicle, self.params)
+
+
+def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None):
+    """(driver, grid ObsConfig) for `name` in :data:`DRIVERS`: the driver, and the grid of the
+    controller (at `checkpoint`, default the shipped one) that "in the grid" refers to."""
+    from train.config import TrainConfig
+    from train.controller import load_controller
+    from train.driver import make_dqn_driver, resolve_checkpoint
+
+    if name not in DRIVERS:
+        raise ValueError(f"--driver: unknown driver {name!r}; expected one of {list(DRIVERS)}")
+    vehicle = vehicle or VehicleParams()
+    if name == "dqn":
+        driver = make_dqn_driver(checkpoint)
+        return driver, driver.obs_config
+    ctrl = load_controller(resolve_checkpoint(checkpoint))
+    if name == "rule":
+        from crowdsim.driver import make_rule_based_driver
+
+        return make_rule_based_driver(vehicle=vehicle), ctrl.grid_config
+    from train.guide import GuideParams
+
+    cfg = TrainConfig()  # the guide as training used it
+    g = GuideParams(gap_m=cfg.guide_gap_m, predict_s=cfg.guide_predict_s)
+    return GuideDriver(vehicle, g, frames_per_decision=ctrl.action_repeat), ctrl.grid_config
+
+
+def frames_per_decision(driver) -> int:
+    """Frames the driver holds each action (1 when it says nothing)."""
+    return int(getattr(driver, "frames_per_decision", 1))
+
+
+# ------------------------------------------------------------------------------------- town
+
+
+def diagnose_town(key, town, grid, n_runs: int, driver, obs_config: ObsConfig, *, config=None,
+                  progress: Callable[[str, int, int], None] | None = None) -> dict:
+    """Classify every collision of `n_runs` Monte Carlo runs of each traversal of `grid`.
+
+    Returns {"runs": runs simulated, "collisions": the engine's count, "runs_with_collision",
+    "replayed_collisions": contacts found in the replays (equal to the engine's), "records":
+    one dict per collision ("world": "town", "traversal", "run", and
+    :func:`classify_contacts`'s fields)}. `progress(stage, done, total)`: "runs" during the
+    simulation, "replays" after each replay.
+    """
+    from crowdsim.render import ON_CARRIAGEWAY, record_run
+    from crowdsim.rollout import SimConfig, run_key, simulate_traversals
+    from crowdsim.rollout import frames_per_decision as engine_hold
+
+    config = config or SimConfig()
+    res = simulate_traversals(
+        key, town, grid, n_runs, config=config, driver=driver,
+        progress=None if progress is None else (lambda d, t: progress("runs", d, t)))
+    geo = geometry(config.vehicle, config.fps, engine_hold(driver, config), obs_config)
+    hits = np.argwhere(res.collisions > 0)
+    records, replayed = [], 0
+    for i, (t, r) in enumerate(hits):
+        path, day, time = grid.label(int(t)).split()
+        rec = record_run(run_key(key, int(t), int(r)), town, path, day, time, every=1,
+                         config=config, driver=driver, obs_config=obs_config)
+        found = classify_contacts(rec["car_xy"], rec["car_yaw"], rec["car_speed"],
+                                  rec["ped_xy"], rec["ped_active"], rec["touching"],
+                                  rec["ped_state"] == ON_CARRIAGEWAY, geo)
+        replayed += rec["collisions"]
+        records += [{"world": "town", "traversal": grid.label(int(t)), "run": int(r), **c}
+                    for c in found]
+        if progress is not None:
+            progress("replays", i + 1, len(hits))
+    return {"runs": int(res.collisions.size), "collisions": int(res.collisions.sum()),
+            "runs_with_collision": len(hits), "replayed_collisions": int(replayed),
+            "decision_s": geo.decision_s, "records": records}
+
+
+# ---------------------------------------------------------------------------- intersections
+
+
+@functools.lru_cache(maxsize=8)
+def _episode_program(env, driver, n_decisions: int):
+    """jit: (keys key[B], params) -> per-frame records of B episodes (leading axes B, frames)
+    and per-episode (collision bool[B], contacts i32[B]): the driver decides every
+    ``frames_per_decision`` frames; after its episode ends an env's state is held."""
+    hold = frames_per_decision(driver)
+
+    def one(key, params):
+        k_reset, k_step = jax.random.split(key)
+        _, state = env.reset(k_reset, params)
+
+        def decision(carry, _):
+            state, done, collision, contacts = carry
+            action = driver(DriverInput(car=state.car, route=params.route, peds=state.peds))
+
+            def frame(c, _):
+                state, done, collision, contacts = c
+                _, new, _, terminated, info = env.step_env(k_step, state, action, params)
+                new = jax.tree.map(lambda old, x: jnp.where(done, old, x), state, new)
+                peds = new.peds
+                record = {"car_xy": new.car.pos, "car_yaw": new.car.yaw,
+                          "car_speed": new.car.speed, "ped_xy": peds.pos,
+                          "ped_active": peds.active, "touching": new.touching & ~done,
+                          "on_road": ped_lib.on_carriageway(peds.pos, peds.roads),
+                          "valid": ~done}
+                collision = collision | (info["collision"] & ~done)
+                contacts = contacts + jnp.where(done, 0, info["contacts"])
+                done = done | terminated | info["truncated"]
+                return (new, done, collision, contacts), record
+
+            return jax.lax.scan(frame, (state, done, collision, contacts), None, length=hold)
+
+        init = (state, jnp.asarray(False), jnp.asarray(False), jnp.int32(0))
+        (_, _, collision, contacts), frames = jax.lax.scan(decision, init, None,
+                                                           length=n_decisions)
+        frames = jax.tree.map(lambda x: x.reshape((n_decisions * hold,) + x.shape[2:]), frames)
+        return frames, collision, contacts
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+
+
+def diagnose_intersection(key, scenario: str, n_episodes: int, driver, obs_config: ObsConfig,
+                          *, chunk_size: int = 32,
+                          progress: Callable[[str, int, int], None] | None = None) -> dict:
+    """Classify every collision of `n_episodes` episodes of `scenario` driven by `driver`.
+
+    Episode i starts from ``fold_in(key, i)`` (:func:`crowdsim.evaluate.evaluate`'s episodes).
+    Returns {"episodes", "collisions": episodes that ended in a collision, "contacts": walkers
+    that started touching the car (the env's ``info["contacts"]``), "records": one dict per
+    contact ("world": "intersection", "scenario", "episode", and :func:`classify_contacts`'s
+    fields)}. `progress(scenario, done, total)` after each chunk of episodes.
+    """
+    import crowdsim
+
+    env, params = crowdsim.make(scenario)
+    hold = frames_per_decision(driver)
+    sim = params.sim
+    geo = geometry(sim.vehicle, sim.fps, hold, obs_config)
+    n_decisions = -(-int(params.max_steps_in_episode) // hold)
+    program = _episode_program(env, driver, n_decisions)
+    ep_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(np.arange(n_episodes,
+                                                                          dtype=np.uint32))
+    n_collisions = n_contacts = 0
+    records = []
+    for lo in range(0, n_episodes, chunk_size):
+        idx = np.arange(lo, min(lo + chunk_size, n_episodes))
+        pick = np.concatenate([idx, np.full(chunk_size - len(idx), idx[0])])
+        frames, collision, contacts = program(ep_keys[pick], params)
+        collision = np.asarray(collision)[: len(idx)]
+        n_collisions += int(collision.sum())
+        n_contacts += int(np.asarray(contacts)[: len(idx)].sum())
+        for b in np.flatnonzero(collision):
+            ep = jax.device_get(jax.tree.map(lambda x, b=b: x[b], frames))
+            n = int(ep["valid"].sum())
+            found = classify_contacts(ep["car_xy"][:n], ep["car_yaw"][:n], ep["car_speed"][:n],
+                                      ep["ped_xy"][:n], ep["ped_active"][:n],
+                                      ep["touching"][:n], ep["on_road"][:n], geo)
+            records += [{"world": "intersection", "scenario": scenario,
+                         "episode": int(idx[b]), **c} for c in found]
+        if progress is not None:
+            progress(scenario, int(idx[-1]) + 1, n_episodes)
+    return {"episodes": int(n_episodes), "collisions": n_collisions, "contacts": n_contacts,
+            "decision_s": geo.decision_s, "records": records}
+
+
+# ---------------------------------------------------------------------------------- summary
+
+
+def summarize(records: list[dict]) -> dict:
+    """Counts of a list of collision records: "n", per class "a" / "b" / "c", "on_carriageway",
+    "off_carriageway", "front", "side", "mean_lead_s" (nan when none), "mean_speed_mps" (at
+    contact)."""
+    n = len(records)
+    out = {"n": n}
+    for c in (AVOIDABLE, SPEED, OTHER):
+        out[c] = sum(r["class"] == c for r in records)
+    out["on_carriageway"] = sum(r["on_carriageway"] for r in records)
+    out["off_carriageway"] = n - out["on_carriageway"]
+    out["front"] = sum(r["at"] == "front" for r in records)
+    out["side"] = n - out["front"]
+    out["mean_lead_s"] = float(np.mean([r["lead_s"] for r in records])) if n else math.nan
+    out["mean_speed_mps"] = (float(np.mean([r["car_speed_mps"] for r in records])) if n
+                             else math.nan)
+    return out
+
+
+def table(groups: dict[str, list[dict]], notes: dict[str, str] | None = None) -> str:
+    """Text table of :func:`summarize` per group (e.g. "town", "intersection-3way")."""
+    notes = notes or {}
+
+    def share(k, n):
+        return f"{k:d} ({100.0 * k / n:3.0f}%)" if n else f"{k:d}"
+
+    head = (f"{'world':<19}{'coll.':>6}{'(a) avoidable':>15}{'(b) speed':>14}{'(c) other':>12}"
+            f"{'on road':>14}{'off road':>12}{'front':>14}{'side':>12}{'lead s':>8}"
+            f"{'v m/s':>7}")
+    rows = [head]
+    for name, recs in groups.items():
+        s = summarize(recs)
+        n = s["n"]
+        lead = "-" if n == 0 else f"{s['mean_lead_s']:.2f}"
+        speed = "-" if n == 0 else f"{s['mean_speed_mps']:.2f}"
+        rows.append(f"{name:<19}{n:>6d}{share(s['a'], n):>15}{share(s['b'], n):>14}"
+                    f"{share(s['c'], n):>12}{share(s['on_carriageway'], n):>14}"
+                    f"{share(s['off_carriageway'], n):>12}{share(s['front'], n):>14}"
+                    f"{share(s['side'], n):>12}{lead:>8}{speed:>7}")
+        if name in notes:
+            rows.append(f"{'':<19}{notes[name]}")
+    return "\n".join(rows)
+
+
+def _json_clean(x):
+    if isinstance(x, dict):
+        return {k: _json_clean(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_json_clean(v) for v in x]
+    return None if isinstance(x, float) and not math.isfinite(x) else x
+
+
+# ------------------------------------------------------------------------------ command line
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m train.diagnose", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--driver", default="dqn", help=f"one of {list(DRIVERS)} (default dqn)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="controller.msgpack (or its folder): the dqn driver, and the grid of "
+                         "every driver (default: the shipped controller)")
+    ap.add_argument("--seed", type=int, default=VALIDATION_SEED,
+                    help=f"root key of the runs and episodes (default {VALIDATION_SEED})")
+    ap.add_argument("--runs", type=int, default=DEFAULT_RUNS, help="runs per traversal")
+    ap.add_argument("--paths", nargs="+", default=None, help="town paths (default: all)")
+    ap.add_argument("--days", nargs="+", default=None, help="days (default: all)")
+    ap.add_argument("--times", nargs="+", default=list(DEFAULT_TIMES),
+                    help="times of day (default 07:00 17:00)")
+    ap.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
+                    help="episodes per intersection scenario (0: none)")
+    ap.add_argument("--out", default=None,
+                    help=f"output folder (default {DEFAULT_OUT}/DRIVER)")
+    return ap
+
+
+def _check(args):
+    """(town, grid, out folder) of the arguments; UsageError / ValueError naming the option."""
+    from crowdsim.paths import UsageError, input_file, output_dir
+    from crowdsim.rollout import traversal_grid
+    from crowdsim.town import load_town
+
+    if args.driver not in DRIVERS:
+        raise UsageError(f"--driver: unknown driver {args.driver!r}; expected one of "
+                         f"{list(DRIVERS)}")
+    if args.runs < 1:
+        raise UsageError(f"--runs: must be a positive integer (got {args.runs})")
+    if args.episodes < 0:
+        raise UsageError(f"--episodes: must be 0 or more (got {args.episodes})")
+    if args.seed == 0:
+        raise UsageError("--seed: 0 is the experiment's seed; diagnose on another")
+    if args.checkpoint is not None:
+        p = Path(args.checkpoint)
+        input_file("--checkpoint", p / "controller.msgpack" if p.is_dir() else p)
+    out = output_dir("--out", args.out or f"{DEFAULT_OUT}/{args.driver}")
+    town = load_town()
+    try:
+        grid = traversal_grid(town, paths=args.paths, days=args.days, times=args.times)
+    except ValueError as e:  # TownError / DemandError name the field: say the option
+        msg = str(e)
+        for field, opt in (("path:", "--paths:"), ("day:", "--days:"), ("time:", "--times:")):
+            msg = msg.replace(field, opt, 1) if msg.startswith(field) else msg
+        raise UsageError(msg) from None
+    return town, grid, out
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from crowdsim.atomic import enable_compilation_cache, exit_on_sigterm, write_text
+    from crowdsim.demand import DAYS, TIMES
+    from crowdsim.paths import UsageError
+    from crowdsim.rollout import use_all_cpu_cores
+
+    exit_on_sigterm()
+    use_all_cpu_cores()  # before JAX starts its backend: the town runs split over the cores
+    enable_compilation_cache()
+    try:
+        town, grid, out = _check(args)
+        driver, obs_config = make_driver(args.driver, args.checkpoint)
+    except (UsageError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from tqdm import tqdm
+
+    bars: dict[str, tqdm] = {}
+
+    def progress(stage, done, total):
+        if stage not in bars:
+            bars[stage] = tqdm(total=total, desc=stage, unit="ep" if "-" in stage else "run",
+                               leave=False)
+        bars[stage].update(done - bars[stage].n)
+
+    key = jax.random.key(args.seed)
+    town_res = diagnose_town(key, town, grid, args.runs, driver, obs_config, progress=progress)
+    inter = {s: diagnose_intersection(key, s, args.episodes, driver, obs_config,
+                                      progress=progress)
+             for s in SCENARIOS if args.episodes > 0}
+    for bar in bars.values():
+        bar.close()
+
+    groups = {"town": town_res["records"]} | {s: r["records"] for s, r in inter.items()}
+    notes = {"town": f"{town_res['runs']} runs ({len(grid)} traversals x {args.runs}), "
+                     f"{town_res['collisions']} collisions (engine) in "
+                     f"{town_res['runs_with_collision']} runs, "
+                     f"{town_res['replayed_collisions']} in the replays"}
+    for s, r in inter.items():
+        notes[s] = (f"{r['episodes']} episodes, {r['collisions']} with a collision, "
+                    f"{r['contacts']} contacts (env)")
+    hold, decision_s = frames_per_decision(driver), town_res["decision_s"]
+    print(f"collisions of the {args.driver} driver, seed {args.seed}; stopping time = speed / "
+          f"{VehicleParams().brake_max:g} m/s^2 + {decision_s:.3f} s (its decision interval, "
+          f"{hold} frame(s))")
+    print(table(groups, notes))
+    summary = {name: summarize(recs) for name, recs in groups.items()}
+    doc = {
+        "driver": args.driver, "checkpoint": args.checkpoint, "seed": args.seed,
+        "runs": args.runs, "paths": [grid.path_names[i] for i in np.unique(grid.path_idx)],
+        "days": [DAYS[i] for i in np.unique(grid.day_idx)],
+        "times": [TIMES[i] for i in np.unique(grid.time_idx)],
+        "episodes": args.episodes, "decision_s": decision_s,
+        "grid": asdict(obs_config), "classes": CLASS_NAMES,
+        "town": {k: v for k, v in town_res.items() if k != "records"},
+        "intersections": {s: {k: v for k, v in r.items() if k != "records"}
+                          for s, r in inter.items()},
+        "summary": summary,
+        "collisions": town_res["records"] + [c for r in inter.values() for c in r["records"]],
+    }
+    path = Path(out) / "diagnosis.json"
+    Path(out).mkdir(parents=True, exist_ok=True)
+    write_text(path, json.dumps(_json_clean(doc), indent=1) + "\n")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
