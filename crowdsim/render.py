@@ -191,6 +191,7 @@ def contact_events(touching, fps: int):
 
 
 @functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=8)
 def _grid_program(obs_config: ObsConfig, length_m: float, width_m: float):
     """jit: the controller's grids f32[K, L, rows, cols] of K recorded frames."""
     footprint = footprint_mask(obs_config, length_m, width_m)
@@ -206,6 +207,38 @@ def _grid_program(obs_config: ObsConfig, length_m: float, width_m: float):
 
 
 _init_run = jax.jit(rollout.init_run)  # one program for every replay's draw
+
+
+@functools.lru_cache(maxsize=4)
+def _rule_driver(config: rollout.SimConfig):
+    """The rule driver of `config`, one object per config (so its replays share a program)."""
+    return make_rule_based_driver(config.rule_driver, config.vehicle)
+
+
+def _frame_record(c):
+    """What a replay keeps of each frame (the carry after the frame)."""
+    p = c.peds
+    return {"car": c.car, "pos": p.pos, "dest": p.dest, "active": p.active,
+            "waiting": p.waiting, "wait_s": p.wait_s, "leg": p.leg, "touching": c.touching,
+            "on_road": ped_lib.on_carriageway(p.pos, p.roads)}
+
+
+@functools.lru_cache(maxsize=16)
+def _replay_program(driver, config: rollout.SimConfig, n_slots: int, n_seconds: int):
+    """jit: (car, peds, scene) -> (end carry, per-frame records [S, fps, ...], start crowd),
+    one compiled program per driver, config and shape, shared by every replay of them."""
+
+    def replay(car, peds, scene):
+        peds = rollout.compact(peds, n_slots)
+
+        def second(c, _):
+            return rollout.play_second_recorded(c, scene, driver, config, _frame_record)
+
+        end, frames = jax.lax.scan(second, rollout.start_carry(car, peds), None,
+                                   length=n_seconds)
+        return end, frames, peds
+
+    return jax.jit(replay)
 
 
 def record_run(key, town: Town, path: str, day, time, *, seconds: float | None = None,
@@ -236,7 +269,7 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float | None =
     "time".
     """
     config = config or rollout.SimConfig()
-    driver = driver or make_rule_based_driver(config.rule_driver, config.vehicle)
+    driver = driver or _rule_driver(config)
     obs_config = obs_config or getattr(driver, "obs_config", None) or ObsConfig()
     world = rollout.build_world(town, demand or load_demand(), config)
     p_i = town.path_names.index(path)
@@ -245,23 +278,7 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float | None =
     horizon = rollout.horizon_seconds(town, config)
     n_seconds = horizon if seconds is None else max(1, min(horizon, math.ceil(seconds)))
 
-    def frame_record(c):
-        p = c.peds
-        return {"car": c.car, "pos": p.pos, "dest": p.dest, "active": p.active,
-                "waiting": p.waiting, "wait_s": p.wait_s, "leg": p.leg, "touching": c.touching,
-                "on_road": ped_lib.on_carriageway(p.pos, p.roads)}
-
-    def replay(car, peds, scene):
-        peds = rollout.compact(peds, n_slots)
-
-        def second(c, _):
-            return rollout.play_second_recorded(c, scene, driver, config, frame_record)
-
-        end, frames = jax.lax.scan(second, rollout.start_carry(car, peds), None,
-                                   length=n_seconds)
-        return end, frames, peds
-
-    end, frames, peds0 = jax.jit(replay)(car, peds, scene)
+    end, frames, peds0 = _replay_program(driver, config, n_slots, n_seconds)(car, peds, scene)
     h = jax.tree.map(lambda x: np.asarray(x).reshape((-1,) + x.shape[2:]), frames)
     arrived = h["car"].arrived
     n_frames = len(arrived) if not arrived.any() else min(
