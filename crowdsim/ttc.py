@@ -29,31 +29,39 @@ import jax.numpy as jnp
 
 from crowdsim.geometry import box_disc_distance, to_local
 
+# Points and velocities go in as separate x and y arrays: reductions over a trailing axis of 2
+# (or of the 4 corners) compile to slow loops on the CPU; the same arithmetic written out per
+# component is one elementwise fusion (and gives the same floats).
 
-def _box_entry(p, v, half_x, half_y):
-    """f[...] s: first time t >= 0 at which p + t v enters the origin-centred box of half
-    extents (half_x, half_y) metres, for points p f[..., 2] m outside it moving at v f[..., 2]
-    m/s (the slab method); inf when never."""
-    half = jnp.stack([jnp.broadcast_to(half_x, p.shape[:-1]),
-                      jnp.broadcast_to(half_y, p.shape[:-1])], axis=-1)
+def _slab(p, v, half):
+    """(t_lo, t_hi) f[...] s: when p + t v (one axis, metres and m/s) is inside [-half, half];
+    an axis along which the point does not move is inside for ever (-inf, inf) or never."""
     still = v == 0.0
     safe_v = jnp.where(still, 1.0, v)
     t1, t2 = (-half - p) / safe_v, (half - p) / safe_v
     inside = jnp.abs(p) <= half
-    # An axis along which the point does not move: inside its slab for ever, or never.
     t_lo = jnp.where(still, jnp.where(inside, -jnp.inf, jnp.inf), jnp.minimum(t1, t2))
     t_hi = jnp.where(still, jnp.where(inside, jnp.inf, -jnp.inf), jnp.maximum(t1, t2))
-    enter, leave = jnp.max(t_lo, axis=-1), jnp.min(t_hi, axis=-1)
+    return t_lo, t_hi
+
+
+def _box_entry(px, py, vx, vy, half_x, half_y):
+    """f[...] s: first time t >= 0 at which (px, py) + t (vx, vy) enters the origin-centred box
+    of half extents (half_x, half_y) metres, for points outside it (the slab method); inf when
+    never."""
+    lo_x, hi_x = _slab(px, vx, half_x)
+    lo_y, hi_y = _slab(py, vy, half_y)
+    enter, leave = jnp.maximum(lo_x, lo_y), jnp.minimum(hi_x, hi_y)
     hit = (enter <= leave) & (leave >= 0.0)
     return jnp.where(hit, jnp.maximum(enter, 0.0), jnp.inf)
 
 
-def _circle_entry(d, v, radius):
-    """f[...] s: first time t >= 0 at which d + t v comes within `radius` metres of the origin,
-    for points d f[..., 2] m farther than that moving at v f[..., 2] m/s; inf when never."""
-    b = jnp.sum(d * v, axis=-1)  # < 0: closing in
-    c = jnp.sum(d * d, axis=-1) - radius * radius  # > 0: outside
-    disc = b * b - jnp.sum(v * v, axis=-1) * c
+def _circle_entry(dx, dy, vx, vy, radius):
+    """f[...] s: first time t >= 0 at which (dx, dy) + t (vx, vy) comes within `radius` metres
+    of the origin, for points farther than that; inf when never."""
+    b = dx * vx + dy * vy  # < 0: closing in
+    c = (dx * dx + dy * dy) - radius * radius  # > 0: outside
+    disc = b * b - (vx * vx + vy * vy) * c
     hit = (b < 0.0) & (disc >= 0.0)
     # The smaller root of |v|^2 t^2 + 2 b t + c = 0, written c / (-b + sqrt(disc)): no
     # cancellation, and no division by |v|^2 (the denominator is > 0 where b < 0).
@@ -72,11 +80,11 @@ def time_to_collision(car_pos, car_yaw, car_vel, length_m, width_m, ped_pos, ped
     p = to_local(ped_pos, car_pos, car_yaw)
     v = to_local(ped_vel - car_vel, jnp.zeros(2, p.dtype), car_yaw)  # rotated into the frame
     hl, hw = 0.5 * length_m, 0.5 * width_m
-    t_long = _box_entry(p, v, hl + radius_m, hw)
-    t_wide = _box_entry(p, v, hl, hw + radius_m)
-    corners = jnp.array([[hl, hw], [hl, -hw], [-hl, hw], [-hl, -hw]], p.dtype)
-    t_corner = jnp.min(_circle_entry(p[..., None, :] - corners, v[..., None, :], radius_m), -1)
-    ttc = jnp.minimum(jnp.minimum(t_long, t_wide), t_corner)
+    px, py, vx, vy = p[..., 0], p[..., 1], v[..., 0], v[..., 1]
+    ttc = jnp.minimum(_box_entry(px, py, vx, vy, hl + radius_m, hw),
+                      _box_entry(px, py, vx, vy, hl, hw + radius_m))
+    for cx, cy in ((hl, hw), (hl, -hw), (-hl, hw), (-hl, -hw)):  # the four rounded corners
+        ttc = jnp.minimum(ttc, _circle_entry(px - cx, py - cy, vx, vy, radius_m))
     touching = box_disc_distance(p, hl, hw) <= radius_m
     return jnp.where(touching, 0.0, ttc).astype(p.dtype)
 
