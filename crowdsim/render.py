@@ -244,7 +244,7 @@ def _replay_program(driver, config: rollout.SimConfig, n_slots: int, n_seconds: 
 def record_run(key, town: Town, path: str, day, time, *, seconds: float | None = None,
                every: int = 3, demand: Demand | None = None,
                config: rollout.SimConfig | None = None, driver=None,
-               obs_config: ObsConfig | None = None) -> dict:
+               obs_config: ObsConfig | None = None, grids: bool = True) -> dict:
     """Replay one Monte Carlo run and keep every `every`-th frame for drawing.
 
     `key` is the run's own key (:func:`crowdsim.rollout.run_key` of the simulation's key, the
@@ -264,7 +264,8 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float | None =
     "ped_active" bool[F, P], "ped_state" i8[F, P] (:func:`walker_states`), "touching" bool[F, P],
     the contacts "contact_t_s" f64[C], "contact_frame" i64[C] (the first kept frame at or after
     it), "contact_xy" f32[C, 2] (the walker), "contact_car_xy" f32[C, 2], "contact_car_yaw"
-    f32[C]; "grid" f16[F, L, rows, cols] (the controller's grid, :func:`observe`),
+    f32[C]; "grid" f16[F, L, rows, cols] (the controller's grid, :func:`observe`; None with
+    ``grids=False``, for callers that do not draw),
     "obs_config", "footprint" bool[rows, cols]; "car_length_m", "car_width_m", "path", "day",
     "time".
     """
@@ -290,7 +291,7 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float | None =
     c_frame, c_slot, c_time = contact_events(h["touching"], config.fps)
     kept = jax.tree.map(lambda x: x[keep], h)
     vehicle = config.vehicle
-    grids = _grid_program(obs_config, vehicle.length_m, vehicle.width_m)(
+    grid = None if not grids else _grid_program(obs_config, vehicle.length_m, vehicle.width_m)(
         kept["car"], kept["pos"], kept["dest"], kept["active"], kept["waiting"], peds0,
         scene.route)
     return {
@@ -304,7 +305,7 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float | None =
         "contact_t_s": c_time, "contact_frame": -(-c_frame // every),
         "contact_xy": h["pos"][c_frame, c_slot], "contact_car_xy": h["car"].pos[c_frame],
         "contact_car_yaw": h["car"].yaw[c_frame],
-        "grid": np.asarray(grids, np.float16), "obs_config": obs_config,
+        "grid": None if grid is None else np.asarray(grid, np.float16), "obs_config": obs_config,
         "footprint": footprint_mask(obs_config, vehicle.length_m, vehicle.width_m),
         "car_length_m": vehicle.length_m, "car_width_m": vehicle.width_m,
         "path": path, "day": day, "time": time,

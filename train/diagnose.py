@@ -291,7 +291,7 @@ def diagnose_town(key, town, grid, n_runs: int, driver, obs_config: ObsConfig, *
     for i, (t, r) in enumerate(hits):
         path, day, time = grid.label(int(t)).split()
         rec = record_run(run_key(key, int(t), int(r)), town, path, day, time, every=1,
-                         config=config, driver=driver, obs_config=obs_config)
+                         config=config, driver=driver, obs_config=obs_config, grids=False)
         found = classify_contacts(rec["car_xy"], rec["car_yaw"], rec["car_speed"],
                                   rec["ped_xy"], rec["ped_active"], rec["touching"],
                                   rec["ped_state"] == ON_CARRIAGEWAY, geo)

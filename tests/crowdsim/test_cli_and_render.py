@@ -51,6 +51,17 @@ def _edges(poly):
             math.atan2(long_side[1], long_side[0]) % math.pi, xy)
 
 
+def test_a_replay_without_grids_records_the_same_run(render_short_run):
+    """grids=False (for callers that do not draw) skips the grid and changes nothing else."""
+    town, rec = render_short_run
+    bare = record_run(jax.random.key(0), town, "B", "Sat", "11:00", seconds=4.0, every=5,
+                      grids=False)
+    assert bare["grid"] is None and rec["grid"] is not None
+    for name, value in rec.items():
+        if name != "grid":
+            np.testing.assert_array_equal(np.asarray(bare[name]), np.asarray(value), name)
+
+
 def test_render_replay_frame_draws_the_models_extents(tmp_path, render_short_run):
     town, rec = render_short_run
     f = 7
