@@ -72,7 +72,7 @@ def _latest_checkpoint(out) -> int | None:
         return None
     from train.checkpoint import Checkpointer
 
-    with Checkpointer(folder) as ckpt:
+    with Checkpointer(folder, read_only=True) as ckpt:
         return ckpt.latest_step()
 
 

@@ -38,11 +38,15 @@ def _from_saved(saved, template):
 class Checkpointer:
     """Save/restore training states under ``directory`` (one sub-folder per step)."""
 
-    def __init__(self, directory: str | Path, max_to_keep: int = 2):
+    def __init__(self, directory: str | Path, max_to_keep: int = 2, read_only: bool = False):
+        """`read_only`: look at the checkpoints without creating or removing anything;
+        otherwise the temporary folder of a save that was killed midway is removed here."""
         self.directory = Path(directory).absolute()
-        self._manager = ocp.CheckpointManager(
-            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep)
-        )
+        # (orbax's own read_only option logs a warning on every use; not creating the folder
+        # and not cleaning up is all the look needs)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep, create=not read_only, cleanup_tmp_directories=not read_only)
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
 
     def latest_step(self) -> int | None:
         """The newest complete checkpoint's step, or None."""
