@@ -379,11 +379,9 @@ def near_miss_second(car: veh_lib.Vehicle, peds: ped_lib.Pedestrians, config: Si
     speed toward its destination, zero while it waits)."""
     vp = config.vehicle
     car_vel = car.speed * jnp.stack([jnp.cos(car.yaw), jnp.sin(car.yaw)])
-    ped_vel = ped_lib.velocity(peds)
-    ttc = ttc_lib.time_to_collision(car.pos, car.yaw, car_vel, vp.length_m, vp.width_m,
-                                    peds.pos, ped_vel, ped_lib.RADIUS_M)
-    driven_into = ttc_lib.car_drives_into(car.pos, car.yaw, car_vel, vp.length_m, peds.pos,
-                                          ped_vel, ttc)
+    ttc, driven_into = ttc_lib.front_conflicts(car.pos, car.yaw, car_vel, vp.length_m,
+                                               vp.width_m, peds.pos, ped_lib.velocity(peds),
+                                               ped_lib.RADIUS_M)
     return ttc_lib.near_miss(ttc, driven_into, peds.active, config.near_miss_ttc_s)
 
 

@@ -69,6 +69,34 @@ def _circle_entry(dx, dy, vx, vy, radius):
     return jnp.where(hit, jnp.maximum(t, 0.0), jnp.inf)
 
 
+def _relative_motion(car_pos, car_yaw, car_vel, ped_pos, ped_vel):
+    """(p, v) f[P, 2]: each walker's position (m) and velocity relative to the car (m/s) in the
+    car's frame (x ahead, y to the left)."""
+    p = to_local(ped_pos, car_pos, car_yaw)
+    v = to_local(ped_vel - car_vel, jnp.zeros(2, p.dtype), car_yaw)  # rotated into the frame
+    return p, v
+
+
+def _ttc_local(p, v, hl, hw, radius_m):
+    """f[P] s: :func:`time_to_collision` of relative positions and velocities `p`, `v` against
+    the box of half extents (hl, hw) metres."""
+    px, py, vx, vy = p[..., 0], p[..., 1], v[..., 0], v[..., 1]
+    ttc = jnp.minimum(_box_entry(px, py, vx, vy, hl + radius_m, hw),
+                      _box_entry(px, py, vx, vy, hl, hw + radius_m))
+    for cx, cy in ((hl, hw), (hl, -hw), (-hl, hw), (-hl, -hw)):  # the four rounded corners
+        ttc = jnp.minimum(ttc, _circle_entry(px - cx, py - cy, vx, vy, radius_m))
+    touching = box_disc_distance(p, hl, hw) <= radius_m
+    return jnp.where(touching, 0.0, ttc).astype(p.dtype)
+
+
+def _drives_into_local(p, v, ttc_s, car_vel, car_yaw, hl):
+    """bool[P]: :func:`car_drives_into` of relative positions and velocities `p`, `v`."""
+    finite = jnp.isfinite(ttc_s)
+    touch_x = p[..., 0] + jnp.where(finite, ttc_s, 0.0) * v[..., 0]
+    forward = jnp.sum(car_vel * jnp.stack([jnp.cos(car_yaw), jnp.sin(car_yaw)])) > 0.0
+    return finite & forward & (touch_x > hl)
+
+
 def time_to_collision(car_pos, car_yaw, car_vel, length_m, width_m, ped_pos, ped_vel, radius_m):
     """Seconds until each walker's disc first touches the car's box, both at constant velocity.
 
@@ -77,16 +105,8 @@ def time_to_collision(car_pos, car_yaw, car_vel, length_m, width_m, ped_pos, ped
     Returns f32[P] s: 0 for a walker touching the car now (distance to the box <= radius, the
     contact of :func:`crowdsim.pedestrians.body_gap`), inf for one that never will.
     """
-    p = to_local(ped_pos, car_pos, car_yaw)
-    v = to_local(ped_vel - car_vel, jnp.zeros(2, p.dtype), car_yaw)  # rotated into the frame
-    hl, hw = 0.5 * length_m, 0.5 * width_m
-    px, py, vx, vy = p[..., 0], p[..., 1], v[..., 0], v[..., 1]
-    ttc = jnp.minimum(_box_entry(px, py, vx, vy, hl + radius_m, hw),
-                      _box_entry(px, py, vx, vy, hl, hw + radius_m))
-    for cx, cy in ((hl, hw), (hl, -hw), (-hl, hw), (-hl, -hw)):  # the four rounded corners
-        ttc = jnp.minimum(ttc, _circle_entry(px - cx, py - cy, vx, vy, radius_m))
-    touching = box_disc_distance(p, hl, hw) <= radius_m
-    return jnp.where(touching, 0.0, ttc).astype(p.dtype)
+    p, v = _relative_motion(car_pos, car_yaw, car_vel, ped_pos, ped_vel)
+    return _ttc_local(p, v, 0.5 * length_m, 0.5 * width_m, radius_m)
 
 
 def car_drives_into(car_pos, car_yaw, car_vel, length_m, ped_pos, ped_vel, ttc_s):
@@ -97,12 +117,16 @@ def car_drives_into(car_pos, car_yaw, car_vel, length_m, ped_pos, ped_vel, ttc_s
 
     car_pos f32[2] m, car_yaw f32[] rad, car_vel f32[2] m/s, ped_pos/ped_vel f32[P, 2] m, m/s.
     """
-    p = to_local(ped_pos, car_pos, car_yaw)
-    v = to_local(ped_vel - car_vel, jnp.zeros(2, p.dtype), car_yaw)
-    finite = jnp.isfinite(ttc_s)
-    touch_x = p[..., 0] + jnp.where(finite, ttc_s, 0.0) * v[..., 0]
-    forward = jnp.sum(car_vel * jnp.stack([jnp.cos(car_yaw), jnp.sin(car_yaw)])) > 0.0
-    return finite & forward & (touch_x > 0.5 * length_m)
+    p, v = _relative_motion(car_pos, car_yaw, car_vel, ped_pos, ped_vel)
+    return _drives_into_local(p, v, ttc_s, car_vel, car_yaw, 0.5 * length_m)
+
+
+def front_conflicts(car_pos, car_yaw, car_vel, length_m, width_m, ped_pos, ped_vel, radius_m):
+    """(TTC f32[P] s, driven into bool[P]): :func:`time_to_collision` and
+    :func:`car_drives_into` in one pass (the walkers moved into the car's frame once)."""
+    p, v = _relative_motion(car_pos, car_yaw, car_vel, ped_pos, ped_vel)
+    ttc = _ttc_local(p, v, 0.5 * length_m, 0.5 * width_m, radius_m)
+    return ttc, _drives_into_local(p, v, ttc, car_vel, car_yaw, 0.5 * length_m)
 
 
 def near_miss(ttc_s, driven_into, active, threshold_s):

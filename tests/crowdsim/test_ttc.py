@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import crowdsim
 from crowdsim import numpy_baseline, rollout
 from crowdsim import pedestrians as ped_lib
-from crowdsim.ttc import car_drives_into, near_miss, time_to_collision
+from crowdsim.ttc import car_drives_into, front_conflicts, near_miss, time_to_collision
 from crowdsim.vehicle import Vehicle
 
 L, W, R = 4.5, 2.0, ped_lib.RADIUS_M  # the default car and a pedestrian's disc
@@ -122,7 +122,10 @@ def test_touching_is_zero_and_not_a_near_miss():
 @jax.jit
 def _driven_into(car_pos, car_yaw, car_vel, ped_pos, ped_vel):
     t = time_to_collision(car_pos, car_yaw, car_vel, L, W, ped_pos, ped_vel, R)
-    return t, car_drives_into(car_pos, car_yaw, car_vel, L, ped_pos, ped_vel, t)
+    hit = car_drives_into(car_pos, car_yaw, car_vel, L, ped_pos, ped_vel, t)
+    t1, hit1 = front_conflicts(car_pos, car_yaw, car_vel, L, W, ped_pos, ped_vel, R)
+    # the engine's one-pass form is the two functions, exactly (NaN-free: equal is equal)
+    return jnp.where(jnp.all(t1 == t) & jnp.all(hit1 == hit), t, jnp.nan), hit
 
 
 def driven_into(ped_pos, ped_vel, car_speed=0.0, car_yaw=0.0):
