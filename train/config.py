@@ -29,6 +29,12 @@ class TrainConfig:
 
     # Environment
     scenario: str = "intersection-3way"
+    # Mixed-world training (train.worlds): this fraction of the episodes are town traversals
+    # (a stretch of town_stretch_m metres of a path, at a day and time drawn uniformly from the
+    # experiment's traversals), the rest episodes of `scenario`; 0: `scenario` alone.
+    town_fraction: float = 0.0
+    town_stretch_m: float = 150.0
+    town_pool: int = 256  # distinct (traversal, stretch) worlds drawn for the run
     num_envs: int = 8  # vectorized envs stepped together
     # True: two more grid layers, each pedestrian's offset within its 0.5 m cell
     # (crowdsim.observation.ObsConfig.subcell; not the paper's 3-layer grid).
@@ -64,6 +70,11 @@ class TrainConfig:
     beta_start: float = 0.4  # annealed linearly to beta_end over the run
     beta_end: float = 1.0
     obs_dtype: str = "float16"  # storage dtype of the grids in the buffer
+    # What a stored transition keeps of an observation: "grid" (the grid itself) or "compact"
+    # (what at most compact_slots pedestrians write into it, train.compact; the grid is
+    # rebuilt inside the update).
+    replay_obs: str = "grid"
+    compact_slots: int = 64
     target_update_every: int = 2000  # updates between copies of the online network
     # Exploration: epsilon decays linearly from eps_start to eps_end over eps_decay_steps
     # (the paper decays it by 0.99 per episode, reaching 0.05 after ~300 of its 450 episodes,
@@ -81,8 +92,9 @@ class TrainConfig:
     guide_predict_s: float = 0.5
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). One decision
     # (one transition, one "env step" below) spans action_repeat frames of the 15 FPS
-    # simulator. reward: "progress" (train.shaping.ProgressReward) or "env" (the env's reward,
-    # crowdsim.reward's reading of the published chart).
+    # simulator. reward: "progress" (train.shaping.ProgressReward), "safe"
+    # (train.shaping.SafeReward: potential-based slow-down term, a collision priced above any
+    # episode's return) or "env" (the env's reward, crowdsim.reward's reading of the chart).
     action_repeat: int = 3
     reward: str = "progress"
     progress_per_m: float = 0.1  # "progress": reward per metre advanced along the path
@@ -90,6 +102,9 @@ class TrainConfig:
     finish_bonus: float = 5.0  # "progress": paid when the path is completed
     near_penalty_scale: float = 0.1  # "progress": multiplies r6 and r7 (proximity, per frame)
     collision_scale: float = 1.0  # "progress": multiplies r5 (collision)
+    # "safe": a collision costs this many times the best return any training episode can
+    # reach (train.shaping.best_return on the longest training path).
+    collision_margin: float = 2.0
     # Seeds
     seed: int = 0
     num_seeds: int = 3  # agents trained at once (vmap)
@@ -128,7 +143,8 @@ def validate(c: TrainConfig) -> None:
         ("optimizer", c.optimizer in ("rmsprop", "adam"), "'rmsprop' or 'adam'"),
         ("loss", c.loss in ("huber", "mse"), "'huber' or 'mse'"),
         ("obs_dtype", c.obs_dtype in ("float16", "float32"), "'float16' or 'float32'"),
-        ("reward", c.reward in ("progress", "env"), "'progress' or 'env'"),
+        ("replay_obs", c.replay_obs in ("grid", "compact"), "'grid' or 'compact'"),
+        ("reward", c.reward in ("progress", "safe", "env"), "'progress', 'safe' or 'env'"),
         ("obs_subcell", isinstance(c.obs_subcell, bool), "True or False"),
         ("obs_velocity", isinstance(c.obs_velocity, bool), "True or False"),
         ("obs_path", isinstance(c.obs_path, bool), "True or False"),
@@ -136,7 +152,8 @@ def validate(c: TrainConfig) -> None:
         ("prioritized", isinstance(c.prioritized, bool), "True or False"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
-                 "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat"):
+                 "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",
+                 "compact_slots", "town_pool"):
         checks.append((name, _positive_int(getattr(c, name)), "a positive integer"))
     for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed"):
         v = getattr(c, name)
@@ -166,6 +183,9 @@ def validate(c: TrainConfig) -> None:
         ("finish_bonus", finite(c.finish_bonus), "a finite number"),
         ("near_penalty_scale", finite(c.near_penalty_scale), "a finite number"),
         ("collision_scale", finite(c.collision_scale), "a finite number"),
+        ("town_fraction", finite(c.town_fraction) and 0 <= c.town_fraction <= 1, "in [0, 1]"),
+        ("town_stretch_m", finite(c.town_stretch_m) and c.town_stretch_m >= 20, ">= 20 m"),
+        ("collision_margin", finite(c.collision_margin) and c.collision_margin > 1, "> 1"),
     ]
     for name, ok, what in checks:
         if not ok:

@@ -199,14 +199,32 @@ def make_env(config: TrainConfig, env=None, env_params=None):
         env_params = default if env_params is None else env_params
     elif env_params is None:
         env_params = env.default_params
-    if config.reward == "progress" or config.action_repeat > 1:
+    if config.reward != "env" or config.action_repeat > 1:
         from train.shaping import ProgressReward, TrainingEnv
 
         env = TrainingEnv(env, config.action_repeat, config.reward,
                           ProgressReward(config.progress_per_m, config.time_cost,
                                          config.finish_bonus, config.near_penalty_scale,
-                                         config.collision_scale))
+                                         config.collision_scale),
+                          safe_reward_of(config, env_params))
     return env, env_params
+
+
+def safe_reward_of(config: TrainConfig, env_params):
+    """The :class:`train.shaping.SafeReward` of `config` on `env_params` (one scenario, or
+    several stacked): a collision costs ``config.collision_margin`` x the best return of an
+    episode on the longest of their paths."""
+    import numpy as np
+
+    from train.shaping import SafeReward, best_return
+
+    sr = SafeReward(progress_per_m=config.progress_per_m, time_cost=config.time_cost,
+                    goal_bonus=config.finish_bonus, near_scale=config.near_penalty_scale)
+    longest = float(np.max(np.asarray(env_params.scene.route.length_m)))
+    # The reward parameters of stacked scenarios are one set (their first).
+    rp = jax.tree.map(lambda x: float(np.asarray(x).reshape(-1)[0]), env_params.reward)
+    best = best_return(sr, longest, env_params.sim.vehicle.max_speed, rp)
+    return sr.replace(collision_cost=config.collision_margin * best)
 
 
 def make_guide(config: TrainConfig):
