@@ -79,11 +79,12 @@ def carriageway_corners(roads) -> list[np.ndarray]:
 def draw_roads(town: Town, ax, kerb_lw: float = 2.0, centre_lw: float = 1.0):
     """Draw the town's carriageways as the walker model has them, on `ax`.
 
-    Each road is the filled rectangle of :func:`crowdsim.rollout.town_roads` (two lanes of
-    ``town.lane_width_m``), its kerbs are the edges of the union of those rectangles (each
-    outline is drawn under every fill, so only the part outside the surface shows and overlapping
-    rectangles read as one junction), and a dashed centre line separates the lanes, cut where it
-    crosses another carriageway (:func:`crowdsim.pedestrians.on_carriageway`).
+    Each rectangle of :func:`crowdsim.rollout.town_roads` is filled: a road (two lanes of
+    ``town.lane_width_m``) or a fillet of a turn (where the car's body sweeps past the road's
+    kerbs). The kerbs are the edges of the union of those rectangles (each outline is drawn
+    under every fill, so only the part outside the surface shows and overlapping rectangles read
+    as one junction), and a dashed centre line separates each road's lanes, cut where it crosses
+    another carriageway (:func:`crowdsim.pedestrians.on_carriageway`).
     """
     roads = rollout.town_roads(town)
     corners = carriageway_corners(roads)

@@ -37,7 +37,15 @@ from crowdsim.demand import DAYS, TIMES, Demand, day_index, load_demand, time_in
 from crowdsim.driver import Driver, DriverInput, RuleDriverParams, make_rule_based_driver
 from crowdsim.geometry import point_polyline_distance
 from crowdsim.town import Town, TownError
-from crowdsim.world import DEMAND, Scene, roads_by_group, segment_road, spawn
+from crowdsim.world import (
+    DEMAND,
+    Scene,
+    TurnSweep,
+    roads_by_group,
+    route_fillets,
+    segment_road,
+    spawn,
+)
 
 
 @dataclass(frozen=True)
@@ -215,9 +223,37 @@ def build_world(town: Town, demand: Demand, config: SimConfig) -> World:
     )
 
 
+# How far past the kerbs the car's body goes in the town's right-angle turns (metres, no
+# margin; see crowdsim.world.TurnSweep): the most of the sizing run of
+# tests/crowdsim/test_carriageway.py (`python -m tests.crowdsim.test_carriageway`) along paths
+# A, B and C: steady speeds 0.25-15 m/s every 0.25 m/s, 32 random speed schedules, each throttle
+# action held, the rule driver. The paths' corners are sharp: the body cuts a right turn's
+# inner corner up to 2.43 m deep along the bisector (at top speed), and after a left turn
+# swings out past the exit's kerb by up to 1.16 m at a creep (short look-ahead) and 0.75 m at
+# speed, up to 26 m past the corner.
+TOWN_TURN_SWEEP = TurnSweep(
+    right_cut_m=2.43, right_kerb_out_m=0.80, right_kerb_along_m=4.14,
+    left_runout=((0.84, 6.39, 1.16), (0.84, 25.91, 0.75)),
+)
+
+
 def town_roads(town: Town) -> np.ndarray:
-    """f32[R, 6]: the carriageway of every road of the town (two lanes of town.lane_width_m)."""
+    """f32[R, 6]: the town's carriageway, the walkers' and the renderer's: first the rectangle
+    of every road (two lanes of town.lane_width_m, in town.roads order), then the fillets of
+    the paths' turns (:func:`crowdsim.world.route_fillets` of :data:`TOWN_TURN_SWEEP`, plus
+    ``FILLET_MARGIN_M`` = 0.15 m), so that the car's body is on it wherever it drives.
+
+    The sidewalks run 1-3 m past the kerbs. A left turn's long run-out (0.90 m wide) and the
+    kerb strips of a right turn's cut (0.95 m) stay off them. The short wide run-out (1.31 m,
+    for 5.9 m) lies 0.31 m on the sidewalk, and the cut across a right turn's inner corner
+    (2.58 m deep along the bisector; the square where the two sidewalks meet begins 1.41 m deep)
+    covers a 1.65 m x 1.65 m triangle of that square: the car drives there at speed. The point
+    where the sidewalks' centre lines meet (a mall's spawn point at one corner) stays 0.25 m
+    clear of the cut.
+    """
     rows = [segment_road(a, b, town.lane_width_m) for a, b in town.roads]
+    rows += list(route_fillets([p.waypoints for p in town.paths], town.lane_width_m,
+                               TOWN_TURN_SWEEP))
     return np.stack(rows) if rows else np.zeros((0, 6), np.float32)
 
 

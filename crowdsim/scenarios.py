@@ -49,10 +49,12 @@ from crowdsim.town import Town, TownError, load_town
 from crowdsim.world import (
     UNIFORM,
     Scene,
+    TurnSweep,
     common_sizes,
     pad_scene,
     rectangle_road,
     roads_by_group,
+    route_fillets,
 )
 
 SCENARIOS = ("intersection-3way", "intersection-4way", "town")
@@ -65,6 +67,9 @@ WAVE_PERIOD_S = 10.0  # ... every this many seconds
 LANE_M = 3.5
 SIDEWALK_M = 2.5
 APPROACH_M = 50.0  # ego start south of, and end west of, the intersection centre
+# Each arm's carriageway reaches this far from the centre: past the ego's start and goal by a
+# lane width (as a town road reaches past its end), so that the car is on it all the way.
+ARM_M = APPROACH_M + LANE_M
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,7 +78,9 @@ class Layout:
 
     name: str
     area: tuple[float, float, float, float]  # the pedestrian area
-    roads: tuple[tuple[float, float, float, float], ...]  # carriageways
+    # carriageways: the roads, whose arms reach ARM_M from the centre (layout_roads adds the
+    # fillets of the ego's turn)
+    roads: tuple[tuple[float, float, float, float], ...]
     sidewalks: tuple[tuple[float, float, float, float], ...]
     crosswalks: tuple[tuple[float, float, float, float], ...]
     # (name, spawn points f64[Ks, 2], exit points f64[Ke, 2]): a pedestrian of an area appears
@@ -186,7 +193,7 @@ def layout_3way() -> Layout:
     return Layout(
         name="intersection-3way",
         area=(-h, h, -h, h),
-        roads=((-h, h, -e, e), (-e, e, -h, -e)),
+        roads=((-ARM_M, ARM_M, -e, e), (-e, e, -ARM_M, -e)),
         sidewalks=((-h, h, e, e + s), (-h, -e, -e - s, -e), (-e - s, -e, -h, -e),
                    (e, h, -e - s, -e), (e, e + s, -h, -e)),
         crosswalks=((-9.0, -6.0, -e, e), (6.0, 9.0, -e, e), (-e, e, -9.0, -6.0)),
@@ -225,7 +232,7 @@ def layout_4way() -> Layout:
     return Layout(
         name="intersection-4way",
         area=(-hx, hx, -hy, hy),
-        roads=((-hx, hx, -e, e), (-e, e, -hy, hy)),
+        roads=((-ARM_M, ARM_M, -e, e), (-e, e, -ARM_M, ARM_M)),
         sidewalks=corners,
         crosswalks=((-9.5, -6.5, -e, e), (6.5, 9.5, -e, e), (-e, e, -7.5, -4.5),
                     (-e, e, 4.5, 7.5)),
@@ -247,9 +254,20 @@ def _i32(x) -> jax.Array:
     return device_array(x, np.int32)
 
 
+# How far past the kerbs the car's body goes in the intersections' left turn (metres; see
+# crowdsim.world.TurnSweep), measured as TOWN_TURN_SWEEP is: the turn is an arc, so the body
+# only swings out, by up to 0.45 m, past the exit's kerb 7.5-25 m past the corner.
+LAYOUT_TURN_SWEEP = TurnSweep(left_runout=((7.52, 25.01, 0.45),))
+
+
 def layout_roads(layout: Layout) -> np.ndarray:
-    """f32[R, 6]: the carriageways of an intersection layout (its road rectangles)."""
-    return np.stack([rectangle_road(*r) for r in layout.roads])
+    """f32[R, 6]: the carriageways of an intersection layout: its road rectangles, then the
+    fillets of the ego's turn (:func:`crowdsim.world.route_fillets` of
+    :data:`LAYOUT_TURN_SWEEP`, plus 0.15 m): the strip along the exit's kerb, 0.60 m onto the
+    north sidewalk of the west arm, short of its spawn points 1.25 m from the kerb."""
+    rows = [rectangle_road(*r) for r in layout.roads]
+    rows += list(route_fillets([layout.waypoints], LANE_M, LAYOUT_TURN_SWEEP))
+    return np.stack(rows)
 
 
 def intersection_params(

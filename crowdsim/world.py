@@ -23,6 +23,8 @@ engine's run are the same run.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -70,14 +72,155 @@ def rectangle_road(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
                      0.5 * (x1 - x0), 0.5 * (y1 - y0)], np.float32)
 
 
+def _row(centre, direction, half_length: float, half_width: float) -> np.ndarray:
+    """The carriageway row f32[6] of a rectangle: `centre` f[2] (metres), long axis along the
+    unit vector `direction` f[2], half extents along and across it (metres)."""
+    return np.array([centre[0], centre[1], direction[0], direction[1], half_length, half_width],
+                    np.float32)
+
+
 def segment_road(a, b, half_width: float) -> np.ndarray:
     """The carriageway row f32[6] of a road along the centre-line segment a -> b, `half_width`
     each side, extended by `half_width` past both ends so that junctions are covered."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     length = float(np.linalg.norm(b - a))
     u = (b - a) / max(length, 1e-9)
-    c = 0.5 * (a + b)
-    return np.array([c[0], c[1], u[0], u[1], 0.5 * length + half_width, half_width], np.float32)
+    return _row(0.5 * (a + b), u, 0.5 * length + half_width, half_width)
+
+
+# Turn fillets: the carriageway a car's body sweeps past the kerbs in a turn.
+#
+# Pure pursuit (crowdsim.vehicle) does not follow a turn of its route exactly: it cuts the inner
+# corner, by more the faster it goes (its look-ahead grows with speed), and swings out past the
+# lane after it. Where the body goes, a walker must see carriageway, or it stands there as if on
+# the sidewalk and never stops to check. A fillet is a rectangle of carriageway added there,
+# sized by a TurnSweep: how far past the kerbs the body went in drives along the world's routes
+# from a creep to top speed, plus FILLET_MARGIN_M all round.
+
+FILLET_MARGIN_M = 0.15  # added to every measured sweep (metres)
+SHARP_TURN_RAD = np.deg2rad(30.0)  # a route turn this sharp or sharper gets fillets
+
+
+@dataclass(frozen=True)
+class TurnSweep:
+    """How far the car's body goes past the kerbs of a right-angle turn from the centre of the
+    right-hand lane of one road into the right-hand lane of the other (traffic keeps right;
+    metres, without margin; zeros: nowhere).
+
+    Right turn (towards the lane's own kerb): the body cuts the inner kerb corner. Past each of
+    the two kerbs it reaches at most ``right_cut_m`` from the corner along the bisector, except
+    within ``right_kerb_out_m`` of the kerb, where it reaches ``right_kerb_along_m`` along it
+    (the ends of the cut, where the body's edge meets the kerb at a shallow angle).
+
+    Left turn (across the opposite lane): the body swings out past the outer (right) kerb of
+    the road it turns into: each ``(from_m, to_m, out_m)`` of ``left_runout`` is a stretch from
+    ``from_m`` to ``to_m`` past the turn's corner (where the two lane centre lines meet) along
+    which it goes up to ``out_m`` past that kerb.
+    """
+
+    right_cut_m: float = 0.0
+    right_kerb_out_m: float = 0.0
+    right_kerb_along_m: float = 0.0
+    left_runout: tuple[tuple[float, float, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class Turn:
+    """A turn of a route: where its straight legs' lines meet (`corner` f64[2], metres), the
+    unit headings before (`entry`) and after (`exit`) it, and whether it turns right."""
+
+    corner: np.ndarray
+    entry: np.ndarray
+    exit: np.ndarray
+    right: bool
+
+
+def _right_of(u: np.ndarray) -> np.ndarray:
+    """The unit normal to the right of heading u f[2]."""
+    return np.array([u[1], -u[0]])
+
+
+def _meet(p, u, q, v) -> np.ndarray:
+    """f64[2]: where the lines p + s u and q + t v cross (not parallel)."""
+    s = np.linalg.solve(np.stack([u, -v], axis=1), np.asarray(q) - np.asarray(p))[0]
+    return np.asarray(p) + s * np.asarray(u)
+
+
+def route_turns(waypoints, join_m: float) -> list[Turn]:
+    """The sharp turns (SHARP_TURN_RAD or more) of a waypoint polyline f[N, 2] (metres).
+
+    Consecutive vertices that turn the same way, joined by segments shorter than `join_m`, are
+    one turn (a sampled arc); a sharp corner is one vertex. Its corner is where the lines of
+    the straight segments before and after it meet.
+    """
+    wp = np.asarray(waypoints, np.float64)
+    seg = np.diff(wp, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    keep = length > 1e-9
+    wp, seg, length = wp[np.concatenate([[True], keep])], seg[keep], length[keep]
+    u = seg / length[:, None]
+    cross = u[:-1, 0] * u[1:, 1] - u[:-1, 1] * u[1:, 0]
+    bend = np.arctan2(cross, np.sum(u[:-1] * u[1:], axis=1))  # rad, at vertex wp[1:-1]
+    side = np.where(np.abs(bend) > 1e-6, np.sign(bend), 0.0)
+    turns, i = [], 0
+    while i < len(bend):
+        j = i  # vertices i..j (of wp[1:-1]) make one turn
+        while side[i] and j + 1 < len(bend) and side[j + 1] == side[i] and length[j + 1] < join_m:
+            j += 1
+        if abs(bend[i: j + 1].sum()) >= SHARP_TURN_RAD:
+            a, b = u[i], u[j + 1]
+            turns.append(Turn(_meet(wp[i + 1], a, wp[j + 1], b), a, b, bool(side[i] < 0)))
+        i = j + 1
+    return turns
+
+
+def _kerb_strip(start, along, out, s0: float, s1: float, width: float) -> np.ndarray:
+    """The row f32[6] of the strip from `s0` to `s1` metres along the unit vector `along` from
+    point `start` (on a kerb), reaching `width` metres from it along the unit vector `out`."""
+    centre = np.asarray(start) + 0.5 * (s0 + s1) * along + 0.5 * width * out
+    return _row(centre, along, 0.5 * (s1 - s0), 0.5 * width)
+
+
+def _corner_cut(kerb_corner, entry, exit_, depth: float) -> np.ndarray:
+    """The row f32[6] of the rectangle that holds the wedge beyond the inner kerb corner of a
+    right turn (between the entry road's kerb, back along -`entry`, and the exit road's, along
+    `exit_`) up to `depth` metres from the corner along its bisector. Its other half lies on
+    the two roads."""
+    w = (exit_ - entry) / np.linalg.norm(exit_ - entry)  # the bisector, away from the roads
+    half_angle = 0.5 * np.arccos(np.clip(np.dot(-entry, exit_), -1.0, 1.0))
+    return _row(np.asarray(kerb_corner) + 0.5 * depth * w, np.array([w[1], -w[0]]),
+                depth * np.tan(half_angle), 0.5 * depth)
+
+
+def turn_fillets(turn: Turn, lane_width: float, sweep: TurnSweep,
+                 margin: float = FILLET_MARGIN_M) -> list[np.ndarray]:
+    """The fillet rows f32[6] of one turn of a route along lane centres (`lane_width` metres
+    lanes: the lane's own kerb is half a lane to its right): the `sweep` plus `margin`."""
+    k, m = 0.5 * lane_width, margin
+    a, b, p = turn.entry, turn.exit, turn.corner
+    ra, rb = _right_of(a), _right_of(b)
+    rows = []
+    if turn.right and sweep.right_cut_m > 0.0:
+        corner = _meet(p + k * ra, a, p + k * rb, b)
+        rows.append(_corner_cut(corner, a, b, sweep.right_cut_m + m))
+        out, along = sweep.right_kerb_out_m + m, sweep.right_kerb_along_m + m
+        rows.append(_kerb_strip(corner, b, rb, 0.0, along, out))  # the exit road's kerb
+        rows.append(_kerb_strip(corner, -a, ra, 0.0, along, out))  # the entry road's kerb
+    if not turn.right:
+        for s0, s1, out in sweep.left_runout:
+            rows.append(_kerb_strip(p + k * rb, b, rb, s0 - m, s1 + m, out + m))
+    return rows
+
+
+def route_fillets(routes, lane_width: float, sweep: TurnSweep) -> np.ndarray:
+    """f32[F, 6]: the fillets (:func:`turn_fillets`) of every sharp turn of the waypoint
+    polylines `routes` (each f[N, 2], lane centres), a fillet that two routes share once."""
+    rows = {}
+    for wp in routes:
+        for turn in route_turns(wp, lane_width):
+            for row in turn_fillets(turn, lane_width, sweep):
+                rows.setdefault(tuple(np.round(row, 3)), row)
+    return np.stack(list(rows.values())) if rows else np.zeros((0, 6), np.float32)
 
 
 def _road_reaches_box(road: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:

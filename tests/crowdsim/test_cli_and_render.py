@@ -69,14 +69,18 @@ def test_render_replay_frame_draws_the_models_extents(tmp_path, render_short_run
     view.show(f)
     patches = view.map_ax.patches
     lanes = [p for p in patches if p.get_gid() == "carriageway"]
-    rows = town_roads(town)
-    assert len(lanes) == len(town.roads) == len(rows)
+    rows = town_roads(town)  # the roads, then the fillets of the paths' turns
+    assert len(lanes) == len(rows) > len(town.roads)
     for poly, (a, b), row in zip(lanes, town.roads, rows):
         length, width, _, xy = _edges(poly)
         assert width / 2 == pytest.approx(town.lane_width_m, abs=1e-4)  # two lanes
         assert width / 2 == pytest.approx(row[5], abs=1e-4)  # the walkers' rectangle
         assert length == pytest.approx(np.linalg.norm(b - a) + 2 * town.lane_width_m, abs=1e-3)
         assert xy.mean(axis=0) == pytest.approx((a + b) / 2, abs=1e-3)
+    for poly, row in zip(lanes[len(town.roads):], rows[len(town.roads):]):  # the fillets
+        length, width, _, xy = _edges(poly)
+        assert sorted([length, width]) == pytest.approx(sorted(2 * row[4:6]), abs=1e-4)
+        assert xy.mean(axis=0) == pytest.approx(row[0:2], abs=1e-3)
     assert len([p for p in patches if p.get_gid() == "kerb"]) == len(rows)
     (car,) = [p for p in patches if p.get_gid() == "car"]
     length, width, axis, xy = _edges(car)
