@@ -14,17 +14,25 @@ Not a test.
     (a)'s gain comes from vectorising the envs and how much from leaving Python.
 (d) Sum tree: batched add (``num_envs`` items into the buffer) and stratified sample of a batch
     + priority update, each in a jitted scan.
+(e) Replay observations: (a) again with ``replay_obs="compact"`` (train.compact: the replay
+    keeps what the pedestrians write, the grid is rebuilt in the update), beside the grid
+    mode, and the replay's bytes per transition of both (and the capacity that fits 2 GiB).
+(f) Roofline: the FLOPs of one update (XLA's cost analysis of the compiled update), the
+    update alone timed in a loop, and the rate of a 1024 x 1024 float32 matmul measured in
+    the same run: the updates/s this CPU would reach at its matmul rate, against those of the
+    update alone and in the trainer.
 
 "env steps" are decisions (transitions); with ``--action-repeat k`` each is k simulator frames.
 
 Run: .venv/bin/python benchmarks/bench_train.py [--network small] [--num-envs 8]
-     [--action-repeat 3] [--iterations 250] [--plain-steps 600] [--out F]
+     [--action-repeat 3] [--iterations 250] [--plain-steps 600] [--updates 200] [--out F]
 Target: the jitted trainer >= 10x the plain loop (b) in env steps/s and updates/s.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -38,6 +46,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from crowdsim.atomic import write_text  # noqa: E402
+from crowdsim.observation import ObsConfig  # noqa: E402
 from crowdsim.paths import check_or_exit, output_file
 from train.config import TrainConfig  # noqa: E402
 from train.dqn import (  # noqa: E402
@@ -48,10 +57,13 @@ from train.dqn import (  # noqa: E402
     make_guide,
     make_train,
 )
-from train.replay import PrioritizedReplay  # noqa: E402
+from train.replay import PrioritizedReplay, item_bytes, max_capacity  # noqa: E402
+
+GIB = 2**30
 
 
-def bench_jitted(cfg: TrainConfig) -> dict:
+def bench_jitted(cfg: TrainConfig):
+    """(figures, trainer, state after the timed chunk) of the jitted trainer (a)."""
     tr = make_train(cfg)
     chunk = jax.jit(tr.run_chunk, donate_argnums=0)
     state = jax.jit(tr.init)(jax.random.key(0))
@@ -68,7 +80,61 @@ def bench_jitted(cfg: TrainConfig) -> dict:
     return {"seconds": dt, "compile_and_first_s": first, "iterations": n_it,
             "env_steps": n_it * cfg.num_envs, "updates": int(state.learner.updates) - u0,
             "env_steps_per_s": n_it * cfg.num_envs / dt,
-            "updates_per_s": (int(state.learner.updates) - u0) / dt}
+            "updates_per_s": (int(state.learner.updates) - u0) / dt}, tr, state
+
+
+def replay_footprint(tr, budget_bytes: int = 2 * GIB) -> dict:
+    """Bytes per stored transition of the trainer's replay (its storage, from the shapes of
+    its init) and the capacity whose storage and sum tree fit in `budget_bytes`."""
+    storage = jax.eval_shape(tr.init, jax.random.key(0)).replay.storage
+    one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), storage)
+    per = item_bytes(one)
+    return {"bytes_per_transition": per, "obs_bytes": item_bytes(one.obs),
+            "budget_bytes": budget_bytes, "max_capacity": max_capacity(per, budget_bytes)}
+
+
+def matmul_rate(n: int = 1024, reps: int = 20) -> float:
+    """FLOP/s of a jitted n x n float32 matmul on this machine (2 n^3 per product)."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x, y: x @ y)
+    jax.block_until_ready(f(a, a))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        jax.block_until_ready(f(a, a))
+    return 2 * n**3 * reps / (time.perf_counter() - t0)
+
+
+def bench_update(tr, state, n: int, rounds: int = 3) -> dict:
+    """The update alone (f): its FLOPs from XLA's cost analysis, and the best of `rounds`
+    rounds of `n` calls timed (the first calls in a process run several times slower)."""
+    upd = jax.jit(tr.update, donate_argnums=(0, 1))
+    beta = jnp.float32(0.5)
+    compiled = upd.lower(state.learner, state.replay, jax.random.key(0), beta).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    learner, replay = state.learner, state.replay
+    best = float("inf")
+    for r in range(rounds):
+        keys = jax.random.split(jax.random.key(r), n)
+        t0 = time.perf_counter()
+        for k in keys:
+            learner, replay, _ = compiled(learner, replay, k, beta)
+        jax.block_until_ready(learner)
+        best = min(best, time.perf_counter() - t0)
+    return {"flops_per_update": flops, "updates": n, "seconds": best, "updates_per_s": n / best}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what platform says."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _guide_of(cfg: TrainConfig):
@@ -215,6 +281,7 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=250,
                     help="timed iterations of the jitted trainer and of loop (c)")
     ap.add_argument("--plain-steps", type=int, default=600, help="timed env steps of loop (b)")
+    ap.add_argument("--updates", type=int, default=200, help="timed calls of the update (f)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_train.json"))
     args = ap.parse_args()
     check_or_exit(output_file, "--out", args.out)  # before any measurement
@@ -225,15 +292,25 @@ def main() -> None:
     if cfg.iterations_per_chunk * cfg.num_envs < cfg.learning_starts:
         raise SystemExit("--iterations: too few to pass learning_starts in the first chunk")
     machine = {"python": platform.python_version(), "jax": jax.__version__,
-               "backend": jax.default_backend(), "cpu": platform.processor() or platform.machine(),
+               "backend": jax.default_backend(), "cpu": cpu_model(),
                "cpu_count": os.cpu_count(), "load_average_1_5_15": list(os.getloadavg())}
     sizes = {"network": cfg.network, "num_envs": cfg.num_envs,
              "action_repeat": cfg.action_repeat, "batch_size": cfg.batch_size,
              "buffer_size": cfg.buffer_size, "updates_per_iteration": cfg.updates_per_iteration,
-             "reward": cfg.reward, "scenario": cfg.scenario}
+             "reward": cfg.reward, "scenario": cfg.scenario, "obs_dtype": cfg.obs_dtype,
+             "grid_layers": ObsConfig(subcell=cfg.obs_subcell, velocity=cfg.obs_velocity,
+                                      path=cfg.obs_path).n_layers,
+             "compact_slots": cfg.compact_slots}
     print(f"machine: {machine}")
     print(f"sizes: {sizes}")
-    jitted = bench_jitted(cfg)
+    jitted, tr_grid, state_grid = bench_jitted(cfg)
+    cfg_compact = dataclasses.replace(cfg, replay_obs="compact")
+    compact, tr_compact, state_compact = bench_jitted(cfg_compact)
+    footprint = {"grid": replay_footprint(tr_grid), "compact": replay_footprint(tr_compact)}
+    rate = matmul_rate()
+    updates = {"grid": bench_update(tr_grid, state_grid, args.updates),
+               "compact": bench_update(tr_compact, state_compact, args.updates)}
+    del state_grid, state_compact  # (donated to the update loops)
     plain = bench_plain_single(cfg, args.plain_steps)
     vec = bench_plain_vectorised(cfg, n)
     tree = bench_tree(cfg.buffer_size, cfg.num_envs, cfg.batch_size)
@@ -251,6 +328,22 @@ def main() -> None:
     print(row("(b) plain loop, 1 env, update every "
               f"{cfg.num_envs // cfg.updates_per_iteration} steps", plain))
     print(row(f"(c) plain loop, {cfg.num_envs} vmapped envs (reference)", vec))
+    print(row(f"(e) jitted trainer, compact replay (K <= {cfg.compact_slots})", compact))
+    ratio_compact = {k: compact[k] / jitted[k] for k in keys}
+    print(f"ratio (e)/(a), compact/grid: {ratio_compact['env_steps_per_s']:.2f}x env steps/s, "
+          f"{ratio_compact['updates_per_s']:.2f}x updates/s")
+    for mode, fp in footprint.items():
+        print(f"replay {mode:8s}: {fp['bytes_per_transition']:6d} B per transition "
+              f"({fp['obs_bytes']} B per observation, two stored), "
+              f"{fp['max_capacity']:,} transitions fit in {fp['budget_bytes'] / GIB:.0f} GiB")
+    print(f"matmul 1024 x 1024 float32: {rate / 1e9:.1f} GFLOP/s")
+    for mode, u in updates.items():
+        bound = rate / u["flops_per_update"]
+        in_trainer = (compact if mode == "compact" else jitted)["updates_per_s"]
+        print(f"roofline {mode:8s}: {u['flops_per_update'] / 1e6:.1f} MFLOP per update (batch "
+              f"{cfg.batch_size}) -> {bound:.0f} updates/s at the matmul rate; update alone "
+              f"{u['updates_per_s']:.0f}/s ({100 * u['updates_per_s'] / bound:.0f}% of it), "
+              f"in the trainer {in_trainer:.0f}/s")
     print(f"ratio (a)/(b): {ratio['env_steps_per_s']:.1f}x env steps/s, "
           f"{ratio['updates_per_s']:.1f}x updates/s (target >= 10x); "
           f"(a)/(c): {ratio_vec['env_steps_per_s']:.1f}x, {ratio_vec['updates_per_s']:.1f}x")
@@ -260,7 +353,10 @@ def main() -> None:
     write_text(args.out, json.dumps({"machine": machine, "sizes": sizes, "jitted": jitted,
                                      "plain_single_env": plain, "plain_vectorised": vec,
                                      "ratio_vs_plain": ratio, "ratio_vs_vectorised": ratio_vec,
-                                     "sum_tree": tree}, indent=2) + "\n")
+                                     "sum_tree": tree, "jitted_compact": compact,
+                                     "ratio_compact_vs_grid": ratio_compact,
+                                     "replay": footprint, "matmul_flops_per_s": rate,
+                                     "update_alone": updates}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

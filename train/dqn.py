@@ -37,7 +37,9 @@ from train.replay import PrioritizedReplay, ReplayState
 class Transition:
     """One env transition as stored (grids possibly float16)."""
 
-    obs: Any  # observation pytree, e.g. Observation(grid f16[3, 40, 30], speed f32[])
+    # observation pytree, e.g. Observation(grid f16[3, 40, 30], speed f32[]), or with
+    # replay_obs "compact" a train.compact.CompactObservation (values f16[Lp, K])
+    obs: Any
     action: jax.Array  # i32[]
     reward: jax.Array  # f32[]
     next_obs: Any  # observation after the step (the terminal one if the episode ended)
@@ -77,11 +79,16 @@ class ChunkMetrics:
     return_sum: jax.Array  # f32[]: sum of their returns
     successes: jax.Array  # i32[]: of them, with info["success"] (where the env reports it)
     collisions: jax.Array  # i32[]: of them, with info["collision"]
+    town_episodes: jax.Array  # i32[]: of them, in a town world (mixed-world training)
+    town_collisions: jax.Array  # i32[]: of those, with info["collision"]
     loss_sum: jax.Array  # f32[]: sum of the update losses in the chunk
     q_sum: jax.Array  # f32[]: sum of the batch-mean Q(s, a) of the updates
     n_updates: jax.Array  # i32[]: updates in the chunk
     epsilon: jax.Array  # f32[]: at the end of the chunk
     beta: jax.Array  # f32[]: at the end of the chunk
+    # i32[]: transitions stored in the chunk whose observation or next observation dropped
+    # pedestrians (more than compact_slots wrote cells; replay_obs "compact" only, else 0)
+    overflowed: jax.Array
 
 
 def double_dqn_targets(q_next_online, q_next_target, reward, terminated, gamma, double=True):
@@ -126,7 +133,12 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 
 def _store(obs, dtype):
-    """The observation with its float grids cast to the storage dtype."""
+    """The observation with its float grids (a compact one: its values) cast to the storage
+    dtype."""
+    from train.compact import CompactObservation, stored
+
+    if isinstance(obs, CompactObservation):
+        return stored(obs, dtype)
     return jax.tree.map(
         lambda x: x.astype(dtype) if (x.ndim >= 3 and jnp.issubdtype(x.dtype, jnp.floating))
         else x,
@@ -145,13 +157,17 @@ class Trainer(NamedTuple):
     act: Callable  # (params, obs[B], key, epsilon) -> i32[B]
     network: Any  # the flax module
     replay: PrioritizedReplay
+    # obs (any leading axes) -> the grid Observation the network sees (identity with
+    # replay_obs "grid"; train.compact.grid_of with "compact")
+    to_grid: Callable = lambda obs: obs
 
 
-def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedReplay):
+def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedReplay,
+                to_grid: Callable = lambda obs: obs):
     """One prioritized Double DQN update on a sampled batch, and the target sync it calls for.
 
     ``update(learner, replay_state, key, beta) -> (learner, replay_state, (loss f32[],
-    q f32[]))``.
+    q f32[]))``. `to_grid` turns stored observations (batched) into what the network takes.
     """
 
     def loss_fn(params, target_params, batch, weights):
@@ -166,9 +182,11 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
 
     def update(learner: Learner, rstate: ReplayState, key, beta):
         sample = replay.sample(rstate, key, config.batch_size, beta)
+        batch = sample.items.replace(obs=to_grid(sample.items.obs),
+                                     next_obs=to_grid(sample.items.next_obs))
         weights = sample.weights if config.prioritized else jnp.ones_like(sample.weights)
         (loss, (td, q_mean)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            learner.params, learner.target_params, sample.items, weights)
+            learner.params, learner.target_params, batch, weights)
         upd, opt_state = optimizer.update(grads, learner.opt_state, learner.params)
         params = optax.apply_updates(learner.params, upd)
         if config.prioritized:
@@ -188,7 +206,9 @@ def make_env(config: TrainConfig, env=None, env_params=None):
     its grid with the sub-cell, velocity and path layers of ``config.obs_subcell``,
     ``config.obs_velocity`` and ``config.obs_path``) with the training-side reward and
     decision interval of `config` (:class:`train.shaping.TrainingEnv`; the env as it is for
-    the env's reward at one frame per decision)."""
+    the env's reward at one frame per decision). With ``config.town_fraction > 0`` the env is
+    a :class:`train.worlds.MixedWorldEnv` and its params a :class:`train.worlds.WorldPool` of
+    `env_params` and town stretches."""
     if env is None:
         import crowdsim
         from crowdsim.observation import ObsConfig
@@ -199,14 +219,25 @@ def make_env(config: TrainConfig, env=None, env_params=None):
         env_params = default if env_params is None else env_params
     elif env_params is None:
         env_params = env.default_params
-    if config.reward != "env" or config.action_repeat > 1:
+    mixed = config.town_fraction > 0
+    if mixed:
+        from train.worlds import world_pool
+
+        env_params = world_pool(env_params, town_fraction=config.town_fraction,
+                                n_town=config.town_pool, stretch_m=config.town_stretch_m,
+                                seed=config.seed)
+    if config.reward != "env" or config.action_repeat > 1 or mixed:
         from train.shaping import ProgressReward, TrainingEnv
 
         env = TrainingEnv(env, config.action_repeat, config.reward,
                           ProgressReward(config.progress_per_m, config.time_cost,
                                          config.finish_bonus, config.near_penalty_scale,
                                          config.collision_scale),
-                          safe_reward_of(config, env_params))
+                          safe_reward_of(config, env_params) if config.reward == "safe" else None)
+    if mixed:
+        from train.worlds import MixedWorldEnv
+
+        env = MixedWorldEnv(env)
     return env, env_params
 
 
@@ -227,12 +258,14 @@ def safe_reward_of(config: TrainConfig, env_params):
     return sr.replace(collision_cost=config.collision_margin * best)
 
 
-def make_guide(config: TrainConfig):
+def make_guide(config: TrainConfig, env=None):
     """``guide(env_state, env_params) -> i32[]``: the creeping guide's action (:mod:`train.guide`)
-    in one env state."""
+    in one env state (of `env`: in a mixed-world env, in the world of the state's episode)."""
     from train.guide import GuideParams, env_guide
 
     g_params = GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s)
+    if hasattr(env, "world_params"):
+        return lambda st, p: env_guide(st.inner, env.world_params(st, p), g_params)
     return lambda st, p: env_guide(st, p, g_params)
 
 
@@ -240,9 +273,12 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     """The jitted-able trainer of `config` on `env` (default: ``crowdsim.make(config.scenario)``).
 
     `env` follows gymnax 1.0 (``reset``, ``step`` with auto-reset and ``final_observation``,
-    ``num_actions``); its observations are pytrees with ``grid`` and ``speed``.
+    ``num_actions``); its observations are pytrees with ``grid`` and ``speed``. With
+    ``config.replay_obs = "compact"`` (a crowdsim env) the trainer acts on and stores
+    :class:`train.compact.CompactObservation` s instead, and the network sees their grids.
     """
     env, env_params = make_env(config, env, env_params)
+    env, to_grid = _observations(config, env, env_params)
     n_envs = config.num_envs
     network = make_network(config.network, env.num_actions)
     optimizer = make_optimizer(config)
@@ -251,20 +287,20 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                                alpha=config.per_alpha if config.prioritized else 0.0,
                                eps=config.per_eps)
     store_dtype = jnp.dtype(config.obs_dtype)
-    update = make_update(config, network, optimizer, replay)
+    update = make_update(config, network, optimizer, replay, to_grid)
     total_iters = config.total_iterations
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     use_guide = config.guide_prob > 0
     if use_guide:
-        v_guide = jax.vmap(make_guide(config), in_axes=(0, None))
+        v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
 
     def act(params, obs, key, epsilon, guide=None):
         """Actions i32[B] for a batch of observations: with probability epsilon an exploratory
         one, otherwise the network's greedy one. `guide` i32[B]: the actions an exploratory
         step takes with probability ``config.guide_prob`` (the creeping guide's), else a
         uniformly random one."""
-        greedy = greedy_actions(network, params, obs)
+        greedy = greedy_actions(network, params, to_grid(obs))
         k_u, k_a, k_g = jax.random.split(key, 3)
         b = greedy.shape[0]
         explore = jax.random.uniform(k_u, (b,)) < epsilon
@@ -277,7 +313,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         k_net, k_env, k_run = jax.random.split(key, 3)
         obs, env_state = v_reset(jax.random.split(k_env, n_envs), env_params)
         one_obs = jax.tree.map(lambda x: x[0], obs)
-        params = network.init(k_net, one_obs)
+        params = network.init(k_net, to_grid(one_obs))
         example = Transition(obs=_store(one_obs, store_dtype), action=jnp.zeros((), jnp.int32),
                              reward=jnp.zeros((), jnp.float32),
                              next_obs=_store(one_obs, store_dtype),
@@ -304,6 +340,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                            next_obs=_store(info["final_observation"], store_dtype),
                            terminated=terminated)
         rstate = replay.add(state.replay, trans)
+        overflowed = jnp.sum(_overflowed(trans.obs) | _overflowed(trans.next_obs),
+                             dtype=jnp.int32)
         done = terminated | truncated
         ep_ret = state.episode_return + reward
         zero_i = jnp.zeros(n_envs, bool)
@@ -342,11 +380,15 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
             "return_sum": jnp.sum(jnp.where(done, ep_ret, 0.0)),
             "successes": jnp.sum(done & info.get("success", zero_i)),
             "collisions": jnp.sum(done & info.get("collision", zero_i)),
+            "town_episodes": jnp.sum(done & info.get("town", zero_i)),
+            "town_collisions": jnp.sum(done & info.get("town", zero_i)
+                                       & info.get("collision", zero_i)),
             "loss_sum": loss_sum,
             "q_sum": q_sum,
             "n_updates": n_upd,
             "epsilon": epsilon,
             "beta": beta,
+            "overflowed": overflowed,
         }
         new = TrainState(learner=learner, replay=rstate, env_state=env_state, obs=obs, key=key,
                          iteration=state.iteration + 1,
@@ -362,11 +404,14 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
             return_sum=jnp.sum(s["return_sum"]),
             successes=jnp.sum(s["successes"].astype(jnp.int32)),
             collisions=jnp.sum(s["collisions"].astype(jnp.int32)),
+            town_episodes=jnp.sum(s["town_episodes"].astype(jnp.int32)),
+            town_collisions=jnp.sum(s["town_collisions"].astype(jnp.int32)),
             loss_sum=jnp.sum(s["loss_sum"]),
             q_sum=jnp.sum(s["q_sum"]),
             n_updates=jnp.sum(s["n_updates"]),
             epsilon=s["epsilon"][-1],
             beta=s["beta"][-1],
+            overflowed=jnp.sum(s["overflowed"]),
         )
         return state, metrics
 
@@ -375,7 +420,33 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         return jax.lax.scan(lambda st, _: run_chunk(st), state, None, length=config.num_chunks)
 
     return Trainer(init=init, run_chunk=run_chunk, train=train, update=update, act=act,
-                   network=network, replay=replay)
+                   network=network, replay=replay, to_grid=to_grid)
+
+
+def _observations(config: TrainConfig, env, env_params):
+    """(env, to_grid): the env whose observations the trainer acts on and stores, and the
+    function that gives the network's grid :class:`~crowdsim.observation.Observation` of them
+    (any leading axes): `env` and the identity with ``replay_obs = "grid"``; with "compact",
+    `env` observing :class:`train.compact.CompactObservation` s of ``compact_slots`` slots
+    and :func:`train.compact.grid_of`. Reads only the static ``sim`` and ``obs`` of
+    `env_params` (one grid and vehicle for stacked scenarios too)."""
+    if config.replay_obs == "grid":
+        return env, lambda obs: obs
+    from crowdsim.observation import footprint_mask
+    from train.compact import compact_env, grid_of
+
+    obs_config, vp = env_params.obs, env_params.sim.vehicle
+    footprint = footprint_mask(obs_config, vp.length_m, vp.width_m)
+    return (compact_env(env, config.compact_slots),
+            lambda obs: grid_of(obs, obs_config, footprint))
+
+
+def _overflowed(obs) -> jax.Array:
+    """bool[B]: which of a batch of observations dropped pedestrians (compact ones only)."""
+    overflow = getattr(obs, "overflow", None)
+    if overflow is None:
+        return jnp.zeros(jax.tree.leaves(obs)[0].shape[:1], bool)
+    return overflow > 0
 
 
 def greedy_actions(network, params, obs) -> jax.Array:

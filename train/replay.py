@@ -28,6 +28,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -96,13 +97,20 @@ def tree_find(nodes: jax.Array, mass: jax.Array) -> jax.Array:
     while the total is positive (rounding can otherwise walk past the last positive leaf).
     """
     n_leaves = nodes.shape[0] // 2
-    node = jnp.ones(mass.shape, jnp.int32)
-    for _ in range(n_leaves.bit_length() - 1):
+
+    def level(_, carry):
+        node, mass = carry
         left = nodes[2 * node]
         right = nodes[2 * node + 1]
         go_right = ((mass >= left) & (right > 0)) | (left <= 0)
-        mass = jnp.where(go_right, mass - left, mass)
-        node = 2 * node + go_right.astype(jnp.int32)
+        return 2 * node + go_right.astype(jnp.int32), jnp.where(go_right, mass - left, mass)
+
+    # A loop, not unrolled: its result is materialised, so XLA cannot fuse the descent into
+    # the consumers of what the indices gather (it did: the descent was recomputed for every
+    # element of a sampled batch of grids, 8,400 per item; the shipped update took 50-60 ms
+    # instead of 6 on a 2-core CPU).
+    node, _ = jax.lax.fori_loop(0, n_leaves.bit_length() - 1, level,
+                                (jnp.ones(mass.shape, jnp.int32), mass))
     return node - n_leaves
 
 
@@ -205,3 +213,27 @@ class PrioritizedReplay:
             nodes=tree_set(state.nodes, indices, p**self.alpha),
             max_priority=jnp.maximum(state.max_priority, jnp.max(p)),
         )
+
+
+def item_bytes(example_item) -> int:
+    """Bytes one stored item takes (its leaves, no batch axis), e.g. one transition."""
+    def nbytes(x):  # arrays, NumPy scalars and jax.ShapeDtypeStruct alike
+        x = x if hasattr(x, "dtype") else np.asarray(x)
+        return int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
+
+    return sum(nbytes(x) for x in jax.tree.leaves(example_item))
+
+
+def replay_bytes(capacity: int, bytes_per_item: int) -> int:
+    """Bytes of a :class:`ReplayState` of `capacity` items of `bytes_per_item` each: the
+    storage and the sum tree (f32[2 L], L the capacity rounded up to a power of two)."""
+    return capacity * bytes_per_item + 2 * _leaf_count(capacity) * 4 + 12  # + 3 scalars
+
+
+def max_capacity(bytes_per_item: int, budget_bytes: int) -> int:
+    """The largest capacity whose :func:`replay_bytes` fit in `budget_bytes` (0 if none)."""
+    lo, hi = 0, budget_bytes // max(bytes_per_item, 1) + 1  # replay_bytes(hi) > budget
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if replay_bytes(mid, bytes_per_item) <= budget_bytes else (lo, mid)
+    return lo

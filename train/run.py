@@ -53,10 +53,16 @@ def chunk_records(m: ChunkMetrics, chunk: int) -> list[dict]:
             "mean_return": frac(m.return_sum[s], eps),
             "success_rate": frac(m.successes[s], eps),
             "collision_rate": frac(m.collisions[s], eps),
+            "town_episodes": int(m.town_episodes[s]),
+            # None, not NaN, without town episodes: a resumed run reads back what it wrote
+            "town_collision_rate": (int(m.town_collisions[s]) / int(m.town_episodes[s])
+                                    if int(m.town_episodes[s]) else None),
             "mean_loss": frac(m.loss_sum[s], n_upd),
             "mean_q": frac(m.q_sum[s], n_upd),
             "epsilon": float(m.epsilon[s]),
             "beta": float(m.beta[s]),
+            # stored transitions that dropped pedestrians (replay_obs "compact": K too small)
+            "overflowed": int(m.overflowed[s]),
         })
     return out
 
@@ -118,6 +124,8 @@ def run(config: TrainConfig, out_dir: str | Path, resume: bool = False, env=None
     trainer, init, chunk_fn = _compiled(config, env, env_params)
     keys = jax.random.split(jax.random.key(config.seed), config.num_seeds)
     state = init(keys)
+    if config.init_controller:
+        state = start_from_controller(state, config)
     records: list[dict] = []
     ckpt = Checkpointer(out / "checkpoints") if config.checkpoint_every_chunks else None
     start = 0
@@ -159,6 +167,31 @@ def run(config: TrainConfig, out_dir: str | Path, resume: bool = False, env=None
     return state, records
 
 
+def start_from_controller(state: TrainState, config: TrainConfig) -> TrainState:
+    """`state` (batched over seeds) with the network of ``config.init_controller`` as every
+    seed's online and target network and a fresh optimiser state. ValueError when the
+    controller's network or grid differs from the config's."""
+    from train.controller import load_controller
+    from train.dqn import make_optimizer
+
+    ctrl = load_controller(config.init_controller)
+    if ctrl.network_name != config.network:
+        raise ValueError(f"init_controller: {config.init_controller!r} is a "
+                         f"{ctrl.network_name!r} network; the config trains {config.network!r}")
+    ours = jax.tree.map(lambda x: x.shape[1:], state.learner.params)
+    theirs = jax.tree.map(lambda x: x.shape, ctrl.params)
+    if ours != theirs:
+        raise ValueError(f"init_controller: {config.init_controller!r} has parameter shapes "
+                         f"{theirs}, the config's network {ours} (another grid?)")
+    n = config.num_seeds
+    # Two buffers of each: the chunk donates its state, and a buffer cannot be donated twice.
+    params, target = (jax.tree.map(lambda x: jax.numpy.repeat(x[None], n, axis=0), ctrl.params)
+                      for _ in range(2))
+    opt_state = jax.vmap(make_optimizer(config).init)(params)
+    learner = state.learner.replace(params=params, target_params=target, opt_state=opt_state)
+    return state.replace(learner=learner)
+
+
 def _export(trainer, config: TrainConfig, state: TrainState, seed: int, command: str,
             path: Path) -> None:
     """Write seed `seed`'s online network of the (seed-batched) `state` as a controller."""
@@ -167,7 +200,7 @@ def _export(trainer, config: TrainConfig, state: TrainState, seed: int, command:
     path.parent.mkdir(parents=True, exist_ok=True)
     save_controller(path, config.network, params, {
         "n_actions": int(trainer.network.n_actions),
-        "grid_shape": list(np.shape(obs0.grid)),
+        "grid_shape": list(jax.eval_shape(trainer.to_grid, obs0).grid.shape),
         "config": config.to_dict(),
         "command": command,
         "seed_index": seed,
