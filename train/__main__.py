@@ -62,7 +62,10 @@ def _resolve(args, overrides: dict) -> TrainConfig:
         source = None if args.config is None else input_file("--config", args.config)
     if args.export is not None:
         output_file("--export", args.export)
-    return load_config(source, overrides, option="--out" if args.resume else "--config")
+    config = load_config(source, overrides, option="--out" if args.resume else "--config")
+    if config.init_controller:
+        input_file("--init-controller", config.init_controller)
+    return config
 
 
 def _latest_checkpoint(out) -> int | None:

@@ -105,6 +105,9 @@ class TrainConfig:
     # "safe": a collision costs this many times the best return any training episode can
     # reach (train.shaping.best_return on the longest training path).
     collision_margin: float = 2.0
+    # Start from a trained controller (its .msgpack path; "" starts from random weights): its
+    # network becomes every seed's online and target network, with a fresh optimiser.
+    init_controller: str = ""
     # Seeds
     seed: int = 0
     num_seeds: int = 3  # agents trained at once (vmap)

@@ -38,6 +38,36 @@ from crowdsim.atomic import write_text
 
 VALIDATION_SEED = 2_000_029
 SCENARIO = "intersection-3way"
+# Root of the town validation runs: run r of traversal t starts from fold_in(fold_in(key(S),
+# t), r) as in the experiment, with S not the experiment's seed 0 nor train.diagnose's.
+TOWN_VALIDATION_SEED = 3_000_017
+
+
+def validate_town(path: str | Path, runs: int, seed: int = TOWN_VALIDATION_SEED,
+                  chunk_size: int = 1024) -> dict:
+    """The controller at `path` driving `runs` Monte Carlo runs of each of the town's 147
+    traversals from `seed`: ``{"town_runs", "town_collision_runs", "town_collisions",
+    "town_timeouts", "town_mean_duration_s", "town_collision_free"}`` and the Wilson 95%
+    interval of the collision-free fraction (``town_collision_free_low``/``_high``, %)."""
+    import numpy as np
+
+    import crowdsim
+    from crowdsim.evaluate import wilson_interval_pct
+    from train.driver import make_dqn_driver
+
+    town = crowdsim.load_town()
+    sim = crowdsim.simulate_traversals(jax.random.key(seed), town, crowdsim.traversal_grid(town),
+                                       runs, driver=make_dqn_driver(path),
+                                       chunk_size=chunk_size)
+    n = int(sim.collisions.size)
+    hit = int(np.sum(sim.collisions > 0))
+    lo, hi = wilson_interval_pct(n - hit, n)
+    return {"town_runs": n, "town_collision_runs": hit,
+            "town_collisions": int(np.sum(sim.collisions)),
+            "town_timeouts": int(np.sum(sim.stalled)),
+            "town_mean_duration_s": float(np.mean(sim.duration_s)),
+            "town_collision_free": (n - hit) / n,
+            "town_collision_free_low": lo, "town_collision_free_high": hi}
 
 
 def score(fig: dict, collision_weight: float) -> float:
@@ -61,13 +91,16 @@ def _env_steps(path: Path) -> int:
 
 def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3.0,
            export: str | Path | None = None, progress: bool = True, rescore_top: int = 0,
-           rescore_episodes: int = 1000, min_env_steps: int = 0) -> dict:
+           rescore_episodes: int = 1000, min_env_steps: int = 0, town_runs: int = 0) -> dict:
     """Evaluate every snapshot of `run_dir` on the validation episodes; keep the best.
 
     With ``rescore_top = K > 0`` the K best are evaluated again on ``rescore_episodes``
-    episodes and the best of those is kept. Returns ``{"best": path, "rows": [{"snapshot",
-    "score", figures..., and for re-scored rows "rescore": {"score", figures...}}, ...]}``
-    (also written to ``RUN/selection.json``).
+    episodes and the best of those is kept. With ``town_runs = R > 0`` the finalists (the K
+    re-scored, or every snapshot) also drive R validation runs of each town traversal
+    (:func:`validate_town`), and their score loses ``collision_weight`` x the fraction of
+    those runs with a collision. Returns ``{"best": path, "rows": [{"snapshot", "score",
+    figures..., and for re-scored rows "rescore": {"score", figures...}}, ...]}`` (also
+    written to ``RUN/selection.json``).
     """
     for name, v in (("episodes", episodes), ("rescore_episodes", rescore_episodes)):
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -76,8 +109,9 @@ def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3
         raise ValueError(f"rescore_top: must be a non-negative integer (got {rescore_top!r})")
     if not collision_weight >= 0:
         raise ValueError(f"collision_weight: must be >= 0 (got {collision_weight!r})")
-    if not isinstance(min_env_steps, int) or isinstance(min_env_steps, bool) or min_env_steps < 0:
-        raise ValueError(f"min_env_steps: must be a non-negative integer (got {min_env_steps!r})")
+    for name, v in (("min_env_steps", min_env_steps), ("town_runs", town_runs)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise ValueError(f"{name}: must be a non-negative integer (got {v!r})")
     import crowdsim
     from train.controller import copy_controller, load_controller
     from train.evaluate import evaluate_controller, figures
@@ -102,12 +136,19 @@ def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3
         rows.append({"snapshot": path.name, "env_steps": ctrl.meta.get("env_steps"),
                      "seed_index": ctrl.meta.get("seed_index"), **fig})
     best = max(rows, key=lambda r: r["score"])
+    finalists, final = rows, (lambda r: r)
     if rescore_top:
         top = sorted(rows, key=lambda r: r["score"], reverse=True)[:rescore_top]
         for r in tqdm(top, desc="re-score", unit="snapshot", disable=not progress):
             r["rescore"] = validate(Path(run_dir) / "snapshots" / r["snapshot"],
                                     rescore_episodes)[1]
-        best = max(top, key=lambda r: r["rescore"]["score"])
+        finalists, final = top, (lambda r: r["rescore"])
+    if town_runs:
+        for r in tqdm(finalists, desc="town", unit="snapshot", disable=not progress):
+            fig = final(r)
+            fig.update(validate_town(Path(run_dir) / "snapshots" / r["snapshot"], town_runs))
+            fig["score"] -= collision_weight * (1.0 - fig["town_collision_free"])
+    best = max(finalists, key=lambda r: final(r)["score"])
     best_path = Path(run_dir) / "snapshots" / best["snapshot"]
     copy_controller(best_path, Path(run_dir) / "selected.msgpack")
     if export is not None:
@@ -115,6 +156,8 @@ def select(run_dir: str | Path, episodes: int = 200, collision_weight: float = 3
     out = {"scenario": SCENARIO, "validation_seed": VALIDATION_SEED, "episodes": episodes,
            "collision_weight": collision_weight, "rescore_top": rescore_top,
            "rescore_episodes": rescore_episodes if rescore_top else None,
+           "town_runs_per_traversal": town_runs or None,
+           "town_validation_seed": TOWN_VALIDATION_SEED if town_runs else None,
            "best": best["snapshot"], "rows": rows}
     write_text(Path(run_dir) / "selection.json", json.dumps(out, indent=2) + "\n")
     return out
@@ -132,6 +175,16 @@ def table(result: dict) -> str:
         if "rescore" in r:
             lines.append(f"  {'  re-scored':28s}{result['rescore_episodes']:>8d} ep"
                          f"{_figs(r['rescore'])}")
+        town = r.get("rescore", r)
+        if "town_runs" in town:
+            lines.append(f"  {'  town':28s}{town['town_runs']:>8d} runs: "
+                         f"{town['town_collision_runs']} with a collision "
+                         f"({town['town_collisions']} collisions), collision-free "
+                         f"{100 * town['town_collision_free']:.1f}% "
+                         f"({town['town_collision_free_low']:.1f}-"
+                         f"{town['town_collision_free_high']:.1f}), "
+                         f"{town['town_timeouts']} time-outs, mean duration "
+                         f"{town['town_mean_duration_s']:.1f} s")
     return "\n".join(lines)
 
 
@@ -152,18 +205,24 @@ def main(argv=None) -> int:
     ap.add_argument("--rescore-episodes", type=int, default=1000)
     ap.add_argument("--min-env-steps", type=int, default=0,
                     help="skip snapshots of fewer env steps (default 0: none skipped)")
+    ap.add_argument("--town-runs", type=int, default=0,
+                    help="also drive the finalists through R validation runs of every town "
+                         "traversal; their collisions lower the score (0: no)")
     args = ap.parse_args(argv)
     from crowdsim.atomic import exit_on_sigterm
     from crowdsim.paths import input_dir, output_file
+    from crowdsim.rollout import use_all_cpu_cores
 
     exit_on_sigterm()
+    if args.town_runs:
+        use_all_cpu_cores()  # before JAX starts its backend: the town runs split over the cores
     try:
         input_dir("run", args.run)
         if args.export is not None:
             output_file("--export", args.export)
         result = select(args.run, args.episodes, args.collision_weight, args.export,
                         rescore_top=args.rescore_top, rescore_episodes=args.rescore_episodes,
-                        min_env_steps=args.min_env_steps)
+                        min_env_steps=args.min_env_steps, town_runs=args.town_runs)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

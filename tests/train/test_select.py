@@ -101,6 +101,40 @@ def test_rescoring_the_top_k_on_more_episodes_decides(tmp_path, monkeypatch):
         sel.select(run, min_env_steps=10**6)
 
 
+def test_town_validation_collisions_lower_the_finalists_scores(tmp_path, monkeypatch):
+    run = _fake_run(tmp_path, 2)
+    # Snapshot 2 is better at the intersection (0.9 against 0.8) but collides in 5% of its
+    # town runs: 0.9 - 3 x 0.05 = 0.75 < 0.8 - 3 x 0.0 = 0.8.
+    inter = {1: 0.8, 2: 0.9}
+    town = {1: 0, 2: 5}
+
+    def fake_eval(ctrl, env, params, key, episodes):
+        return {"success": inter[ctrl.meta["env_steps"] // 8000], "collision_free": 1.0,
+                "timeout": 0.0}
+
+    seen = []
+
+    def fake_town(path, runs):
+        i = int(str(path).split("iter")[1][:8]) // 1000
+        seen.append((i, runs))
+        return {"town_runs": 100, "town_collision_runs": town[i], "town_collisions": town[i],
+                "town_timeouts": 0, "town_mean_duration_s": 80.0,
+                "town_collision_free": 1 - town[i] / 100, "town_collision_free_low": 90.0,
+                "town_collision_free_high": 100.0}
+
+    monkeypatch.setattr(ev, "evaluate_controller", fake_eval)
+    monkeypatch.setattr(ev, "figures", lambda f: dict(f))
+    monkeypatch.setattr(sel, "validate_town", fake_town)
+    out = sel.select(run, episodes=5, progress=False, town_runs=3)
+    assert seen == [(1, 3), (2, 3)]
+    assert [round(r["score"], 3) for r in out["rows"]] == [0.8, 0.75]
+    assert out["best"] == "iter00001000_seed0.msgpack"
+    assert out["town_validation_seed"] == sel.TOWN_VALIDATION_SEED != 0
+    assert "5 with a collision" in sel.table(out)
+    with pytest.raises(ValueError, match="town_runs"):
+        sel.select(run, town_runs=-1)
+
+
 def test_select_on_real_validation_episodes(tmp_path):
     out = sel.select(_fake_run(tmp_path, 1), episodes=2, progress=False)
     row = out["rows"][0]
