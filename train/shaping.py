@@ -282,6 +282,18 @@ class TrainingEnv(_EnvWrapper):
     def step(self, key, state: TrainingState, action, params=None):
         """``action_repeat`` frames with the same action, then auto-reset if the episode ended."""
         params = self.default_params if params is None else params
+        state, reward, term, trunc, info, final_obs = self.play(state, action, params)
+        done = term | trunc
+        obs_re, state_re = self.reset(key, params)
+        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_re, state)
+        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs_re, final_obs)
+        info = dict(info)
+        info["final_observation"] = final_obs
+        return obs, state, reward, term, trunc, info
+
+    def play(self, state: TrainingState, action, params):
+        """One decision without the auto-reset: ``action_repeat`` frames (fewer if the episode
+        ends) -> (state, reward f32[], terminated, truncated, info, observation of the state)."""
         state, reward, term, trunc, info = self._frame(state, action, params)
         done = term | trunc
         for _ in range(self.action_repeat - 1):
@@ -294,13 +306,8 @@ class TrainingEnv(_EnvWrapper):
             reward = reward + jnp.where(done, 0.0, r2)
             term, trunc = keep(te2, term), keep(tr2, trunc)
             done = term | trunc
-        final_obs = self.observe(state.inner, params)
-        obs_re, state_re = self.reset(key, params)
-        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_re, state)
-        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs_re, final_obs)
-        info = dict(info)
-        info["final_observation"] = final_obs
-        return obs, state, reward.astype(jnp.float32), term, trunc, info
+        return state, reward.astype(jnp.float32), term, trunc, info, self.observe(state.inner,
+                                                                                   params)
 
     def step_env(self, key, state, action, params=None):
         """As :meth:`step` (used by evaluation only through its ``info``)."""
