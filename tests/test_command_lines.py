@@ -26,6 +26,8 @@ CASES = [
     ("train.__main__", ["--out", "{d}/run", "--export", "{d}/file.txt/c.msgpack"],
      ["--export", "{d}/file.txt", "cannot write"]),
     ("train.__main__", ["--out", "{d}/run", "--export", "{d}"], ["--export", "is a folder"]),
+    ("train.__main__", ["--out", "{d}/run", "--init-controller", "{d}/missing.msgpack"],
+     ["--init-controller", "{d}/missing.msgpack", "no such file"]),
     ("eval.__main__", ["--town", "{d}/missing.json", "--out", "{d}/res"],
      ["--town", "{d}/missing.json", "no such file"]),
     ("eval.__main__", ["--bn", "{d}", "--out", "{d}/res"], ["--bn", "is a folder"]),

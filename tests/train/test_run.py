@@ -111,3 +111,35 @@ def test_a_bad_recipe_file_is_one_error_naming_the_field(tmp_path, text, field):
     f.write_text(text)
     with pytest.raises(ValueError, match=field):
         load_config(f)
+
+
+def test_the_town_recipe_starts_from_the_stage1_network():
+    """train/configs/town.json (stage 2) loads, names an existing stage-1 controller, trains
+    in mixed worlds with the "safe" reward; start_from_controller puts that network in every
+    seed, online and target, and refuses another network."""
+    from pathlib import Path
+
+    import jax
+    import numpy as np
+
+    from train.controller import load_controller
+    from train.dqn import make_train
+    from train.run import start_from_controller
+
+    root = Path(__file__).resolve().parents[2]
+    town = load_config(root / "train" / "configs" / "town.json")
+    assert (town.reward, town.town_fraction, town.num_seeds) == ("safe", 0.5, 3)
+    assert (root / town.init_controller).exists()
+    cfg = TrainConfig(num_envs=2, chunk_steps=16, total_steps=16, buffer_size=32,
+                      learning_starts=8, num_seeds=2, checkpoint_every_chunks=0,
+                      init_controller=str(root / town.init_controller))
+    tr = make_train(cfg)
+    state = jax.jit(jax.vmap(tr.init))(jax.random.split(jax.random.key(0), 2))
+    state = start_from_controller(state, cfg)
+    want = load_controller(cfg.init_controller).params
+    for got in (state.learner.params, state.learner.target_params):
+        for seed in range(2):
+            jax.tree.map(lambda a, b, s=seed: np.testing.assert_array_equal(a[s], b), got, want)
+    with pytest.raises(ValueError, match="init_controller"):
+        start_from_controller(state, TrainConfig(network="light",
+                                                 init_controller=cfg.init_controller))
