@@ -14,9 +14,12 @@ import pytest
 from crowdsim.atomic import write_text
 
 # A command that starts an atomic write, writes half of it and hangs until it is signalled.
+# SIGINT gets Python's own handler back: a process started from a background job inherits
+# SIGINT ignored, and Python then leaves it ignored (Ctrl-C never reaches such a command).
 WRITER = """
-import sys, time
+import signal, sys, time
 from crowdsim.atomic import atomic_path, exit_on_sigterm
+signal.signal(signal.SIGINT, signal.default_int_handler)
 exit_on_sigterm()
 with atomic_path(sys.argv[1]) as tmp:
     tmp.write_text("half of the resu")

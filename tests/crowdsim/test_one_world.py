@@ -177,11 +177,11 @@ def test_every_world_runs_one_walker_model():
     assert world.UNIFORM != world.DEMAND
 
 
-# Runs the shipped learned controller drives into pedestrians (found by simulating: of the
-# first runs of the engine fixture's grid, C Sat 17:00 run 0 first touches one in its 16th
-# second); its first N_SECONDS seconds hold that contact. Run 1 of the same traversal
-# touches nobody in them.
-LEARNED_TRAVERSAL, LEARNED_RUNS, N_SECONDS = ("C", "Sat", "17:00"), (0, 1), 20
+# A run the shipped learned controller drives into a pedestrian (found by simulating runs 0-11
+# of every traversal of the engine fixture's grid for 40 s: the only contact among them is
+# C Mon 17:00 run 9's, in its 29th second); its first N_SECONDS seconds hold that contact.
+# Run 0 of the same traversal touches nobody in them.
+LEARNED_TRAVERSAL, LEARNED_RUNS, N_SECONDS = ("C", "Mon", "17:00"), (9, 0), 30
 
 
 def _frame_record(car, peds):
