@@ -67,7 +67,6 @@ def build_route(waypoints: np.ndarray, pad_to: int, params: VehicleParams) -> Ro
     n = len(xy)
     if n > pad_to:
         raise ValueError(f"route has {n} points, more than pad_to={pad_to}")
-    spacing = float(np.linalg.norm(xy[1] - xy[0]))
     # Sharp turns of the original polyline, as arc-length positions along the route.
     wp = np.asarray(waypoints, dtype=np.float64)
     seg = np.diff(wp, axis=0)
@@ -75,6 +74,9 @@ def build_route(waypoints: np.ndarray, pad_to: int, params: VehicleParams) -> Ro
     keep = lens > 1e-9
     seg, lens = seg[keep], lens[keep]
     cum = np.concatenate([[0.0], np.cumsum(lens)])
+    # The points are evenly spaced in arc length (not in chord: across a corner near the
+    # start, the first two points are closer than that).
+    spacing = float(cum[-1]) / max(n - 1, 1)
     heading = np.arctan2(seg[:, 1], seg[:, 0])
     turn = np.abs((np.diff(heading) + np.pi) % (2 * np.pi) - np.pi)
     corner_s = cum[1:-1][turn > np.deg2rad(30.0)]

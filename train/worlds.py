@@ -191,8 +191,7 @@ def draw_town_worlds(town: Town, n: int, stretch_m: float, rng: np.random.Genera
     grid (every path x day x time alike) and a start along its path leaving `stretch_m`.
 
     A start less than ``MIN_FIRST_LEG_M`` before a corner moves back to that distance (or to
-    the path's start): the car starts on a straight, and ``crowdsim.vehicle.build_route``
-    reads the route's spacing off its first two points."""
+    the path's start): the car starts on a straight, heading along its lane."""
     out = []
     for _ in range(n):
         p_i = int(rng.integers(len(town.paths)))

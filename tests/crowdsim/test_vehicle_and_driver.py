@@ -104,3 +104,14 @@ def test_collision_is_detected_and_the_rule_driver_avoids_it(world):
     safe, _ = _drive(world, 0, in_the_way, make_rule_based_driver(), CFG, 15 * 8)
     assert int(safe.collisions) == 0 and float(safe.min_gap) > 0.5
     assert float(safe.car.speed) < 2.0  # creeping up behind the pedestrian, not past it
+
+
+def test_route_spacing_is_arc_length_even_with_a_corner_at_the_start():
+    """A route whose polyline turns 0.36 m after its start: its points are 1 m apart along
+    the polyline, so its length is the polyline's 60 m (the chord of its first two points,
+    0.73 m, is not the spacing)."""
+    wp = np.array([[0.0, -0.36], [0.0, 0.0], [59.64, 0.0]])
+    route = vehicle.build_route(wp, 64, vehicle.VehicleParams())
+    np.testing.assert_allclose(float(route.length_m), 60.0, rtol=1e-6)
+    np.testing.assert_allclose(float(route.spacing_m), 1.0, rtol=1e-6)
+    assert int(route.n) == 61
