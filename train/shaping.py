@@ -244,7 +244,7 @@ class TrainingEnv(_EnvWrapper):
 
     def reset(self, key, params=None):
         params = self.default_params if params is None else params
-        _, inner = self._env.reset(key, params)
+        inner = self._env._initial_state(key, params)  # the env's reset, without its grid
         return self.observe(inner, params), TrainingState(
             inner=inner, slowing=jnp.asarray(False), potential=jnp.asarray(0.0, jnp.float32))
 
