@@ -243,12 +243,14 @@ def _body_gap(pos, run: NumpyRun, vp) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy) - F32(0.3)
 
 
-def _on_road(pos, roads) -> np.ndarray:
+def _on_road(pos, roads, radius: float) -> np.ndarray:
     d = pos[:, None, :] - roads[..., 0:2]
     along = d[..., 0] * roads[..., 2] + d[..., 1] * roads[..., 3]
     across = d[..., 1] * roads[..., 2] - d[..., 0] * roads[..., 3]
-    inside = (np.abs(along) <= roads[..., 4]) & (np.abs(across) <= roads[..., 5])
-    return inside.any(axis=-1)
+    out_along = np.maximum(np.abs(along) - roads[..., 4], F32(0))
+    out_across = np.maximum(np.abs(across) - roads[..., 5], F32(0))
+    touches = out_along * out_along + out_across * out_across <= F32(radius * radius)
+    return (touches & (roads[..., 4] >= F32(0))).any(axis=-1)
 
 
 def pedestrian_step(run: NumpyRun, points, n_points, n_spawn_points, roads, dt,
@@ -266,7 +268,7 @@ def pedestrian_step(run: NumpyRun, points, n_points, n_spawn_points, roads, dt,
     moved = (pos + delta * frac[:, None]).astype(F32)
     gap_here, gap_moved = _body_gap(pos, run, vp), _body_gap(moved, run, vp)
     mine = roads[group]  # f32[P, R, 6]: the carriageways of each one's group
-    entering = ~_on_road(pos, mine) & _on_road(moved, mine)
+    entering = ~_on_road(pos, mine, 0.3) & _on_road(moved, mine, 0.3)
     at_kerb = act & entering & (gap_here <= F32(wp.check_distance_m))
     kept_off = act & (gap_moved < F32(wp.body_clearance_m)) & (gap_moved < gap_here)
     wait_s = np.where(at_kerb, run.ped_wait_s + dt, F32(0)).astype(F32)

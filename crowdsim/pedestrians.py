@@ -12,7 +12,9 @@ How walkers treat the car (:class:`WalkerParams`) follows CARLA's walkers, the s
 paper ran in (CARLA 0.9, ``carla::nav::WalkerManager`` and ``WalkerEventStopAndCheck``):
 
 - **Stop and check at the kerb.** Where a walker's straight leg leaves the sidewalk for the
-  carriageway (road or crosswalk: the scene's ``roads``), it stops at the kerb while the car is
+  carriageway (road or crosswalk: the scene's ``roads``), it stops at the kerb, its body (a
+  disc of ``RADIUS_M``) short of the carriageway, so a car whose body keeps to the
+  carriageway never touches a waiting walker. It waits there while the car is
   within ``check_distance_m`` (CARLA: ``HasVehicleNear(walker, 6.0 m, ...)``; here the distance
   from the walker's edge to the car body, in any direction) and walks on as soon as it is not.
   After ``timeout_s`` of waiting (CARLA 0.9: 60 s) it gives up and takes a new route from where
@@ -184,18 +186,22 @@ def place(seed, slot, group, present, appear_frame, scene):
     )
 
 
-def on_carriageway(pos, roads):
-    """bool[P]: whether points f32[P, 2] lie on any carriageway of ``roads``, f32[R, 6] (the
-    same for every point) or f32[P, R, 6] (each point's own).
+def on_carriageway(pos, roads, radius: float = 0.0):
+    """bool[P]: whether discs of `radius` metres at points f32[P, 2] touch any carriageway of
+    ``roads``, f32[R, 6] (the same for every point) or f32[P, R, 6] (each point's own); with
+    radius 0 (the default), whether the points lie on one.
 
     A carriageway is a rectangle (centre x, centre y, unit direction x, y, half length, half
-    width), metres; padding rows have a negative half length and hold nothing.
+    width), metres; padding rows have a negative half length and hold nothing. A disc touches
+    a rectangle when its centre is within `radius` of it (the rectangle's rounded outline).
     """
     d = pos[:, None, :] - roads[..., 0:2]
     along = d[..., 0] * roads[..., 2] + d[..., 1] * roads[..., 3]
     across = d[..., 1] * roads[..., 2] - d[..., 0] * roads[..., 3]
-    inside = (jnp.abs(along) <= roads[..., 4]) & (jnp.abs(across) <= roads[..., 5])
-    return jnp.any(inside, axis=-1)
+    out_along = jnp.maximum(jnp.abs(along) - roads[..., 4], 0.0)
+    out_across = jnp.maximum(jnp.abs(across) - roads[..., 5], 0.0)
+    touches = out_along * out_along + out_across * out_across <= jnp.float32(radius * radius)
+    return jnp.any(touches & (roads[..., 4] >= 0.0), axis=-1)
 
 
 def body_gap(pos, car_pos, car_yaw, vehicle):
@@ -227,7 +233,8 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
 
     gap_here = body_gap(peds.pos, car.pos, car.yaw, vehicle)
     gap_moved = body_gap(moved, car.pos, car.yaw, vehicle)
-    entering = ~on_carriageway(peds.pos, peds.roads) & on_carriageway(moved, peds.roads)
+    entering = (~on_carriageway(peds.pos, peds.roads, RADIUS_M)
+                & on_carriageway(moved, peds.roads, RADIUS_M))
     at_kerb = active & entering & (gap_here <= walkers.check_distance_m)
     kept_off = active & (gap_moved < walkers.body_clearance_m) & (gap_moved < gap_here)
     wait_s = jnp.where(at_kerb, peds.wait_s + jnp.float32(dt), 0.0)

@@ -161,18 +161,20 @@ def body_points(poses: np.ndarray, outline: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
-_on_carriageway = jax.jit(ped_lib.on_carriageway)
+_on_carriageway = jax.jit(ped_lib.on_carriageway, static_argnums=2)
 
 
-def on_carriageway(points: np.ndarray, roads: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
-    """bool[N]: the walkers' own kerb test of points f[N, 2] against rows f32[R, 6], in chunks
-    of one shape (one compiled program)."""
+def on_carriageway(points: np.ndarray, roads: np.ndarray, radius: float = 0.0,
+                   chunk: int = 1 << 16) -> np.ndarray:
+    """bool[N]: the walkers' own kerb test of points f[N, 2] (discs of `radius` metres)
+    against rows f32[R, 6], in chunks of one shape (one compiled program)."""
     pts = np.asarray(points, np.float32)
     out = []
     for i in range(0, len(pts), chunk):
         part = pts[i: i + chunk]
         padded = np.concatenate([part, np.zeros((chunk - len(part), 2), np.float32)])
-        out.append(np.asarray(jax.device_get(_on_carriageway(padded, roads)))[: len(part)])
+        out.append(np.asarray(jax.device_get(_on_carriageway(padded, roads, radius)))
+                   [: len(part)])
     return np.concatenate(out) if out else np.zeros(0, bool)
 
 
@@ -326,19 +328,22 @@ def _layout_sidewalk_centre_lines(lay, step_m: float = 0.25) -> np.ndarray:
 
 
 def test_walkers_start_on_sidewalks_and_the_fillets_keep_off_their_centre_lines():
-    """No spawn or exit point of any scenario, and no point of a sidewalk centre line away from
-    the junctions, is on the carriageway (the town's right-turn cuts do cross the centre lines
-    within the corner square where two sidewalks meet, where the car goes at speed)."""
+    """No walker standing at a spawn or exit point of any scenario, or on a sidewalk centre line
+    away from the junctions, touches the carriageway (the town's right-turn cuts do cross the
+    centre lines within the corner square where two sidewalks meet, where the car goes at
+    speed)."""
     town = crowdsim.load_town()
     roads = town_roads(town)
     spawn = np.concatenate([lm.spawn_points for lm in town.landmarks])
-    assert not on_carriageway(spawn, roads).any()
-    assert not on_carriageway(_town_sidewalk_centre_lines(town), roads).any()
+    body = ped_lib.RADIUS_M  # a walker's whole body, not only its centre, is off the road
+    assert not on_carriageway(spawn, roads, body).any()
+    assert not on_carriageway(_town_sidewalk_centre_lines(town), roads, body).any()
     for name, layout in LAYOUTS.items():
         lay = layout()
         roads = layout_roads(lay)
         points = np.concatenate([np.concatenate([sp, ex]) for _, sp, ex in lay.spawn_areas])
-        assert not on_carriageway(points, roads).any(), name
+        assert not on_carriageway(points, roads, body).any(), name
+        # (these lines run to the kerbs at their ends: their centres only)
         assert not on_carriageway(_layout_sidewalk_centre_lines(lay), roads).any(), name
 
 

@@ -130,9 +130,10 @@ def test_render_walker_states_of_hand_made_walkers():
                             roads=jnp.asarray(np.stack([road[None], road[None]])))
     car = Vehicle(pos=jnp.array([4.0, 0.0]), yaw=jnp.float32(0.0), speed=jnp.float32(0.0),
                   seg=jnp.int32(0), progress_m=jnp.float32(0.0), arrived=jnp.asarray(False))
-    # walking on the sidewalk; at the kerb, the car 2.8 m away; crossing; at the kerb, about
-    # to time out (its only other point is back on its own sidewalk)
-    pos = [[-10.0, -6.0], [0.0, -3.52], [-10.0, 0.0], [-2.0, -3.52]]
+    # walking on the sidewalk; at the kerb (its edge 0.02 m short of it), the car 3.0 m away;
+    # crossing; at the kerb, about to time out (its only other point is back on its own
+    # sidewalk)
+    pos = [[-10.0, -6.0], [0.0, -3.82], [-10.0, 0.0], [-2.0, -3.82]]
     dest = [[20.0, -6.0], [0.0, 10.0], [-10.0, 10.0], [-2.0, 10.0]]
     peds = ped_lib.walking(pos, dest, 1.0, scene, group=[0, 0, 0, 1])
     before = np.array([0.0, 0.0, 0.0, timeout - 0.5 / fps], np.float32)
@@ -195,8 +196,9 @@ def test_a_replayed_run_is_the_engines_run():
         assert rec["arrived"] == (not sim.stalled[0, r])
         assert rec["duration_s"] == pytest.approx(float(sim.duration_s[0, r]), abs=1e-4)  # frames
         assert rec["collisions"] == int(sim.collisions[0, r])
-        # cut one second after arriving, one kept frame per second
-        assert len(rec["car_xy"]) == int(np.ceil(rec["duration_s"])) + 1
+        # cut one second (15 frames) after the arrival frame, every 15th frame kept
+        frames = round(rec["duration_s"] * 15) - 1 + 15
+        assert len(rec["car_xy"]) == -(-frames // 15)
 
 
 def test_simulate_command_prints_a_summary(capsys):

@@ -178,10 +178,10 @@ def test_every_world_runs_one_walker_model():
 
 
 # A run the shipped learned controller drives into a pedestrian (found by simulating runs 0-11
-# of every traversal of the engine fixture's grid for 40 s: the only contact among them is
-# C Mon 17:00 run 9's, in its 29th second); its first N_SECONDS seconds hold that contact.
+# of every traversal of the engine fixture's grid: the only contact in the first 60 s of any of
+# them is C Mon 13:00 run 2's, at 40.8 s); its first N_SECONDS seconds hold that contact.
 # Run 0 of the same traversal touches nobody in them.
-LEARNED_TRAVERSAL, LEARNED_RUNS, N_SECONDS = ("C", "Mon", "17:00"), (9, 0), 30
+LEARNED_TRAVERSAL, LEARNED_RUNS, N_SECONDS = ("C", "Mon", "13:00"), (2, 0), 42
 
 
 def _frame_record(car, peds):

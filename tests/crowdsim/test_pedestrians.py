@@ -165,15 +165,79 @@ def test_on_carriageway_of_rectangles_and_segments():
         True, True, False, True, True, False, False]
 
 
-# A walker on the sidewalk 0.05 m short of the kerb (y = -3.5), crossing north at 1.5 m/s: its
-# next step (0.1 m) enters the carriageway.
-KERB = ([0.0, -3.55], [0.0, 10.0])
+def _distance_to_rectangle(point, row) -> float:
+    """Metres from `point` to the rectangle `row` (0 inside), from its four corners: the
+    nearest of its edges (point-to-segment, float64), an independent reading of the row."""
+    c, u, hl, hw = np.asarray(row[0:2], float), np.asarray(row[2:4], float), row[4], row[5]
+    n = np.array([-u[1], u[0]])
+    corners = [c + sa * hl * u + sc * hw * n for sa, sc in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+    p = np.asarray(point, float)
+    local = np.array([np.dot(p - c, u), np.dot(p - c, n)])
+    if abs(local[0]) <= hl and abs(local[1]) <= hw:
+        return 0.0
+    best = np.inf
+    for a, b in zip(corners, corners[1:] + corners[:1]):
+        t = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0.0, 1.0)
+        best = min(best, float(np.linalg.norm(p - (a + t * (b - a)))))
+    return best
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-8, 8), st.floats(-8, 8), st.floats(0, 2 * np.pi), st.floats(0.5, 5),
+       st.floats(0.5, 4), st.floats(0, 1.5),
+       st.lists(st.tuples(st.floats(-12, 12), st.floats(-12, 12)), min_size=1, max_size=16))
+def test_a_disc_touches_a_carriageway_when_its_centre_is_within_its_radius(
+        cx, cy, angle, half_length, half_width, radius, points):
+    """on_carriageway with a radius against the distance to the rectangle's outline; points
+    within 1e-3 m of the radius (float32 ties) are not judged."""
+    row = np.array([cx, cy, np.cos(angle), np.sin(angle), half_length, half_width], np.float32)
+    pts = np.array(points, np.float32)
+    got = np.asarray(_on_carriageway_r(pts, jnp.asarray(row[None]), radius))
+    dist = np.array([_distance_to_rectangle(p, row.astype(float)) for p in pts])
+    clear = np.abs(dist - radius) > 1e-3
+    np.testing.assert_array_equal(got[clear], (dist <= radius)[clear])
+    # the padding row holds nothing, whatever the radius
+    assert not np.asarray(_on_carriageway_r(pts, jnp.asarray(EMPTY_ROAD[None]), radius)).any()
+
+
+_on_carriageway_r = jax.jit(P.on_carriageway, static_argnums=2)
+
+
+def test_a_walker_waits_with_its_whole_body_off_the_carriageway():
+    """Walkers walking straight at the kerb from any angle, the car standing within the check
+    distance: each one stops with its disc (RADIUS_M) off the carriageway, so a car body that
+    keeps to the carriageway cannot touch it."""
+    n = 64
+    angle = np.linspace(0.15, np.pi - 0.15, n)  # headings across the kerb y = -3.5, northwards
+    start = np.stack([np.linspace(-20, 20, n), np.full(n, -6.0)], axis=1).astype(np.float32)
+    dest = (start + 20.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)).astype(np.float32)
+    peds = P.walking(start, dest, 1.8, _scene(ROAD), seed=np.arange(n))
+    step = _stepper()
+    car = _car(0.0, 1.75)  # standing in the far lane: those whose edge is within 6 m stop
+    held = np.zeros(n, bool)
+    for f in range(1, 60):
+        peds, _ = step(peds, car, f)
+        # at the kerb (its wait counting), not kept off the car's body elsewhere
+        waiting = np.asarray(peds.waiting) & (np.asarray(peds.wait_s) > 0)
+        held |= waiting
+        pos = np.asarray(peds.pos)
+        gap = np.array([_distance_to_rectangle(p, np.asarray(ROAD[0, 0], float)) for p in pos])
+        assert (gap[waiting] > P.RADIUS_M).all(), (f, gap[waiting].min())
+    assert held.sum() >= n // 4  # the case is not empty: many stopped at the kerb
+
+
+# A walker on the sidewalk, its edge (radius 0.3 m) 0.05 m short of the kerb (y = -3.5),
+# crossing north at 1.5 m/s: its next step (0.1 m) takes its body onto the carriageway. The car
+# in the far lane, its centre at y = CAR_Y (body side nearest the walker at y = 0.45): 4.3 m
+# across from the walker's centre.
+KERB = ([0.0, -3.85], [0.0, 10.0])
+CAR_Y = 1.45
 
 
 def test_walker_at_the_kerb_waits_while_the_car_is_within_the_check_distance():
     # Car heading east in the far lane, its front 3.75 m west of the walker: the walker's edge
     # is sqrt(3.75^2 + 4.3^2) - 0.3 = 5.41 m from the body (< 6 m).
-    near = _car(-6.0, 1.75)
+    near = _car(-6.0, CAR_Y)
     peds = _one(*KERB)
     out, gap = _stepper()(peds, near, 1)
     assert np.allclose(np.asarray(out.pos), np.asarray(peds.pos)) and bool(out.waiting[0])
@@ -185,15 +249,15 @@ def test_walker_at_the_kerb_waits_while_the_car_is_within_the_check_distance():
 def test_walker_at_the_kerb_walks_on_when_the_car_is_beyond_the_check_distance():
     # Front 7.75 m west: sqrt(7.75^2 + 4.3^2) - 0.3 = 8.56 m > 6 m.
     peds = _one(*KERB)
-    out, _ = _stepper()(peds, _car(-10.0, 1.75), 1)
-    np.testing.assert_allclose(np.asarray(out.pos[0]), [0.0, -3.55 + 1.5 * DT], atol=1e-6)
+    out, _ = _stepper()(peds, _car(-10.0, CAR_Y), 1)
+    np.testing.assert_allclose(np.asarray(out.pos[0]), [0.0, -3.85 + 1.5 * DT], atol=1e-6)
     assert not bool(out.waiting[0]) and float(out.wait_s[0]) == 0.0
 
 
 def test_walker_gives_up_after_the_timeout_and_takes_its_next_destination():
     walkers = P.WalkerParams(timeout_s=0.5)
     step = _stepper(walkers)
-    near = _car(-6.0, 1.75)
+    near = _car(-6.0, CAR_Y)
     peds = _one(*KERB)
     waited = []
     for f in range(1, 9):
@@ -298,20 +362,20 @@ def test_a_groups_carriageways_are_all_its_pedestrians_can_reach(seed, scenario)
 
 # The walker's defaults, pinned on either side (the kerb cases above sit at 5.41 m and 8.56 m,
 # where any check distance between them passes). A car heading east in the far lane (centre
-# y = 1.75, near side y = 0.75) seen from the kerb walker (centre y = -3.55): 4.3 m across to
+# y = CAR_Y, near side y = 0.45) seen from the kerb walker (centre y = -3.85): 4.3 m across to
 # the body's side, so with its front dx metres west of the walker, the walker's edge is
 # hypot(dx, 4.3) - 0.3 from the body, and a gap g needs dx = sqrt((g + 0.3)^2 - 4.3^2).
 @pytest.mark.parametrize("gap, waits", [(5.95, True), (6.05, False)])
 def test_the_default_check_distance_is_6_m(gap, waits):
     assert P.WalkerParams().check_distance_m == 6.0  # CARLA's HasVehicleNear(walker, 6.0)
     dx = np.sqrt((gap + 0.3) ** 2 - 4.3**2)  # 4.536 m for 5.95 m, 4.682 m for 6.05 m
-    car = _car(-(dx + 0.5 * VP.length_m), 1.75)
+    car = _car(-(dx + 0.5 * VP.length_m), CAR_Y)
     peds = _one(*KERB)
     assert float(_body_gap(peds.pos, car)[0]) == pytest.approx(gap, abs=1e-4)  # at the kerb
     out, _ = _stepper()(peds, car, 1)  # the default WalkerParams
     assert bool(out.waiting[0]) == waits
     y = float(out.pos[0, 1])
-    assert y == pytest.approx(-3.55 if waits else -3.55 + 1.5 * DT, abs=1e-6)
+    assert y == pytest.approx(-3.85 if waits else -3.85 + 1.5 * DT, abs=1e-6)
 
 
 @functools.cache
@@ -348,7 +412,7 @@ def test_the_default_timeout_is_60_s():
     assert P.WalkerParams().timeout_s == 60.0  # CARLA 0.9
     car_x = np.full(N_WAIT_FRAMES, -6.0, np.float32)  # gap 5.41 m (the case above): it waits
     pos, waiting, wait_s, leg = jax.device_get(
-        _walk_past()(_one(*KERB), car_x, np.float32(1.75)))
+        _walk_past()(_one(*KERB), car_x, np.float32(CAR_Y)))
     # The wait is summed in float32, a frame (1/15 s) at a time, and compared with 60 s.
     acc, give_up = np.float32(0.0), None
     for f in range(1, N_WAIT_FRAMES + 1):
@@ -377,11 +441,11 @@ def test_walker_waits_while_the_car_passes_and_walks_on_once_it_has():
     gap 5.86 m, waits; frame 39: x = 7.0, gap hypot(4.75, 4.3) - 0.3 = 6.107 m, walks."""
     f = np.arange(1, N_WAIT_FRAMES + 1)
     car_x = (-6.0 + f / 3.0).astype(np.float32)
-    pos, waiting, wait_s, _ = jax.device_get(_walk_past()(_one(*KERB), car_x, np.float32(1.75)))
+    pos, waiting, wait_s, _ = jax.device_get(_walk_past()(_one(*KERB), car_x, np.float32(CAR_Y)))
     assert waiting[:38].all() and not waiting[38:60].any()
     np.testing.assert_allclose(wait_s[:38], DT * np.arange(1, 39), rtol=1e-5)
     assert (wait_s[38:60] == 0.0).all()
     np.testing.assert_array_equal(pos[:38], np.tile(np.float32(KERB[0]), (38, 1)))
     # From frame 39 on it walks north at 1.5 m/s: 0.1 m a frame.
-    np.testing.assert_allclose(pos[38:60, 1], -3.55 + 0.1 * np.arange(1, 23), atol=1e-5)
+    np.testing.assert_allclose(pos[38:60, 1], -3.85 + 0.1 * np.arange(1, 23), atol=1e-5)
     assert (pos[38:60, 0] == 0.0).all()

@@ -245,18 +245,19 @@ def test_a_walker_stops_at_the_kerb_for_the_passing_car_by_hand():
     Road: the carriageway y in [-3.5, 3.5]. Car: 4.5 m x 2 m, centre y = -1.75 (the near
     lane, its side at y = -2.75), heading east from x = -24 at its top speed, 15 m/s: 1 m a
     frame (1/15 s), so after frame f its centre is at x = -24 + f (full throttle keeps it at
-    15 m/s; a straight route steers 0). Walker: 1.5 m/s (0.1 m a frame) north from (0, -5.05)
-    on the sidewalk to (0, 10).
+    15 m/s; a straight route steers 0). Walker: radius 0.3 m, 1.5 m/s (0.1 m a frame) north from
+    (0, -5.35) on the sidewalk to (0, 10).
 
-    - Frames 1-15 it walks: y = -5.05 + 0.1 f; after frame 15 it stands at the kerb, y = -3.55.
-    - Frame 16 would take it onto the carriageway (y = -3.45). The car is at x = -8, its front
-      5.75 m west of the walker and 0.8 m across (-2.75 - -3.55): the walker's edge is
-      hypot(5.75, 0.8) - 0.3 = 5.505 m from the body, within 6 m: it stops.
+    - Frames 1-15 it walks: y = -5.35 + 0.1 f; after frame 15 it stands at the kerb, y = -3.85
+      (its edge 0.05 m short of it).
+    - Frame 16 would take its body onto the carriageway (y = -3.75, edge -3.45). The car is
+      at x = -8, its front 5.75 m west of the walker and 1.1 m across (-2.75 - -3.85): the
+      walker's edge is hypot(5.75, 1.1) - 0.3 = 5.554 m from the body, within 6 m: it stops.
     - Frames 16-32 it waits, 17 frames (1.133 s): the body stays within 6 m. Alongside
-      (frames 22-26, |x| <= 2.25) the gap is 0.8 - 0.3 = 0.5 m, the closest of the run; at
-      frame 32 (x = 8) the rear corner is 5.75 m east: 5.505 m again.
-    - Frame 33 (x = 9): hypot(6.75, 0.8) - 0.3 = 6.497 m > 6 m: it steps onto the road,
-      y = -3.45, and walks on, 0.1 m a frame: y = -3.45 + 0.1 (f - 33).
+      (frames 22-26, |x| <= 2.25) the gap is 1.1 - 0.3 = 0.8 m, the closest of the run; at
+      frame 32 (x = 8) the rear corner is 5.75 m east: 5.554 m again.
+    - Frame 33 (x = 9): hypot(6.75, 1.1) - 0.3 = 6.539 m > 6 m: it steps onto the road,
+      y = -3.75, and walks on, 0.1 m a frame: y = -3.75 + 0.1 (f - 33).
     No contact: the car passed before it stepped out."""
     from crowdsim import pedestrians as ped_lib
     from crowdsim import vehicle as veh_lib
@@ -269,7 +270,7 @@ def test_a_walker_stops_at_the_kerb_for_the_passing_car_by_hand():
         route=veh_lib.build_route(np.array([[-24.0, -1.75], [60.0, -1.75]]), 100, vp),
         **jax.device_put({
             "roads": np.asarray([[rectangle_road(-50.0, 100.0, -3.5, 3.5)]], np.float32),
-            "points": np.asarray([[[0.0, -5.05], [0.0, 10.0]]], np.float32),
+            "points": np.asarray([[[0.0, -5.35], [0.0, 10.0]]], np.float32),
             "n_points": np.array([2], np.int32), "n_spawn_points": np.array([2], np.int32)}))
 
     def full_throttle(view):
@@ -277,7 +278,7 @@ def test_a_walker_stops_at_the_kerb_for_the_passing_car_by_hand():
 
     @jax.jit
     def four_seconds():
-        peds = ped_lib.walking([[0.0, -5.05]], [[0.0, 10.0]], 1.5, scene, seed=[1])
+        peds = ped_lib.walking([[0.0, -5.35]], [[0.0, 10.0]], 1.5, scene, seed=[1])
         carry = rollout.start_carry(veh_lib.start_on(scene.route, vp.max_speed), peds)
 
         def second(c, _):
@@ -294,17 +295,17 @@ def test_a_walker_stops_at_the_kerb_for_the_passing_car_by_hand():
     np.testing.assert_allclose(car[:, 1], -1.75, atol=1e-6)
     i = f - 1  # row of frame f
     walk1, wait, walk2 = i[f <= 15], i[(f >= 16) & (f <= 32)], i[f >= 33]
-    np.testing.assert_allclose(pos[walk1, 1], -5.05 + 0.1 * f[walk1], atol=1e-5)
+    np.testing.assert_allclose(pos[walk1, 1], -5.35 + 0.1 * f[walk1], atol=1e-5)
     assert not waiting[walk1].any() and not waiting[walk2].any() and waiting[wait].all()
-    np.testing.assert_allclose(pos[wait, 1], -3.55, atol=1e-5)
+    np.testing.assert_allclose(pos[wait, 1], -3.85, atol=1e-5)
     np.testing.assert_allclose(wait_s[wait], (f[wait] - 15) / 15.0, rtol=1e-5)
     assert wait_s[31] == pytest.approx(17 / 15, rel=1e-5)  # 1.133 s waited at frame 32
     assert (wait_s[walk2] == 0.0).all()
-    np.testing.assert_allclose(pos[walk2, 1], -3.45 + 0.1 * (f[walk2] - 33), atol=1e-5)
+    np.testing.assert_allclose(pos[walk2, 1], -3.75 + 0.1 * (f[walk2] - 33), atol=1e-5)
     assert (pos[:, 0] == 0.0).all()
     # A few frames spelled out: 10, 15 (the kerb), 20 (waiting), 33 (onto the road), 50.
-    for frame, y in [(10, -4.05), (15, -3.55), (20, -3.55), (33, -3.45), (50, -1.75)]:
+    for frame, y in [(10, -4.35), (15, -3.85), (20, -3.85), (33, -3.75), (50, -2.05)]:
         assert pos[frame - 1, 1] == pytest.approx(y, abs=1e-5), frame
     assert int(carry.collisions) == 0
-    assert float(carry.min_gap) == pytest.approx(0.5, abs=1e-5)
+    assert float(carry.min_gap) == pytest.approx(0.8, abs=1e-5)
     assert int(carry.frames) == 60 and not bool(carry.car.arrived)
