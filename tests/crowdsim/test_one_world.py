@@ -177,11 +177,11 @@ def test_every_world_runs_one_walker_model():
     assert world.UNIFORM != world.DEMAND
 
 
-# A run the shipped learned controller drives into a pedestrian (found by simulating runs 0-11
-# of every traversal of the engine fixture's grid: the only contact in the first 60 s of any of
-# them is C Mon 13:00 run 2's, at 40.8 s); its first N_SECONDS seconds hold that contact.
-# Run 0 of the same traversal touches nobody in them.
-LEARNED_TRAVERSAL, LEARNED_RUNS, N_SECONDS = ("C", "Mon", "13:00"), (2, 0), 42
+# A run the shipped learned controller drives into a pedestrian (found by simulating runs 0-47
+# of every traversal of the engine fixture's grid: the earliest contact of any of them is
+# A Sat 17:00 run 33's, at 98.8 s); its first N_SECONDS seconds hold that contact. Run 0 of the
+# same traversal is compared too.
+LEARNED_TRAVERSAL, LEARNED_RUNS, N_SECONDS = ("A", "Sat", "17:00"), (33, 0), 100
 
 
 def _frame_record(car, peds):
