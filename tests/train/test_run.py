@@ -113,6 +113,24 @@ def test_a_bad_recipe_file_is_one_error_naming_the_field(tmp_path, text, field):
         load_config(f)
 
 
+def test_the_stage3_recipe_starts_from_the_stage2_network():
+    """train/configs/town_stage3.json loads and names the stage-2 controller, which exists and
+    is the stage-2 recipe's network (the same `small` network and grid as stage 1's)."""
+    from pathlib import Path
+
+    from train.controller import load_controller
+
+    root = Path(__file__).resolve().parents[2]
+    stage3 = load_config(root / "train" / "configs" / "town_stage3.json")
+    assert (stage3.reward, stage3.town_fraction, stage3.replay_obs) == ("safe", 0.75, "compact")
+    assert stage3.init_controller == "train/data/stage2_controller.msgpack"
+    stage2 = load_controller(root / stage3.init_controller)
+    stage1 = load_controller(root / load_config(root / "train/configs/town.json").init_controller)
+    assert stage2.meta["config"]["reward"] == "safe"
+    assert stage2.meta["config"]["town_fraction"] == 0.5
+    assert stage2.grid_config == stage1.grid_config
+
+
 def test_the_town_recipe_starts_from_the_stage1_network():
     """train/configs/town.json (stage 2) loads, names an existing stage-1 controller, trains
     in mixed worlds with the "safe" reward; start_from_controller puts that network in every
