@@ -50,7 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from common import machine, median_time  # noqa: E402
+from common import machine, matmul_rate, median_time  # noqa: E402
 
 import crowdsim  # noqa: E402
 from crowdsim import rollout  # noqa: E402
@@ -238,14 +238,6 @@ def copy_bandwidth(nbytes: int, repeats: int, min_s: float = 0.05) -> float:
     return 2 * 4 * n / float(np.median(times))
 
 
-def matmul_rate(n: int, repeats: int) -> tuple[float, float]:
-    """(FLOP/s, cores used) of a jitted n x n float32 jnp.dot (2 n^3 per product), median of
-    `repeats`."""
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    f = jax.jit(jnp.dot)
-    return 2 * n**3 / median_time(f, a, a, repeats=repeats), cores_used(f, a, a)
-
-
 def cores_used(fn, *args, calls: int = 3) -> float:
     """This process's CPU seconds per wall second over `calls` calls of compiled `fn`: about
     how many cores it keeps busy (XLA may run a matmul on several threads)."""
@@ -361,7 +353,9 @@ def run(args) -> dict:
           + (" (frame loop scaled up by its trip counts)" if counted_once else ""))
     lanes, slots = fresh_lanes(town, world, config, args.traversal, args.runs)
     state = tree_bytes(lanes)
-    rate, matmul_cores = matmul_rate(args.matmul_n, args.repeats)
+    rate = matmul_rate(args.matmul_n, args.repeats)
+    a = jnp.ones((args.matmul_n, args.matmul_n), jnp.float32)
+    matmul_cores = cores_used(jax.jit(jnp.dot), a, a)
     limits = {"flops_per_s": rate,
               "dram_bytes_per_s": copy_bandwidth(args.bandwidth_mib * MIB, args.repeats),
               "cache_bytes_per_s": copy_bandwidth(max(state, MIB // 4), args.repeats)}

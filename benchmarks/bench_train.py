@@ -44,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from common import matmul_rate  # noqa: E402
 
 from crowdsim.atomic import write_text  # noqa: E402
 from crowdsim.observation import ObsConfig  # noqa: E402
@@ -91,17 +92,6 @@ def replay_footprint(tr, budget_bytes: int = 2 * GIB) -> dict:
     per = item_bytes(one)
     return {"bytes_per_transition": per, "obs_bytes": item_bytes(one.obs),
             "budget_bytes": budget_bytes, "max_capacity": max_capacity(per, budget_bytes)}
-
-
-def matmul_rate(n: int = 1024, reps: int = 20) -> float:
-    """FLOP/s of a jitted n x n float32 matmul on this machine (2 n^3 per product)."""
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    f = jax.jit(lambda x, y: x @ y)
-    jax.block_until_ready(f(a, a))
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        jax.block_until_ready(f(a, a))
-    return 2 * n**3 * reps / (time.perf_counter() - t0)
 
 
 def bench_update(tr, state, n: int, rounds: int = 3) -> dict:

@@ -1,4 +1,5 @@
-"""What the benchmark scripts share: a median wall time of a jitted call, and the machine."""
+"""What the benchmark scripts share: a median wall time of a jitted call, the matmul rate,
+and the machine."""
 
 from __future__ import annotations
 
@@ -19,6 +20,15 @@ def median_time(fn, *args, repeats: int) -> float:
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def matmul_rate(n: int = 1024, repeats: int = 20) -> float:
+    """FLOP/s of a jitted n x n float32 matmul on this machine (2 n^3 per product), from the
+    median time of `repeats` products."""
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    return 2 * n**3 / median_time(jax.jit(jnp.dot), a, a, repeats=repeats)
 
 
 def machine() -> dict:
