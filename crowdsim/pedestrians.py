@@ -89,10 +89,11 @@ class Pedestrians:
     waiting: jax.Array  # bool[P]: stood still this frame (at the kerb, or kept off the car)
     wait_s: jax.Array  # f32[P]: seconds waited so far at the kerb it stands at
     exit_dest: jax.Array  # bool[P]: its destination is an exit (it leaves on arrival)
-    # Its group's, copied per slot at spawn so the frame step gathers nothing but points:
+    # Its group's, copied per slot at spawn (the frame step gathers its group's points and
+    # carriageways from the scene: small tables, where a copy per slot would be read from
+    # memory at every frame):
     n_dest: jax.Array  # i32[P]: points of its group (destinations)
     first_exit: jax.Array  # i32[P]: index of its group's first exit point (= n_dest: none)
-    roads: jax.Array  # f32[P, R, 6]: the carriageways its group can reach
 
 
 def walking(pos, dest, speed, scene, active=None, group=None, seed=None) -> Pedestrians:
@@ -119,7 +120,6 @@ def walking(pos, dest, speed, scene, active=None, group=None, seed=None) -> Pede
         exit_dest=jnp.zeros(n, bool),
         n_dest=scene.n_points[group],
         first_exit=scene.n_spawn_points[group],
-        roads=scene.roads[group],
     )
 
 
@@ -182,7 +182,6 @@ def place(seed, slot, group, present, appear_frame, scene):
         exit_dest=first >= first_exit,
         n_dest=n_dest,
         first_exit=first_exit,
-        roads=scene.roads[group],
     )
 
 
@@ -204,6 +203,23 @@ def on_carriageway(pos, roads, radius: float = 0.0):
     return jnp.any(touches & (roads[..., 4] >= 0.0), axis=-1)
 
 
+def carriageways(peds: Pedestrians, scene):
+    """f32[P, R, 6]: the carriageways each pedestrian's group can reach (``scene.roads`` of
+    its group), the rectangles its kerb test (:func:`on_carriageway`) looks at."""
+    return scene.roads[peds.group]
+
+
+def squared_norm(v):
+    """f32[...]: x * x + y * y of vectors f32[..., 2], rounded as ``jnp.sum(v * v, -1)`` is (each
+    square, then their sum). Written out, since XLA's CPU backend makes a reduction over an
+    axis of two a pass of its own; each square goes through a max with 0 (exact: it is >= 0)
+    so that no compiled program fuses a square and the sum into one multiply-add, whose
+    rounding would differ from one program to another."""
+    x2 = jnp.maximum(v[..., 0] * v[..., 0], 0.0)
+    y2 = jnp.maximum(v[..., 1] * v[..., 1], 0.0)
+    return x2 + y2
+
+
 def body_gap(pos, car_pos, car_yaw, vehicle):
     """f32[P] metres from each pedestrian's edge (disc of RADIUS_M) to the car body (a
     vehicle.length_m x vehicle.width_m box at car_pos, heading car_yaw); <= 0 is a contact.
@@ -216,8 +232,8 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
     """Advance every pedestrian by one frame of `dt` seconds around the car where it now is.
 
     car: the :class:`crowdsim.vehicle.Vehicle` after its own move this frame; scene: anything
-    with ``points`` f32[G, K, 2] (a :class:`crowdsim.world.Scene`; the rest of the group's
-    data travels with each pedestrian); frame: i32[],
+    with ``points`` f32[G, K, 2] and ``roads`` f32[G, R, 6] (a :class:`crowdsim.world.Scene`;
+    the rest of the group's data travels with each pedestrian); frame: i32[],
     the number of this frame (frames played once it is done: slots whose ``appear_frame`` it
     reaches enter the scene).
     Returns (pedestrians, gap f32[P]): the gap of :func:`body_gap` after the move, inf for the
@@ -225,7 +241,7 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
     """
     active = peds.active
     delta = peds.dest - peds.pos
-    dist = jnp.sqrt(jnp.sum(delta * delta, axis=-1))
+    dist = jnp.sqrt(squared_norm(delta))
     reach = peds.speed * dt
     arrives = dist <= reach
     frac = jnp.where(arrives, 1.0, reach / jnp.maximum(dist, 1e-6))
@@ -233,8 +249,9 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
 
     gap_here = body_gap(peds.pos, car.pos, car.yaw, vehicle)
     gap_moved = body_gap(moved, car.pos, car.yaw, vehicle)
-    entering = (~on_carriageway(peds.pos, peds.roads, RADIUS_M)
-                & on_carriageway(moved, peds.roads, RADIUS_M))
+    roads = carriageways(peds, scene)
+    entering = (~on_carriageway(peds.pos, roads, RADIUS_M)
+                & on_carriageway(moved, roads, RADIUS_M))
     at_kerb = active & entering & (gap_here <= walkers.check_distance_m)
     kept_off = active & (gap_moved < walkers.body_clearance_m) & (gap_moved < gap_here)
     wait_s = jnp.where(at_kerb, peds.wait_s + jnp.float32(dt), 0.0)
@@ -267,6 +284,6 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
 def velocity(peds: Pedestrians):
     """f32[P, 2] m/s: current walking velocity (zero for inactive or waiting pedestrians)."""
     delta = peds.dest - peds.pos
-    dist = jnp.sqrt(jnp.sum(delta * delta, axis=-1, keepdims=True))
+    dist = jnp.sqrt(squared_norm(delta))[:, None]
     v = delta / jnp.maximum(dist, 1e-6) * peds.speed[:, None]
     return jnp.where((peds.active & ~peds.waiting)[:, None] & (dist > 1e-6), v, 0.0)

@@ -216,12 +216,12 @@ def _rule_driver(config: rollout.SimConfig):
     return make_rule_based_driver(config.rule_driver, config.vehicle)
 
 
-def _frame_record(c):
-    """What a replay keeps of each frame (the carry after the frame)."""
+def _frame_record(c, scene):
+    """What a replay keeps of each frame (the carry after the frame, in `scene`)."""
     p = c.peds
     return {"car": c.car, "pos": p.pos, "dest": p.dest, "active": p.active,
             "waiting": p.waiting, "wait_s": p.wait_s, "leg": p.leg, "touching": c.touching,
-            "on_road": ped_lib.on_carriageway(p.pos, p.roads)}
+            "on_road": ped_lib.on_carriageway(p.pos, ped_lib.carriageways(p, scene))}
 
 
 @functools.lru_cache(maxsize=16)
@@ -233,7 +233,8 @@ def _replay_program(driver, config: rollout.SimConfig, n_slots: int, n_seconds: 
         peds = rollout.compact(peds, n_slots)
 
         def second(c, _):
-            return rollout.play_second_recorded(c, scene, driver, config, _frame_record)
+            return rollout.play_second_recorded(c, scene, driver, config,
+                                                lambda c2: _frame_record(c2, scene))
 
         end, frames = jax.lax.scan(second, rollout.start_carry(car, peds), None,
                                    length=n_seconds)

@@ -402,7 +402,7 @@ def _init_lane(key, path_i, day_i, time_i, world: World, *, n_slots, n_seconds) 
 def near_count(car: veh_lib.Vehicle, peds: ped_lib.Pedestrians, config: SimConfig):
     """i32[]: pedestrians in the scene within ``config.near_radius_m`` of the car centre."""
     d = peds.pos - car.pos
-    inside = peds.active & (jnp.sum(d * d, axis=-1) <= config.near_radius_m**2)
+    inside = peds.active & (ped_lib.squared_norm(d) <= config.near_radius_m**2)
     return jnp.sum(inside, dtype=jnp.int32)
 
 

@@ -331,7 +331,8 @@ def _episode_program(env, driver, n_decisions: int):
                 record = {"car_xy": new.car.pos, "car_yaw": new.car.yaw,
                           "car_speed": new.car.speed, "ped_xy": peds.pos,
                           "ped_active": peds.active, "touching": new.touching & ~done,
-                          "on_road": ped_lib.on_carriageway(peds.pos, peds.roads),
+                          "on_road": ped_lib.on_carriageway(
+                              peds.pos, ped_lib.carriageways(peds, params.scene)),
                           "valid": ~done}
                 collision = collision | (info["collision"] & ~done)
                 contacts = contacts + jnp.where(done, 0, info["contacts"])

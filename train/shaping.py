@@ -250,7 +250,7 @@ class TrainingEnv(_EnvWrapper):
 
     def _frame(self, state: TrainingState, action, params):
         """One frame: (state, reward, terminated, truncated, info)."""
-        from crowdsim.pedestrians import on_carriageway
+        from crowdsim.pedestrians import carriageways, on_carriageway
         from crowdsim.reward import bumper_distances
 
         env = self._env
@@ -262,7 +262,8 @@ class TrainingEnv(_EnvWrapper):
             vp = params.sim.vehicle
             # Only pedestrians on the carriageway count as near: one waiting on the kerb for
             # the car to pass (crowdsim.pedestrians) is out of its way.
-            on_road = inner.peds.active & on_carriageway(inner.peds.pos, inner.peds.roads)
+            roads = carriageways(inner.peds, params.scene)
+            on_road = inner.peds.active & on_carriageway(inner.peds.pos, roads)
             d_left, d_right = bumper_distances(inner.car.pos, inner.car.yaw, inner.peds.pos,
                                                on_road, vp.length_m, vp.width_m,
                                                params.reward.d2)

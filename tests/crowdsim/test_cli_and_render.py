@@ -114,7 +114,8 @@ def _step_walkers(peds, scene, car, n_frames, fps=15):
     hist = []
     for frame in range(n_frames):
         peds, _ = step(peds, frame + 1)
-        hist.append([np.asarray(x) for x in (ped_lib.on_carriageway(peds.pos, peds.roads),
+        on_road = ped_lib.on_carriageway(peds.pos, ped_lib.carriageways(peds, scene))
+        hist.append([np.asarray(x) for x in (on_road,
                                              peds.wait_s, peds.waiting, peds.leg)])
     return [np.stack(x) for x in zip(*hist)]
 

@@ -37,10 +37,15 @@ def _car(x, y, yaw=0.0):
 FAR = _car(1e4, 1e4)
 
 
+def _stepper(walkers: P.WalkerParams | None = None, road: bool = True):
+    """jit: (peds, car, frame) -> (peds, gap), one frame of walkers of group 0 of POINTS, whose
+    carriageway is ROAD (or none: `road` False)."""
+    return _stepper_of(walkers or P.WalkerParams(), road)
+
+
 @functools.cache
-def _stepper(walkers: P.WalkerParams | None = None):
-    walkers = walkers or P.WalkerParams()
-    scene = _scene()  # the walkers carry their group's carriageways; the step reads points
+def _stepper_of(walkers: P.WalkerParams, road: bool):
+    scene = _scene(ROAD if road else NO_ROADS)
     return jax.jit(lambda peds, car, frame: P.step(peds, car, scene, VP, walkers, frame, DT))
 
 
@@ -86,7 +91,7 @@ def test_spawn_at_candidate_points_with_speeds_in_range():
 
 def test_pedestrians_reach_their_destinations_and_pick_new_ones():
     peds = _spawn(32)
-    step = _stepper()
+    step = _stepper(road=False)
     first_dest = np.asarray(peds.dest)
     reached = np.zeros(32, bool)
     for f in range(15 * 40):  # 40 s; the longest leg, a diagonal, is 14.1 m
@@ -104,7 +109,7 @@ def test_pedestrians_reach_their_destinations_and_pick_new_ones():
 
 def test_walking_speed_is_the_drawn_speed():
     peds = _spawn(16)
-    nxt, _ = _stepper()(peds, FAR, 1)
+    nxt, _ = _stepper(road=False)(peds, FAR, 1)
     moved = np.linalg.norm(np.asarray(nxt.pos) - np.asarray(peds.pos), axis=1)
     going = np.linalg.norm(np.asarray(peds.dest) - np.asarray(peds.pos), axis=1) > 0.2
     np.testing.assert_allclose(moved[going], DT * np.asarray(peds.speed)[going], rtol=1e-4)
@@ -116,7 +121,7 @@ def test_absent_pedestrians_stay_put_and_late_ones_appear_at_their_frame():
     peds = _spawn(8, present=np.arange(8) < 6)
     peds = peds.replace(appear_frame=np.array([0, 0, 0, 0, 3, 3, 0, 0], np.int32))
     peds = peds.replace(active=np.asarray(peds.present) & (peds.appear_frame <= 0))
-    step = _stepper()
+    step = _stepper(road=False)
     for f in range(1, 4):
         nxt, gap = step(peds, FAR, f)
         assert np.array_equal(np.asarray(nxt.pos)[4:], np.asarray(peds.pos)[4:])
@@ -320,7 +325,7 @@ def test_nobody_walks_into_a_standing_car(x, y, dx, dy, yaw, speed, on_road):
     if gap0 <= 0.0:
         return  # starts in contact: nothing to prove
     clearance = P.WalkerParams().body_clearance_m
-    step = _stepper()
+    step = _stepper(road=on_road)
     before = gap0
     for f in range(1, 60):
         peds, gap = step(peds, car, f)
@@ -449,3 +454,20 @@ def test_walker_waits_while_the_car_passes_and_walks_on_once_it_has():
     # From frame 39 on it walks north at 1.5 m/s: 0.1 m a frame.
     np.testing.assert_allclose(pos[38:60, 1], -3.85 + 0.1 * np.arange(1, 23), atol=1e-5)
     assert (pos[38:60, 0] == 0.0).all()
+
+
+_squared_norm = jax.jit(P.squared_norm)
+
+
+# Components whose squares are normal floats (XLA's CPU backend flushes subnormals to zero).
+_COMPONENT = st.floats(-1e6, 1e6, width=32).filter(lambda x: x == 0.0 or abs(x) > 1e-15)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(_COMPONENT, _COMPONENT), min_size=1, max_size=40))
+def test_squared_norm_is_the_sum_of_squares_rounded_as_numpy_rounds_it(vectors):
+    """Written out, x * x + y * y rounds exactly as the sum over the last axis (NumPy, float32):
+    each square rounded, then their sum; never a fused multiply-add."""
+    v = np.asarray(vectors, np.float32)
+    want = np.sum(v * v, axis=-1, dtype=np.float32)
+    np.testing.assert_array_equal(np.asarray(_squared_norm(v)), want)
