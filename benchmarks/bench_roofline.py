@@ -17,8 +17,8 @@ the runs, so this is the limit per device):
    loop's cost is scaled up: a frame step and a decision are compiled on their own (vmapped, as
    in the loop) and the missing fps - 1 frames and decisions - 1 decisions are added. The
    fusions are counted executed per second, each while body times its known trip count.
-   Costs are per pedestrian-step (runs x fps x active pedestrians, as bench_sim counts them) and,
-   for the learned driver, per decision (runs x decisions per second).
+   Costs are per pedestrian-step (fps x the active pedestrians of all runs, as bench_sim counts
+   them) and, for the learned driver, per decision (runs x decisions per second).
 3. This machine's limits, measured in the same run: memory bandwidth (NumPy copy, bytes read +
    written per second, median of ``--repeats``) for an array far larger than the caches and for
    one the size of the step's state, and the float32 matmul rate (jitted 1024 x 1024 ``jnp.dot``).
@@ -280,8 +280,8 @@ def measure_driver(name: str, driver, lanes, slots: int, world, config, args, li
     """Compiled step, cost, timing and roofline of one driver on `lanes` ([runs] lanes of
     `slots` pedestrian slots)."""
     cost = step_cost(driver, config, lanes, world, counted_once)
-    active = int(jnp.sum(lanes.carry.peds.active))
-    work = {"pedestrian_step": args.runs * config.fps * active,
+    active = int(jnp.sum(lanes.carry.peds.active))  # over all runs
+    work = {"pedestrian_step": config.fps * active,
             "slot_step": args.runs * config.fps * slots}
     if name == "learned":
         work["decision"] = args.runs * cost["decisions_per_second"]
