@@ -1,7 +1,8 @@
-"""Every benchmark in one go: simulator, env, BN, trainer, controller decisions and the whole
-experiment. Not a test.
+"""Every benchmark in one go: the engine's roofline, simulator, env, BN, trainer, controller
+decisions and the whole experiment. Not a test.
 
-Runs bench_sim, bench_env, bench_bn, bench_controller and bench_engine_driver in this process
+Runs bench_roofline, bench_sim, bench_env, bench_bn, bench_controller and bench_engine_driver in
+this process
 (their ``run`` functions), bench_train and ``python -m eval`` as subprocesses (timed, their
 output kept; a failure is recorded, not raised), then writes ``benchmarks/results.json``
 (machine, jax, devices, date, load average, per benchmark: sizes, figures, baseline, ratio,
@@ -11,7 +12,7 @@ Sizes: the default finishes in about 10-15 minutes on a 2-core CPU; ``--quick`` 
 ``--full`` uses the full sizes (147 traversals x 100 runs, the experiment at 100 runs).
 
 Run: .venv/bin/python benchmarks/run_all.py [--quick | --full]
-     [--only sim env bn train controller engine_driver eval]
+     [--only roofline sim env bn train controller engine_driver eval]
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from crowdsim.atomic import write_text  # noqa: E402
 
 SIZES = {
     "quick": {
+        "roofline": {"runs": 32, "repeats": 3},
         "sim": {"n_runs": 2, "numpy_runs": 2},
         "env": {"work": 20_000, "batches": (64, 1024), "numpy_steps": 1000},
         "bn": {"steps": 1_000_000, "rows": 2_000, "sample": 50},
@@ -51,6 +53,7 @@ SIZES = {
         "eval": ["--runs", "1"],
     },
     "default": {
+        "roofline": {"runs": 64, "repeats": 5},
         "sim": {"n_runs": 20, "numpy_runs": 4},
         "env": {"work": 50_000, "batches": (1, 64, 1024, 4096), "numpy_steps": 3000},
         "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
@@ -60,6 +63,7 @@ SIZES = {
         "eval": ["--runs", "5"],
     },
     "full": {
+        "roofline": {"runs": 256, "repeats": 5},
         "sim": {"n_runs": 100, "numpy_runs": 6},
         "env": {"work": 50_000, "batches": (1, 64, 1024, 4096), "numpy_steps": 3000},
         "bn": {"steps": 10_000_000, "rows": 10_000, "sample": 200},
@@ -69,7 +73,7 @@ SIZES = {
         "eval": ["--runs", "100"],
     },
 }
-ORDER = ("sim", "env", "bn", "train", "controller", "engine_driver", "eval")
+ORDER = ("roofline", "sim", "env", "bn", "train", "controller", "engine_driver", "eval")
 
 
 def cpu_model() -> str:
@@ -204,6 +208,32 @@ def bench_engine_driver(sizes: dict) -> list[dict]:
     }]
 
 
+def bench_roofline(sizes: dict) -> list[dict]:
+    import argparse as _argparse
+
+    import bench_roofline
+
+    args = _argparse.Namespace(runs=sizes["runs"], repeats=sizes["repeats"],
+                               traversal="A Fri 17:00", bandwidth_mib=256, matmul_n=1024)
+    d = bench_roofline.run(args)
+    rows = []
+    for name, unit in (("rule", "pedestrian_step"), ("learned", "decision")):
+        r = d[name]["roofline"]
+        rows.append({
+            "name": f"roofline, {name} driver (bench_roofline)",
+            "sizes": f"{d['traversal']}, {d['runs']} runs, {d[name]['slots']} pedestrian slots",
+            "figure": f"{r[unit + '_per_s']:.4g} {unit.replace('_', '-')}s/s, "
+                      f"{100 * r['fraction_of_cache_roofline']:.1f}% of the in-cache roofline",
+            "baseline": f"limit {r[unit + '_limit_cache']:.4g}/s in cache "
+                        f"({r['cache_bound']}-bound), {r[unit + '_limit_dram']:.4g}/s from DRAM",
+            "ratio": r["fraction_of_cache_roofline"],
+            "targets": ([target(">= 30% of the roofline", r["fraction_of_cache_roofline"] >= 0.3)]
+                        if name == "rule" else []),
+            "figures": {"limits": d["limits"], name: d[name]},
+        })
+    return rows
+
+
 def _subprocess(cmd: list[str], timeout_s: float) -> dict:
     """Run `cmd` from the repository root; wall time, exit status and the end of its output."""
     env = dict(os.environ, RISKAWARE_JAX_CACHE="0")  # no compiled programs from earlier runs
@@ -285,6 +315,7 @@ def bench_eval(args: list[str]) -> list[dict]:
 
 BENCHES = {"sim": bench_sim, "env": bench_env, "bn": bench_bn, "train": bench_train,
            "controller": bench_controller, "engine_driver": bench_engine_driver,
+           "roofline": bench_roofline,
            "eval": bench_eval}
 
 
