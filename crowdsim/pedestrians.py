@@ -241,7 +241,7 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
     """
     active = peds.active
     delta = peds.dest - peds.pos
-    dist = jnp.sqrt(squared_norm(delta))
+    dist = jnp.sqrt(jnp.sum(delta * delta, axis=-1))
     reach = peds.speed * dt
     arrives = dist <= reach
     frac = jnp.where(arrives, 1.0, reach / jnp.maximum(dist, 1e-6))
