@@ -209,11 +209,9 @@ def bench_engine_driver(sizes: dict) -> list[dict]:
 
 
 def bench_roofline(sizes: dict) -> list[dict]:
-    import argparse as _argparse
-
     import bench_roofline
 
-    args = _argparse.Namespace(runs=sizes["runs"], repeats=sizes["repeats"],
+    args = argparse.Namespace(runs=sizes["runs"], repeats=sizes["repeats"],
                                traversal="A Fri 17:00", bandwidth_mib=256, matmul_n=1024)
     d = bench_roofline.run(args)
     rows = []
