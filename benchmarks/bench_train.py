@@ -145,7 +145,7 @@ def _plain_parts(cfg: TrainConfig):
     def make_transition(obs, action, reward, info, terminated):
         return Transition(obs=_store(obs, dtype), action=action, reward=reward,
                           next_obs=_store(info["final_observation"], dtype),
-                          terminated=terminated)
+                          terminated=terminated, collided=terminated & info["collision"])
 
     return (env, params, tr, state, make_transition,
             jax.jit(tr.replay.add, donate_argnums=0), jax.jit(tr.update, donate_argnums=(0, 1)))

@@ -50,7 +50,12 @@ class TrainConfig:
     chunk_steps: int = 8_000  # transitions per jitted chunk (progress, metrics, checkpoints)
     checkpoint_every_chunks: int = 10  # 0: no checkpoints (and no snapshots to select from)
     # Network and optimiser
-    network: str = "small"  # "small", "light" or "paper" (train.networks)
+    network: str = "small"  # "small", "small_safe", "light" or "paper" (train.networks)
+    # The safety critic of the "small_safe" network (train.safety): the discount of its
+    # collision probability (per decision), and the greedy rule's threshold on it (the best
+    # action among those rated at most this; 1: the plain argmax). Not read by the others.
+    critic_gamma: float = 0.9
+    critic_threshold: float = 0.2
     optimizer: str = "rmsprop"  # "rmsprop" or "adam"
     learning_rate: float = 2.5e-4
     rmsprop_decay: float = 0.9
@@ -189,6 +194,9 @@ def validate(c: TrainConfig) -> None:
         ("town_fraction", finite(c.town_fraction) and 0 <= c.town_fraction <= 1, "in [0, 1]"),
         ("town_stretch_m", finite(c.town_stretch_m) and c.town_stretch_m >= 20, ">= 20 m"),
         ("collision_margin", finite(c.collision_margin) and c.collision_margin > 1, "> 1"),
+        ("critic_gamma", finite(c.critic_gamma) and 0 <= c.critic_gamma < 1, "in [0, 1)"),
+        ("critic_threshold", finite(c.critic_threshold) and 0 < c.critic_threshold <= 1,
+         "in (0, 1]"),
     ]
     for name, ok, what in checks:
         if not ok:

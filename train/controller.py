@@ -32,6 +32,8 @@ class Controller:
     ``act(obs)``: i32[...] greedy actions for observations with any batch shape [...].
     ``action_repeat``: each action is meant to be held for that many simulator frames (the
     decision interval it was trained with; 1 for controllers that record none).
+    ``critic_threshold``: for a network with a safety critic (:mod:`train.safety`), the
+    greedy rule's threshold on its collision probability.
     """
 
     network_name: str
@@ -67,15 +69,40 @@ class Controller:
                              f"obs_path={config.path}) makes {config.n_layers}")
         return config
 
-    def q_values(self, obs) -> jax.Array:
-        """f32[..., 4]: Q-values (obs: ``grid f32[..., L, 40, 30]`` on ``grid_config``,
-        ``speed f32[...]`` m/s)."""
+    @property
+    def critic_threshold(self) -> float:
+        """The greedy rule's threshold on the critic's collision probability: the JSON's own
+        ``critic_threshold`` when set (chosen after training), else its training config's
+        (1.0, the plain argmax, when neither has one)."""
+        if "critic_threshold" in self.meta:
+            return float(self.meta["critic_threshold"])
+        return float(self.meta.get("config", {}).get("critic_threshold", 1.0))
+
+    def outputs(self, obs) -> jax.Array:
+        """f32[..., 4] Q-values, or f32[..., 8] Q-values then critic logits for a network with
+        a safety critic (obs: ``grid f32[..., L, 40, 30]`` on ``grid_config``, ``speed
+        f32[...]`` m/s)."""
         return self.network.apply(self.params, obs)
+
+    def q_values(self, obs) -> jax.Array:
+        """f32[..., 4]: the task head's Q-values."""
+        return self.outputs(obs)[..., : self.n_actions]
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.meta.get("n_actions", 4))
+
+    def decide(self, outputs) -> jax.Array:
+        """i32[...]: the greedy action of the network's `outputs` (the argmax of the Q-values;
+        with a critic, the best among the actions it rates at most ``critic_threshold``)."""
+        from train.safety import decide
+
+        return decide(outputs, self.n_actions, self.critic_threshold)
 
     def act(self, obs) -> jax.Array:
         """i32[...]: the greedy action (0: full brake ... 3: full throttle). Jittable,
         vmappable."""
-        return jnp.argmax(self.q_values(obs), axis=-1).astype(jnp.int32)
+        return self.decide(self.outputs(obs))
 
     def act_among(self, car, peds, footprint, route=None) -> jax.Array:
         """i32[]: the greedy action of one ego `car` among `peds` (a crowdsim ``Vehicle`` and
@@ -91,10 +118,10 @@ class Controller:
         if not isinstance(network, SmallQNetwork):
             return self.act(observe(car, peds, config, footprint, route))
         cell, values, path_cell = observe_cells(car, peds, config, route)
-        q = small_q_from_cells(network, self.params, cell, values, car.speed,
-                               background(config, footprint), config.n_rows, config.n_cols,
-                               path_cell)
-        return jnp.argmax(q, axis=-1).astype(jnp.int32)
+        out = small_q_from_cells(network, self.params, cell, values, car.speed,
+                                 background(config, footprint), config.n_rows, config.n_cols,
+                                 path_cell)
+        return self.decide(out)
 
     def policy(self) -> GreedyPolicy:
         """As a ``crowdsim.evaluate`` policy ``(key, obs, state, params) -> i32[]`` (one decision
@@ -102,8 +129,8 @@ class Controller:
         :func:`train.evaluate.evaluate_all` does). It is a pytree whose leaves are the network
         parameters, so the evaluation of every controller of one architecture is one
         compilation."""
-        return GreedyPolicy(network_name=self.network_name,
-                            n_actions=int(self.meta.get("n_actions", 4)), params=self.params)
+        return GreedyPolicy(network_name=self.network_name, n_actions=self.n_actions,
+                            critic_threshold=self.critic_threshold, params=self.params)
 
 
 @struct.dataclass
@@ -113,12 +140,15 @@ class GreedyPolicy:
 
     network_name: str = struct.field(pytree_node=False)
     n_actions: int = struct.field(pytree_node=False)
+    critic_threshold: float = struct.field(pytree_node=False, default=1.0)
     params: Any = None
 
     def __call__(self, key, obs, state, env_params) -> jax.Array:
-        """i32[]: argmax of the Q-values of `obs` (the other arguments are not read)."""
+        """i32[]: the controller's greedy action for `obs` (the other arguments are not
+        read)."""
         del key, state, env_params
-        return Controller(self.network_name, self.params, {"n_actions": self.n_actions}).act(obs)
+        meta = {"n_actions": self.n_actions, "critic_threshold": self.critic_threshold}
+        return Controller(self.network_name, self.params, meta).act(obs)
 
 
 def copy_controller(src: str | Path, dst: str | Path) -> None:

@@ -44,6 +44,7 @@ class Transition:
     reward: jax.Array  # f32[]
     next_obs: Any  # observation after the step (the terminal one if the episode ended)
     terminated: jax.Array  # bool[]: no bootstrap (collision / goal); truncation bootstraps
+    collided: jax.Array  # bool[]: the step ended in a collision (the safety critic's target)
 
 
 @struct.dataclass
@@ -91,14 +92,18 @@ class ChunkMetrics:
     overflowed: jax.Array
 
 
-def double_dqn_targets(q_next_online, q_next_target, reward, terminated, gamma, double=True):
+def double_dqn_targets(q_next_online, q_next_target, reward, terminated, gamma, double=True,
+                       a_star=None):
     """f32[B]: ``r + gamma (1 - terminated) Q_target(s', argmax_a Q_online(s', a))``.
 
-    q_next_online, q_next_target f32[B, A]; reward f32[B]; terminated bool[B]. With
-    ``double=False``: the DQN target ``max_a Q_target(s', a)``.
+    q_next_online, q_next_target f32[B, A]; reward f32[B]; terminated bool[B]. `a_star`
+    i32[B]: the online network's action in s' when its rule is not the plain argmax (the
+    safety critic's, :func:`train.safety.constrained_greedy`). With ``double=False``: the DQN
+    target ``max_a Q_target(s', a)``.
     """
     if double:
-        a_star = jnp.argmax(q_next_online, axis=-1)
+        if a_star is None:
+            a_star = jnp.argmax(q_next_online, axis=-1)
         q_next = jnp.take_along_axis(q_next_target, a_star[:, None], axis=-1)[:, 0]
     else:
         q_next = jnp.max(q_next_target, axis=-1)
@@ -168,29 +173,49 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
 
     ``update(learner, replay_state, key, beta) -> (learner, replay_state, (loss f32[],
     q f32[]))``. `to_grid` turns stored observations (batched) into what the network takes.
+    A network with a safety critic (:mod:`train.safety`) adds the critic's cross-entropy to
+    the loss, both heads bootstrap at the action of the online network's constrained rule,
+    and a transition's priority is its TD error plus the critic's error.
     """
+    from train.safety import constrained_greedy, critic_loss, critic_targets, split_outputs
+
+    n = network.n_actions
+    with_critic = bool(getattr(network, "critic", False))
+
+    def taken(values, action):
+        return jnp.take_along_axis(values, action[:, None], axis=-1)[:, 0]
 
     def loss_fn(params, target_params, batch, weights):
-        q = network.apply(params, batch.obs)
-        q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
-        q_next_online = network.apply(params, batch.next_obs)
-        q_next_target = network.apply(target_params, batch.next_obs)
-        targets = double_dqn_targets(jax.lax.stop_gradient(q_next_online), q_next_target,
-                                     batch.reward, batch.terminated, config.gamma, config.double)
+        out = network.apply(params, batch.obs)
+        out_next_online = jax.lax.stop_gradient(network.apply(params, batch.next_obs))
+        out_next_target = network.apply(target_params, batch.next_obs)
+        q_taken = taken(out[:, :n], batch.action)
+        q_next_online, p_next_online = split_outputs(out_next_online, n)
+        q_next_target, p_next_target = split_outputs(out_next_target, n)
+        a_next = (constrained_greedy(q_next_online, p_next_online, config.critic_threshold)
+                  if with_critic else None)
+        targets = double_dqn_targets(q_next_online, q_next_target, batch.reward,
+                                     batch.terminated, config.gamma, config.double, a_next)
         loss, td = td_loss(q_taken, targets, weights, config.loss)
-        return loss, (td, jnp.mean(q_taken))
+        priority = jnp.abs(td)
+        if with_critic:
+            c_targets = critic_targets(p_next_target, a_next, batch.collided, batch.terminated,
+                                       config.critic_gamma)
+            c_loss, c_err = critic_loss(taken(out[:, n:], batch.action), c_targets, weights)
+            loss, priority = loss + c_loss, priority + jnp.abs(c_err)
+        return loss, (priority, jnp.mean(q_taken))
 
     def update(learner: Learner, rstate: ReplayState, key, beta):
         sample = replay.sample(rstate, key, config.batch_size, beta)
         batch = sample.items.replace(obs=to_grid(sample.items.obs),
                                      next_obs=to_grid(sample.items.next_obs))
         weights = sample.weights if config.prioritized else jnp.ones_like(sample.weights)
-        (loss, (td, q_mean)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        (loss, (priority, q_mean)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             learner.params, learner.target_params, batch, weights)
         upd, opt_state = optimizer.update(grads, learner.opt_state, learner.params)
         params = optax.apply_updates(learner.params, upd)
         if config.prioritized:
-            rstate = replay.update(rstate, sample.indices, jnp.abs(td))
+            rstate = replay.update(rstate, sample.indices, priority)
         updates = learner.updates + 1
         sync = (updates % config.target_update_every) == 0
         target = jax.tree.map(lambda t, p: jnp.where(sync, p, t), learner.target_params, params)
@@ -300,7 +325,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         one, otherwise the network's greedy one. `guide` i32[B]: the actions an exploratory
         step takes with probability ``config.guide_prob`` (the creeping guide's), else a
         uniformly random one."""
-        greedy = greedy_actions(network, params, to_grid(obs))
+        greedy = greedy_actions(network, params, to_grid(obs), config.critic_threshold)
         k_u, k_a, k_g = jax.random.split(key, 3)
         b = greedy.shape[0]
         explore = jax.random.uniform(k_u, (b,)) < epsilon
@@ -317,7 +342,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         example = Transition(obs=_store(one_obs, store_dtype), action=jnp.zeros((), jnp.int32),
                              reward=jnp.zeros((), jnp.float32),
                              next_obs=_store(one_obs, store_dtype),
-                             terminated=jnp.zeros((), bool))
+                             terminated=jnp.zeros((), bool), collided=jnp.zeros((), bool))
         learner = Learner(params=params, target_params=params,
                           opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32))
         return TrainState(learner=learner, replay=replay.init(example), env_state=env_state,
@@ -335,10 +360,11 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         obs, env_state, reward, terminated, truncated, info = v_step(
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
         )
+        hit = terminated & info.get("collision", jnp.zeros_like(terminated))
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),
-                           terminated=terminated)
+                           terminated=terminated, collided=hit)
         rstate = replay.add(state.replay, trans)
         overflowed = jnp.sum(_overflowed(trans.obs) | _overflowed(trans.next_obs),
                              dtype=jnp.int32)
@@ -449,6 +475,11 @@ def _overflowed(obs) -> jax.Array:
     return overflow > 0
 
 
-def greedy_actions(network, params, obs) -> jax.Array:
-    """i32[B]: argmax_a Q(obs, a) for a batch of observations."""
-    return jnp.argmax(network.apply(params, obs), axis=-1).astype(jnp.int32)
+def greedy_actions(network, params, obs, threshold=1.0) -> jax.Array:
+    """i32[B]: the greedy actions for a batch of observations: argmax_a Q(obs, a), or with a
+    safety critic the best among the actions it rates at most `threshold`
+    (:func:`train.safety.decide`)."""
+    from train.safety import decide
+
+    return decide(network.apply(params, obs), network.n_actions, threshold)
+

@@ -131,6 +131,7 @@ class SmallHead(nn.Module):
     n_actions: int = 4
     filters: int = 32
     hidden: int = 128
+    out_bias: float = 0.0  # initial bias of the outputs
 
     @nn.compact
     def __call__(self, patches, speed):
@@ -138,7 +139,7 @@ class SmallHead(nn.Module):
         x = nn.relu(Conv(self.filters, 3, 2)(x))
         x = jnp.concatenate([x.reshape(x.shape[0], -1), speed], axis=-1)
         x = nn.relu(nn.Dense(self.hidden)(x))
-        return nn.Dense(self.n_actions)(x)
+        return nn.Dense(self.n_actions, bias_init=nn.initializers.constant(self.out_bias))(x)
 
 
 class SmallQNetwork(nn.Module):
@@ -151,12 +152,19 @@ class SmallQNetwork(nn.Module):
     ego-footprint background plus at most one pedestrian per cell, so
     :func:`small_q_from_cells` computes the same Q-values from the pedestrians directly,
     without building the grid (what the Monte Carlo engine uses).
+
+    With ``critic=True`` (the "small_safe" network, :mod:`train.safety`) a second head of the
+    same shape (its own weights, called "critic") reads the same patch layer and the outputs
+    are f32[..., 2 * n_actions]: the Q-values, then the critic's collision logits, which start
+    at ``CRITIC_INIT_LOGIT`` (a collision probability of about 0.01: an untrained critic allows
+    every action).
     """
 
     n_actions: int = 4
     patch_filters: int = 16
     filters: int = 32
     hidden: int = 128
+    critic: bool = False
 
     @nn.compact
     def __call__(self, obs):
@@ -173,11 +181,33 @@ class SmallQNetwork(nn.Module):
         k = kernel.reshape(n_layers, PATCH, PATCH, self.patch_filters)
         patches = jnp.einsum("blhpwq,lpqf->bhwf", grid, k) + bias
         speed = jnp.asarray(obs.speed, jnp.float32).reshape(-1, 1) / SPEED_SCALE_MPS
-        q = self.head()(patches, speed)
-        return q.reshape(lead + (self.n_actions,))
+        out = jnp.concatenate([small_head(self, head, head)(patches, speed)
+                               for head in head_names(self)], axis=-1)
+        return out.reshape(lead + (out.shape[-1],))
 
-    def head(self):
-        return SmallHead(self.n_actions, self.filters, self.hidden, name="head")
+
+class SafeSmallQNetwork(SmallQNetwork):
+    """:class:`SmallQNetwork` with its safety critic (``critic=True``): "small_safe"."""
+
+    critic: bool = True
+
+
+CRITIC_INIT_LOGIT = -4.6  # sigmoid(-4.6) = 0.0100
+
+
+def head_names(network: SmallQNetwork) -> tuple[str, ...]:
+    """The heads on the patch layer, in output order: "head" (the Q-values), then "critic"
+    when the network has one."""
+    return ("head", "critic") if network.critic else ("head",)
+
+
+def small_head(network: SmallQNetwork, head: str, name: str | None = None) -> SmallHead:
+    """The network's :class:`SmallHead` called `head` (a submodule named `name` inside
+    ``__call__``; unnamed to be applied on its own parameters). Functions, not methods: a
+    method of an unbound module would run inside a module context."""
+    bias = CRITIC_INIT_LOGIT if head == "critic" else 0.0
+    return SmallHead(network.n_actions, network.filters, network.hidden, out_bias=bias,
+                     name=name)
 
 
 PATCH = 4  # the patch layer's window and stride (cells)
@@ -199,7 +229,8 @@ GATHER_MAX_SLOTS = 64
 
 def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, background,
                        n_rows: int, n_cols: int, path_cell=None, method: str = "auto"):
-    """f32[n_actions]: :class:`SmallQNetwork`'s Q-values for one ego, from what each pedestrian
+    """f32[n_actions] (f32[2 * n_actions] with the critic): :class:`SmallQNetwork`'s outputs
+    for one ego, from what each pedestrian
     (and the path) writes into its grid instead of the grid (equal to ``network.apply(params,
     obs)`` up to float summation order).
 
@@ -242,8 +273,8 @@ def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, back
     patches = base + added(kernel, writes, n_rows, n_cols) + p["patch_bias"]
     patches = patches.reshape(1, n_rows // PATCH, n_pc, f)
     speed = jnp.asarray(speed, jnp.float32).reshape(1, 1) / SPEED_SCALE_MPS
-    head = SmallHead(network.n_actions, network.filters, network.hidden)
-    return head.apply({"params": p["head"]}, patches, speed)[0]
+    return jnp.concatenate([small_head(network, head).apply({"params": p[head]}, patches, speed)
+                            for head in head_names(network)], axis=-1)[0]
 
 
 def _cell_parts(cells, n_rows: int, n_cols: int):
@@ -285,11 +316,12 @@ def _im2col_patches(kernel, writes, n_rows: int, n_cols: int):
     return rows.reshape(n_patch, PATCH * PATCH * n_layers) @ weights
 
 
-NETWORKS = {"paper": PaperQNetwork, "light": LightQNetwork, "small": SmallQNetwork}
+NETWORKS = {"paper": PaperQNetwork, "light": LightQNetwork, "small": SmallQNetwork,
+            "small_safe": SafeSmallQNetwork}
 
 
 def make_network(name: str, n_actions: int = 4) -> nn.Module:
-    """The Q-network called `name` ("paper" or "light")."""
+    """The Q-network called `name` (a key of ``NETWORKS``)."""
     if name not in NETWORKS:
         raise ValueError(f"network: unknown network {name!r}; expected one of {list(NETWORKS)}")
     return NETWORKS[name](n_actions=n_actions)

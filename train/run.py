@@ -169,24 +169,31 @@ def run(config: TrainConfig, out_dir: str | Path, resume: bool = False, env=None
 
 def start_from_controller(state: TrainState, config: TrainConfig) -> TrainState:
     """`state` (batched over seeds) with the network of ``config.init_controller`` as every
-    seed's online and target network and a fresh optimiser state. ValueError when the
+    seed's online and target network and a fresh optimiser state. A "small" controller can
+    start a "small_safe" network: its weights fill the patch layer and the task head, and the
+    safety critic keeps its fresh initialisation (each seed's own). ValueError when the
     controller's network or grid differs from the config's."""
     from train.controller import load_controller
     from train.dqn import make_optimizer
 
     ctrl = load_controller(config.init_controller)
-    if ctrl.network_name != config.network:
+    grows_critic = ctrl.network_name == "small" and config.network == "small_safe"
+    if ctrl.network_name != config.network and not grows_critic:
         raise ValueError(f"init_controller: {config.init_controller!r} is a "
                          f"{ctrl.network_name!r} network; the config trains {config.network!r}")
-    ours = jax.tree.map(lambda x: x.shape[1:], state.learner.params)
-    theirs = jax.tree.map(lambda x: x.shape, ctrl.params)
-    if ours != theirs:
-        raise ValueError(f"init_controller: {config.init_controller!r} has parameter shapes "
-                         f"{theirs}, the config's network {ours} (another grid?)")
     n = config.num_seeds
+    fresh = state.learner.params["params"]
+    theirs = ctrl.params["params"]
+    ours_shapes = jax.tree.map(lambda x: x.shape[1:], {k: fresh[k] for k in theirs})
+    theirs_shapes = jax.tree.map(lambda x: x.shape, dict(theirs))
+    if set(theirs) - set(fresh) or ours_shapes != theirs_shapes:
+        raise ValueError(f"init_controller: {config.init_controller!r} has parameter shapes "
+                         f"{theirs_shapes}, the config's network {ours_shapes} (another grid?)")
+    loaded = {k: jax.tree.map(lambda x: jax.numpy.repeat(x[None], n, axis=0), theirs[k])
+              for k in theirs}
     # Two buffers of each: the chunk donates its state, and a buffer cannot be donated twice.
-    params, target = (jax.tree.map(lambda x: jax.numpy.repeat(x[None], n, axis=0), ctrl.params)
-                      for _ in range(2))
+    params, target = ({"params": {k: jax.tree.map(jax.numpy.copy, loaded.get(k, fresh[k]))
+                                  for k in fresh}} for _ in range(2))
     opt_state = jax.vmap(make_optimizer(config).init)(params)
     learner = state.learner.replace(params=params, target_params=target, opt_state=opt_state)
     return state.replace(learner=learner)

@@ -140,7 +140,7 @@ def test_replay_keeps_a_compact_transition_as_added():
 
     trans = Transition(obs=obs(), action=rng.integers(0, 4, n).astype(np.int32),
                        reward=rng.normal(size=n).astype(np.float32), next_obs=obs(),
-                       terminated=rng.random(n) < 0.5)
+                       terminated=rng.random(n) < 0.5, collided=rng.random(n) < 0.5)
     store = jax.tree.map(jnp.asarray, trans).replace(
         obs=stored(trans.obs, jnp.float16), next_obs=stored(trans.next_obs, jnp.float16))
     buf = PrioritizedReplay(capacity=8)
@@ -162,14 +162,15 @@ def test_bytes_per_transition_and_capacity_in_2_gib():
 
     def trans(o):
         return Transition(obs=o, action=np.int32(0), reward=np.float32(0), next_obs=o,
-                          terminated=np.bool_(False))
+                          terminated=np.bool_(False), collided=np.bool_(False))
 
-    # by hand: 2 x (64 cells x 2 B + 7 x 64 values x 2 B + speed 4 + overflow 4) + 4 + 4 + 1
-    assert item_bytes(trans(obs(64, np.float16))) == 2 * (128 + 896 + 8) + 9 == 2073
-    assert max_capacity(2073, 2**31) >= 1_000_000
+    # by hand: 2 x (64 cells x 2 B + 7 x 64 values x 2 B + speed 4 + overflow 4) + action 4
+    # + reward 4 + terminated 1 + collided 1
+    assert item_bytes(trans(obs(64, np.float16))) == 2 * (128 + 896 + 8) + 10 == 2074
+    assert max_capacity(2074, 2**31) >= 1_000_000
     grid = crowdsim.Observation(grid=np.zeros((7, 40, 30), np.float16), speed=np.float32(0))
-    assert item_bytes(trans(grid)) == 2 * (16800 + 4) + 9
-    assert max_capacity(2 * 16804 + 9, 2**31) < 70_000
+    assert item_bytes(trans(grid)) == 2 * (16800 + 4) + 10
+    assert max_capacity(2 * 16804 + 10, 2**31) < 70_000
 
 
 # A short run of the shipped recipe's env, network and decision interval, tiny sizes: no

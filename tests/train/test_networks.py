@@ -34,7 +34,7 @@ def test_avg_pool_equals_flax(k, stride, hw):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["paper", "light", "small"])
+@pytest.mark.parametrize("name", ["paper", "light", "small", "small_safe"])
 def test_q_network_shapes_and_batch_independence(name):
     net = make_network(name)
     grid = jax.random.uniform(jax.random.key(0), (5, 3, 40, 30))
@@ -42,7 +42,8 @@ def test_q_network_shapes_and_batch_independence(name):
     p = jax.jit(net.init)(jax.random.key(1), jax.tree.map(lambda x: x[0], obs))
     apply = jax.jit(net.apply)
     q = apply(p, obs)
-    assert q.shape == (5, 4) and q.dtype == jnp.float32
+    # the safety critic's 4 logits follow the 4 Q-values
+    assert q.shape == (5, 8 if name == "small_safe" else 4) and q.dtype == jnp.float32
     q2 = apply(p, jax.tree.map(lambda x: x[2], obs))
     np.testing.assert_allclose(np.asarray(q2), np.asarray(q[2]), rtol=1e-5, atol=1e-6)
     # The ego speed is an input: changing it changes the Q-values.
@@ -55,10 +56,8 @@ def test_unknown_network_names_field():
         make_network("resnet")
 
 
-def _small_and_params(n_layers=8, seed=1):
-    from train.networks import SmallQNetwork
-
-    net = SmallQNetwork()
+def _small_and_params(n_layers=8, seed=1, name="small"):
+    net = make_network(name)
 
     @jax.jit  # one program (eager, every initializer and op compiles on its own)
     def init(key):
@@ -102,9 +101,11 @@ def test_small_patch_layer_equals_a_numpy_convolution():
     np.testing.assert_allclose(np.asarray(patches(p, grid))[0], want, rtol=1e-5, atol=1e-5)
 
 
-def test_small_q_from_cells_equals_the_network_on_the_grid():
+@pytest.mark.parametrize("name", ["small", "small_safe"])
+def test_small_q_from_cells_equals_the_network_on_the_grid(name):
     """In rule-driven 3-way episodes (cars among pedestrians, some on the ego footprint's
-    rows), Q-values from the pedestrians directly equal the network on the built grid."""
+    rows), Q-values (and the critic's logits) from the pedestrians directly equal the
+    network on the built grid."""
     import crowdsim
     from crowdsim.observation import (
         ObsConfig,
@@ -133,7 +134,7 @@ def test_small_q_from_cells_equals_the_network_on_the_grid():
     st = drive(st)
     vp = params.sim.vehicle
     fp = footprint_mask(config, vp.length_m, vp.width_m)
-    net, p = _small_and_params()
+    net, p = _small_and_params(name=name)
     route = params.route
 
     @jax.jit
