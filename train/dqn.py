@@ -173,9 +173,9 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
 
     ``update(learner, replay_state, key, beta) -> (learner, replay_state, (loss f32[],
     q f32[]))``. `to_grid` turns stored observations (batched) into what the network takes.
-    A network with a safety critic (:mod:`train.safety`) adds the critic's cross-entropy to
-    the loss, both heads bootstrap at the action of the online network's constrained rule,
-    and a transition's priority is its TD error plus the critic's error.
+    A network with a safety critic (:mod:`train.safety`) adds the critic's cross-entropy
+    (unweighted) to the loss, both heads bootstrap at the action of the online network's
+    constrained rule, and a transition's priority is its TD error plus the critic's error.
     """
     from train.safety import constrained_greedy, critic_loss, critic_targets, split_outputs
 
@@ -201,7 +201,10 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
         if with_critic:
             c_targets = critic_targets(p_next_target, a_next, batch.collided, batch.terminated,
                                        config.critic_gamma)
-            c_loss, c_err = critic_loss(taken(out[:, n:], batch.action), c_targets, weights)
+            # Not importance-weighted: a collision is a few dozen of the replay's transitions,
+            # and the weights would undo the oversampling that lets the critic see them.
+            c_loss, c_err = critic_loss(taken(out[:, n:], batch.action), c_targets,
+                                        jnp.ones_like(weights))
             loss, priority = loss + c_loss, priority + jnp.abs(c_err)
         return loss, (priority, jnp.mean(q_taken))
 
