@@ -52,10 +52,12 @@ def test_constrained_greedy_hand_cases():
 
 
 @settings(max_examples=60, deadline=None)
-@given(q=arrays(np.float32, (5, 4), elements=st.floats(-50, 50, width=32)),
+@given(q=arrays(np.float32, (5, 4),
+                elements=st.floats(-50, 50, width=32, allow_subnormal=False)),
        logits=arrays(np.float32, (5, 4), elements=st.floats(-30, 30, width=32)))
 def test_threshold_one_is_the_plain_argmax(q, logits):
-    """Every probability is at most 1, even a logit whose sigmoid rounds to 1.0."""
+    """Every probability is at most 1, even a logit whose sigmoid rounds to 1.0. (No
+    subnormal Q-values: XLA on the CPU flushes them to zero, NumPy does not.)"""
     out = jnp.concatenate([jnp.asarray(q), jnp.asarray(logits)], axis=-1)
     np.testing.assert_array_equal(np.asarray(decide(out, 4, 1.0)), np.argmax(q, axis=-1))
 
