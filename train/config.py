@@ -110,6 +110,10 @@ class TrainConfig:
     # "safe": a collision costs this many times the best return any training episode can
     # reach (train.shaping.best_return on the longest training path).
     collision_margin: float = 2.0
+    # True: the network's Q-values live in the space of R2D2's invertible value rescaling
+    # (train.dqn.value_rescale), so that a Huber loss of delta 1 carries returns of hundreds
+    # (a large collision_margin); the greedy actions are the same argmax.
+    value_rescale: bool = False
     # Start from a trained controller (its .msgpack path; "" starts from random weights): its
     # network becomes every seed's online and target network, with a fresh optimiser.
     init_controller: str = ""
@@ -158,6 +162,7 @@ def validate(c: TrainConfig) -> None:
         ("obs_path", isinstance(c.obs_path, bool), "True or False"),
         ("double", isinstance(c.double, bool), "True or False"),
         ("prioritized", isinstance(c.prioritized, bool), "True or False"),
+        ("value_rescale", isinstance(c.value_rescale, bool), "True or False"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",

@@ -93,13 +93,14 @@ class ChunkMetrics:
 
 
 def double_dqn_targets(q_next_online, q_next_target, reward, terminated, gamma, double=True,
-                       a_star=None):
+                       a_star=None, rescale=False):
     """f32[B]: ``r + gamma (1 - terminated) Q_target(s', argmax_a Q_online(s', a))``.
 
     q_next_online, q_next_target f32[B, A]; reward f32[B]; terminated bool[B]. `a_star`
     i32[B]: the online network's action in s' when its rule is not the plain argmax (the
     safety critic's, :func:`train.safety.constrained_greedy`). With ``double=False``: the DQN
-    target ``max_a Q_target(s', a)``.
+    target ``max_a Q_target(s', a)``. With ``rescale``: the Q-values are in the space of
+    :func:`value_rescale`, and the target is ``h(r + gamma (1 - terminated) h^-1(Q_target))``.
     """
     if double:
         if a_star is None:
@@ -107,7 +108,26 @@ def double_dqn_targets(q_next_online, q_next_target, reward, terminated, gamma, 
         q_next = jnp.take_along_axis(q_next_target, a_star[:, None], axis=-1)[:, 0]
     else:
         q_next = jnp.max(q_next_target, axis=-1)
-    return reward + gamma * (1.0 - terminated.astype(jnp.float32)) * q_next
+    if rescale:
+        q_next = value_unrescale(q_next)
+    target = reward + gamma * (1.0 - terminated.astype(jnp.float32)) * q_next
+    return value_rescale(target) if rescale else target
+
+
+RESCALE_EPS = 1e-3  # the linear term of the value rescaling (R2D2's epsilon)
+
+
+def value_rescale(x, eps: float = RESCALE_EPS):
+    """h(x) = sign(x) (sqrt(|x| + 1) - 1) + eps x: the invertible value rescaling of R2D2
+    (Kapturowski et al. 2019, after Pohlen et al. 2018), elementwise. It compresses large
+    returns (h(-445) = -20.6) so that a Huber loss of delta 1 can carry them."""
+    return jnp.sign(x) * (jnp.sqrt(jnp.abs(x) + 1.0) - 1.0) + eps * x
+
+
+def value_unrescale(y, eps: float = RESCALE_EPS):
+    """The inverse of :func:`value_rescale`, elementwise."""
+    root = (jnp.sqrt(1.0 + 4.0 * eps * (jnp.abs(y) + 1.0 + eps)) - 1.0) / (2.0 * eps)
+    return jnp.sign(y) * (root**2 - 1.0)
 
 
 def td_loss(q_taken, targets, weights, kind: str = "huber"):
@@ -195,7 +215,8 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
         a_next = (constrained_greedy(q_next_online, p_next_online, config.critic_threshold)
                   if with_critic else None)
         targets = double_dqn_targets(q_next_online, q_next_target, batch.reward,
-                                     batch.terminated, config.gamma, config.double, a_next)
+                                     batch.terminated, config.gamma, config.double, a_next,
+                                     config.value_rescale)
         loss, td = td_loss(q_taken, targets, weights, config.loss)
         priority = jnp.abs(td)
         if with_critic:

@@ -5,6 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from tests.train.toy_env import MatchEnv
 from train.config import TrainConfig
@@ -190,3 +193,30 @@ def test_greedy_actions_are_the_argmax_of_q():
 def test_progress_reward_needs_the_intersection_env():
     with pytest.raises(ValueError, match="env"):
         make_train(TrainConfig(**{**TINY, "reward": "progress"}), MatchEnv())
+
+
+def test_value_rescale_hand_values_and_rescaled_target():
+    from train.dqn import value_rescale
+
+    np.testing.assert_allclose(np.asarray(value_rescale(jnp.array([0.0, 3.0, -8.0]))),
+                               [0.0, 1.003, -2.008], rtol=1e-6)
+    # Q_target(s', a*) = h(10) in the rescaled space; r = 1, gamma 0.5: h(1 + 0.5 x 10) = h(6)
+    q = value_rescale(jnp.array([[10.0, 2.0]]))
+    got = double_dqn_targets(q, q, jnp.array([1.0]), jnp.array([False]), 0.5, rescale=True)
+    np.testing.assert_allclose(np.asarray(got), [np.sqrt(7.0) - 1.0 + 0.006], rtol=1e-5)
+    # terminated: h(r) alone (a collision of -445 -> -20.56...)
+    got = double_dqn_targets(q, q, jnp.array([-445.0]), jnp.array([True]), 0.5, rescale=True)
+    np.testing.assert_allclose(np.asarray(got), [-(np.sqrt(446.0) - 1.0) - 0.445], rtol=1e-6)
+
+
+@settings(max_examples=100, deadline=None)
+@given(x=arrays(np.float32, 16, elements=st.floats(-1000, 1000, width=32,
+                                                    allow_subnormal=False)))
+def test_value_rescale_is_inverted_and_keeps_the_order(x):
+    from train.dqn import value_rescale, value_unrescale
+
+    y = np.asarray(value_rescale(jnp.asarray(x)))
+    np.testing.assert_allclose(np.asarray(value_unrescale(jnp.asarray(y))), x,
+                               rtol=1e-3, atol=1e-3)
+    order = np.argsort(x, kind="stable")
+    assert np.all(np.diff(y[order]) >= 0)  # monotone: the greedy argmax is unchanged

@@ -161,3 +161,17 @@ def test_the_town_recipe_starts_from_the_stage1_network():
     with pytest.raises(ValueError, match="init_controller"):
         start_from_controller(state, TrainConfig(network="light",
                                                  init_controller=cfg.init_controller))
+
+
+@pytest.mark.parametrize("recipe,network,rescale", [("town_critic.json", "small_safe", False),
+                                                    ("town_rescaled.json", "small", True)])
+def test_the_measured_stage3_variants_load_and_start_from_stage3(recipe, network, rescale):
+    """The recipes of docs/experiments.md's stage-3 variants load and start from the stage-3
+    network's copy, which exists."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    cfg = load_config(root / "train" / "configs" / recipe)
+    assert (cfg.network, cfg.value_rescale, cfg.reward) == (network, rescale, "safe")
+    assert cfg.init_controller == "train/data/stage3_controller.msgpack"
+    assert (root / cfg.init_controller).exists()
