@@ -184,9 +184,10 @@ def start_from_controller(state: TrainState, config: TrainConfig) -> TrainState:
     n = config.num_seeds
     fresh = state.learner.params["params"]
     theirs = ctrl.params["params"]
-    ours_shapes = jax.tree.map(lambda x: x.shape[1:], {k: fresh[k] for k in theirs})
+    ours_shapes = jax.tree.map(lambda x: x.shape[1:], {k: fresh[k] for k in theirs
+                                                        if k in fresh})
     theirs_shapes = jax.tree.map(lambda x: x.shape, dict(theirs))
-    if set(theirs) - set(fresh) or ours_shapes != theirs_shapes:
+    if ours_shapes != theirs_shapes:  # also when the controller has parts the network lacks
         raise ValueError(f"init_controller: {config.init_controller!r} has parameter shapes "
                          f"{theirs_shapes}, the config's network {ours_shapes} (another grid?)")
     loaded = {k: jax.tree.map(lambda x: jax.numpy.repeat(x[None], n, axis=0), theirs[k])
