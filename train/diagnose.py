@@ -45,7 +45,8 @@ or its side. One NumPy classifier, :func:`classify_contacts`, serves both worlds
 Drivers: ``dqn`` (the shipped controller or ``--checkpoint``), ``rule`` (crowdsim's
 time-to-collision driver) and ``guide`` (:func:`train.guide.guide_action`, privileged: it reads
 the true state; held for the controller's decision interval and with the training config's
-``guide_gap_m`` / ``guide_predict_s``, as in training). The grid of "in the grid" is always the
+``guide_gap_m`` / ``guide_predict_s``, as in training; ``--guide-fast`` sets its cruise speed).
+The grid of "in the grid" is always the
 controller's (``--checkpoint``, default the shipped one).
 
 Command line (prints the table, writes ``DIR/diagnosis.json`` with one record per collision;
@@ -53,7 +54,7 @@ default ``DIR``: ``results/diagnose/DRIVER``)::
 
     python -m train.diagnose [--driver dqn|rule|guide] [--checkpoint FILE] [--seed S]
                              [--runs R] [--paths A B C] [--days ...] [--times ...]
-                             [--episodes N] [--out DIR]
+                             [--episodes N] [--guide-fast M/S] [--out DIR]
 """
 
 from __future__ import annotations
@@ -234,9 +235,11 @@ class GuideDriver:
         return guide_action(view.car, view.peds, view.route, self.vehicle, self.params)
 
 
-def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None):
+def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None,
+                guide_fast: float | None = None):
     """(driver, grid ObsConfig) for `name` in :data:`DRIVERS`: the driver, and the grid of the
-    controller (at `checkpoint`, default the shipped one) that "in the grid" refers to."""
+    controller (at `checkpoint`, default the shipped one) that "in the grid" refers to.
+    `guide_fast` m/s: the guide's cruise speed (default :class:`train.guide.GuideParams`'s)."""
     from train.config import TrainConfig
     from train.controller import load_controller
     from train.driver import make_dqn_driver, resolve_checkpoint
@@ -256,6 +259,8 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
 
     cfg = TrainConfig()  # the guide as training used it
     g = GuideParams(gap_m=cfg.guide_gap_m, predict_s=cfg.guide_predict_s)
+    if guide_fast is not None:
+        g = g.replace(fast=float(guide_fast))
     return GuideDriver(vehicle, g, frames_per_decision=ctrl.action_repeat), ctrl.grid_config
 
 
@@ -302,6 +307,7 @@ def diagnose_town(key, town, grid, n_runs: int, driver, obs_config: ObsConfig, *
             progress("replays", i + 1, len(hits))
     return {"runs": int(res.collisions.size), "collisions": int(res.collisions.sum()),
             "runs_with_collision": len(hits), "replayed_collisions": int(replayed),
+            "time_outs": int(res.stalled.sum()), "mean_duration_s": float(res.duration_s.mean()),
             "decision_s": geo.decision_s, "records": records}
 
 
@@ -467,6 +473,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="times of day (default 07:00 17:00)")
     ap.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
                     help="episodes per intersection scenario (0: none)")
+    ap.add_argument("--guide-fast", type=float, default=None,
+                    help="the guide's cruise speed, m/s (default GuideParams' 8)")
     ap.add_argument("--out", default=None,
                     help=f"output folder (default {DEFAULT_OUT}/DRIVER)")
     return ap
@@ -485,6 +493,11 @@ def _check(args):
         raise UsageError(f"--runs: must be a positive integer (got {args.runs})")
     if args.episodes < 0:
         raise UsageError(f"--episodes: must be 0 or more (got {args.episodes})")
+    if args.guide_fast is not None and args.driver != "guide":
+        raise UsageError(f"--guide-fast: only for --driver guide (got --driver {args.driver})")
+    if args.guide_fast is not None and not (math.isfinite(args.guide_fast)
+                                            and args.guide_fast > 0):
+        raise UsageError(f"--guide-fast: must be a speed > 0 m/s (got {args.guide_fast})")
     if args.seed == 0:
         raise UsageError("--seed: 0 is the experiment's seed; diagnose on another")
     if args.checkpoint is not None:
@@ -514,7 +527,8 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     try:
         town, grid, out = _check(args)
-        driver, obs_config = make_driver(args.driver, args.checkpoint)
+        driver, obs_config = make_driver(args.driver, args.checkpoint,
+                                         guide_fast=args.guide_fast)
     except (UsageError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -540,7 +554,9 @@ def main(argv=None) -> int:
     notes = {"town": f"{town_res['runs']} runs ({len(grid)} traversals x {args.runs}), "
                      f"{town_res['collisions']} collisions (engine) in "
                      f"{town_res['runs_with_collision']} runs, "
-                     f"{town_res['replayed_collisions']} in the replays"}
+                     f"{town_res['replayed_collisions']} in the replays; "
+                     f"{town_res['time_outs']} time-outs, mean travel time "
+                     f"{town_res['mean_duration_s']:.1f} s"}
     for s, r in inter.items():
         notes[s] = (f"{r['episodes']} episodes, {r['collisions']} with a collision, "
                     f"{r['contacts']} contacts (env)")
@@ -552,6 +568,7 @@ def main(argv=None) -> int:
     summary = {name: summarize(recs) for name, recs in groups.items()}
     doc = {
         "driver": args.driver, "checkpoint": args.checkpoint, "seed": args.seed,
+        "guide_fast": args.guide_fast,
         "runs": args.runs, "paths": [grid.path_names[i] for i in np.unique(grid.path_idx)],
         "days": [DAYS[i] for i in np.unique(grid.day_idx)],
         "times": [TIMES[i] for i in np.unique(grid.time_idx)],

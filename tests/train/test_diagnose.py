@@ -10,6 +10,7 @@ import pytest
 from crowdsim.observation import ObsConfig
 from crowdsim.vehicle import VehicleParams
 from train import diagnose as dg
+from train.guide import GuideParams
 
 FPS = 15
 # The paper's grid, 16 m ahead of the car's centre; stopping time = v / 6 + 3 / 15 s.
@@ -108,6 +109,9 @@ def test_the_command_classifies_every_collision_of_the_sample(tmp_path, capsys):
     recs = doc["collisions"]
     town = [r for r in recs if r["world"] == "town"]
     assert len(town) == doc["town"]["collisions"]  # the engine's count
+    assert 0 <= doc["town"]["time_outs"] <= doc["town"]["runs"]
+    assert 0 < doc["town"]["mean_duration_s"] < 3600 and np.isfinite(doc["town"]["mean_duration_s"])
+    assert "mean travel time" in out
     for scen in dg.SCENARIOS:
         mine = [r for r in recs if r.get("scenario") == scen]
         assert len(mine) == doc["intersections"][scen]["contacts"]  # the env's count
@@ -118,3 +122,21 @@ def test_the_command_classifies_every_collision_of_the_sample(tmp_path, capsys):
     for r in recs:
         assert r["class"] in ("a", "b", "c") and r["at"] in ("front", "side")
         assert isinstance(r["on_carriageway"], bool) and r["car_speed_mps"] >= 0
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--driver", "rule", "--guide-fast", "7"], "--guide-fast: only for --driver guide"),
+    (["--driver", "guide", "--guide-fast", "0"], "--guide-fast: must be a speed > 0"),
+    (["--driver", "guide", "--guide-fast", "nan"], "--guide-fast: must be a speed > 0"),
+])
+def test_a_bad_guide_speed_is_named_before_any_work(argv, named, tmp_path, capsys):
+    assert dg.main(argv + ["--out", str(tmp_path / "out")]) == 2
+    assert named in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_guide_cruises_at_the_speed_asked():
+    default, _ = dg.make_driver("guide")
+    slower, _ = dg.make_driver("guide", guide_fast=6.5)
+    assert default.params.fast == GuideParams().fast and slower.params.fast == 6.5
+    assert slower.params.replace(fast=default.params.fast) == default.params
