@@ -89,6 +89,10 @@ class Pedestrians:
     waiting: jax.Array  # bool[P]: stood still this frame (at the kerb, or kept off the car)
     wait_s: jax.Array  # f32[P]: seconds waited so far at the kerb it stands at
     exit_dest: jax.Array  # bool[P]: its destination is an exit (it leaves on arrival)
+    # bool[P]: its disc touches a carriageway of its group (:func:`touches_road` of ``pos``),
+    # kept with the position so that a frame's kerb test looks at the moved position only.
+    # Set it with every change of ``pos`` (:func:`relocated`).
+    on_road: jax.Array
     # Its group's, copied per slot at spawn (the frame step gathers its group's points and
     # carriageways from the scene: small tables, where a copy per slot would be read from
     # memory at every frame):
@@ -120,6 +124,7 @@ def walking(pos, dest, speed, scene, active=None, group=None, seed=None) -> Pede
         exit_dest=jnp.zeros(n, bool),
         n_dest=scene.n_points[group],
         first_exit=scene.n_spawn_points[group],
+        on_road=touches_road(pos, group, scene),
     )
 
 
@@ -163,12 +168,13 @@ def place(seed, slot, group, present, appear_frame, scene):
     """
     n_dest, first_exit = scene.n_points[group], scene.n_spawn_points[group]
     start = slot_bits(seed, slot, 3) % jnp.maximum(first_exit, 1).astype(jnp.uint32)
+    pos = scene.points[group, start.astype(jnp.int32)]
     lo, hi = SPEED_RANGE_MPS
     ped_seed = slot_bits(seed, slot, 5)
     leg = jnp.zeros(slot.shape, jnp.uint32)
     first = destination_index(ped_seed, leg, n_dest)
     return Pedestrians(
-        pos=scene.points[group, start.astype(jnp.int32)],
+        pos=pos,
         dest=scene.points[group, first],
         speed=jnp.float32(lo) + jnp.float32(hi - lo) * unit_float(slot_bits(seed, slot, 4)),
         active=present & (appear_frame <= 0),
@@ -182,6 +188,7 @@ def place(seed, slot, group, present, appear_frame, scene):
         exit_dest=first >= first_exit,
         n_dest=n_dest,
         first_exit=first_exit,
+        on_road=touches_road(pos, group, scene),
     )
 
 
@@ -207,6 +214,20 @@ def carriageways(peds: Pedestrians, scene):
     """f32[P, R, 6]: the carriageways each pedestrian's group can reach (``scene.roads`` of
     its group), the rectangles its kerb test (:func:`on_carriageway`) looks at."""
     return scene.roads[peds.group]
+
+
+def touches_road(pos, group, scene):
+    """bool[P]: whether walkers (discs of ``RADIUS_M``) at f32[P, 2] of groups i32[P] touch a
+    carriageway of their group in `scene` (anything with ``roads`` f32[G, R, 6]): the kerb
+    test of :func:`step`, the value of :attr:`Pedestrians.on_road`."""
+    return on_carriageway(pos, scene.roads[group], RADIUS_M)
+
+
+def relocated(peds: Pedestrians, pos, scene) -> Pedestrians:
+    """`peds` moved to `pos` f32[P, 2] (their ``on_road`` with them): how to set positions by
+    hand, e.g. in a test; ``peds.replace(pos=...)`` alone would leave ``on_road`` stale."""
+    pos = jnp.asarray(pos, jnp.float32)
+    return peds.replace(pos=pos, on_road=touches_road(pos, peds.group, scene))
 
 
 def squared_norm(v):
@@ -249,9 +270,8 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
 
     gap_here = body_gap(peds.pos, car.pos, car.yaw, vehicle)
     gap_moved = body_gap(moved, car.pos, car.yaw, vehicle)
-    roads = carriageways(peds, scene)
-    entering = (~on_carriageway(peds.pos, roads, RADIUS_M)
-                & on_carriageway(moved, roads, RADIUS_M))
+    moved_on_road = on_carriageway(moved, carriageways(peds, scene), RADIUS_M)
+    entering = ~peds.on_road & moved_on_road
     at_kerb = active & entering & (gap_here <= walkers.check_distance_m)
     kept_off = active & (gap_moved < walkers.body_clearance_m) & (gap_moved < gap_here)
     wait_s = jnp.where(at_kerb, peds.wait_s + jnp.float32(dt), 0.0)
@@ -276,6 +296,7 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
         waiting=hold,
         wait_s=jnp.where(gives_up, 0.0, wait_s),
         exit_dest=jnp.where(new_dest, next_i >= peds.first_exit, peds.exit_dest),
+        on_road=jnp.where(walks, moved_on_road, peds.on_road),
     )
     gap = jnp.where(walks, gap_moved, gap_here)
     return new, jnp.where(now_active, gap, jnp.inf)

@@ -9,6 +9,7 @@ import pytest
 
 import crowdsim
 from crowdsim import evaluate as ev
+from crowdsim import pedestrians as ped_lib
 from crowdsim import vehicle as veh
 from crowdsim.env import EnvState
 from crowdsim.geometry import to_local
@@ -47,8 +48,8 @@ def _with_pedestrian(state: EnvState, local_xy) -> EnvState:
     c, s = jnp.cos(st.car.yaw), jnp.sin(st.car.yaw)
     x, y = local_xy
     pos = st.car.pos + jnp.array([c * x - s * y, s * x + c * y])
-    peds = st.peds.replace(
-        pos=st.peds.pos.at[0].set(pos), dest=st.peds.dest.at[0].set(pos),
+    peds = ped_lib.relocated(st.peds, st.peds.pos.at[0].set(pos), PARAMS.scene).replace(
+        dest=st.peds.dest.at[0].set(pos),
         active=st.peds.active.at[0].set(True), present=st.peds.present.at[0].set(True),
     )
     return st.replace(peds=peds)

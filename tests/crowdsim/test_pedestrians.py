@@ -471,3 +471,31 @@ def test_squared_norm_is_the_sum_of_squares_rounded_as_numpy_rounds_it(vectors):
     v = np.asarray(vectors, np.float32)
     want = np.sum(v * v, axis=-1, dtype=np.float32)
     np.testing.assert_array_equal(np.asarray(_squared_norm(v)), want)
+
+
+def test_the_kept_kerb_flag_is_the_kerb_test_of_the_position_at_every_frame():
+    """``on_road`` travels with the position: after every frame of a 3-way episode it equals
+    the kerb test of where each walker stands, and walkers do step on and off the road."""
+    env, params = crowdsim.make("intersection-3way")
+    _, state = env.reset_env(jax.random.key(7), params)
+
+    def body(s, k):
+        _, s2, *_ = env.step_env(k, s, jnp.int32(1), params)
+        fresh = P.touches_road(s2.peds.pos, s2.peds.group, params.scene)
+        return s2, (s2.peds.on_road, fresh, s2.peds.active)
+
+    _, (kept, fresh, active) = jax.jit(lambda s, ks: jax.lax.scan(body, s, ks))(
+        state, jax.random.split(jax.random.key(8), 300))
+    kept, fresh, active = map(np.asarray, (kept, fresh, active))
+    np.testing.assert_array_equal(kept, fresh)
+    changed = (kept[1:] != kept[:-1]) & active[1:]
+    assert changed.sum() >= 2 and kept[active].any() and (~kept[active]).any()
+
+
+def test_relocated_walkers_carry_their_kerb_flag():
+    scene = _scene(ROAD)
+    peds = P.walking([[0.0, 20.0], [0.0, 20.0]], [[0.0, 20.0], [0.0, 20.0]], 1.0, scene)
+    assert not np.asarray(peds.on_road).any()
+    moved = P.relocated(peds, [[0.0, 20.0], [0.0, 3.6]], scene)  # 3.6 m: the disc overhangs
+    np.testing.assert_array_equal(np.asarray(moved.on_road), [False, True])
+    np.testing.assert_array_equal(np.asarray(moved.pos), np.float32([[0.0, 20.0], [0.0, 3.6]]))
