@@ -195,13 +195,14 @@ def place(seed, slot, group, present, appear_frame, scene):
 def on_carriageway(pos, roads, radius: float = 0.0):
     """bool[P]: whether discs of `radius` metres at points f32[P, 2] touch any carriageway of
     ``roads``, f32[R, 6] (the same for every point) or f32[P, R, 6] (each point's own); with
-    radius 0 (the default), whether the points lie on one.
+    radius 0 (the default), whether the points lie on one. One point f32[2] with roads f32[R, 6]
+    gives bool[].
 
     A carriageway is a rectangle (centre x, centre y, unit direction x, y, half length, half
     width), metres; padding rows have a negative half length and hold nothing. A disc touches
     a rectangle when its centre is within `radius` of it (the rectangle's rounded outline).
     """
-    d = pos[:, None, :] - roads[..., 0:2]
+    d = pos[..., None, :] - roads[..., 0:2]
     along = d[..., 0] * roads[..., 2] + d[..., 1] * roads[..., 3]
     across = d[..., 1] * roads[..., 2] - d[..., 0] * roads[..., 3]
     out_along = jnp.maximum(jnp.abs(along) - roads[..., 4], 0.0)
@@ -217,7 +218,8 @@ def carriageways(peds: Pedestrians, scene):
 
 
 def touches_road(pos, group, scene):
-    """bool[P]: whether walkers (discs of ``RADIUS_M``) at f32[P, 2] of groups i32[P] touch a
+    """bool[P]: whether walkers (discs of ``RADIUS_M``) at f32[P, 2] of groups i32[P] (or one
+    walker, f32[2] of group i32[]) touch a
     carriageway of their group in `scene` (anything with ``roads`` f32[G, R, 6]): the kerb
     test of :func:`step`, the value of :attr:`Pedestrians.on_road`."""
     return on_carriageway(pos, scene.roads[group], RADIUS_M)

@@ -499,3 +499,5 @@ def test_relocated_walkers_carry_their_kerb_flag():
     moved = P.relocated(peds, [[0.0, 20.0], [0.0, 3.6]], scene)  # 3.6 m: the disc overhangs
     np.testing.assert_array_equal(np.asarray(moved.on_road), [False, True])
     np.testing.assert_array_equal(np.asarray(moved.pos), np.float32([[0.0, 20.0], [0.0, 3.6]]))
+    one = P.touches_road(jnp.array([0.0, 3.6]), jnp.int32(0), scene)  # one walker: bool[]
+    assert one.shape == () and bool(one)
