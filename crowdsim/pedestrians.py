@@ -272,7 +272,7 @@ def step(peds: Pedestrians, car, scene, vehicle, walkers: WalkerParams, frame, d
 
     gap_here = body_gap(peds.pos, car.pos, car.yaw, vehicle)
     gap_moved = body_gap(moved, car.pos, car.yaw, vehicle)
-    moved_on_road = on_carriageway(moved, carriageways(peds, scene), RADIUS_M)
+    moved_on_road = touches_road(moved, peds.group, scene)
     entering = ~peds.on_road & moved_on_road
     at_kerb = active & entering & (gap_here <= walkers.check_distance_m)
     kept_off = active & (gap_moved < walkers.body_clearance_m) & (gap_moved < gap_here)

@@ -473,8 +473,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="times of day (default 07:00 17:00)")
     ap.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
                     help="episodes per intersection scenario (0: none)")
+    from train.guide import GuideParams
+
     ap.add_argument("--guide-fast", type=float, default=None,
-                    help="the guide's cruise speed, m/s (default GuideParams' 8)")
+                    help=f"the guide's cruise speed, m/s (default {GuideParams().fast:g})")
     ap.add_argument("--out", default=None,
                     help=f"output folder (default {DEFAULT_OUT}/DRIVER)")
     return ap
