@@ -31,8 +31,16 @@ the runs, so this is the limit per device):
 4. The compiled step's median wall time (``common.median_time``) and the pedestrian-steps/s and
    decisions/s it reaches, as a fraction of that limit (the fraction does not depend on what is
    counted as a step: both sides divide the same work).
+5. The learned driver's floor: the controller's Q-network as published costs a fixed number of
+   FLOPs per decision (XLA's cost of ``network.apply`` on the grid), and the engine makes
+   ``fps / decision_frames`` decisions per run-second (15 for the shipped controller, which
+   decides at every frame). At the matmul rate, plus each frame at its own roofline time, that
+   bounds the learned engine's run-seconds/s (printed against the rule driver's, measured
+   here) and the time the network's arithmetic alone needs for ``--experiment-runs`` runs,
+   at the town's speed limit (no run can be shorter) and at ``--mean-travel-s`` if given.
 
-Run: .venv/bin/python benchmarks/bench_roofline.py [--runs 64] [--repeats 5] [--out FILE]
+Run: .venv/bin/python benchmarks/bench_roofline.py [--runs 64] [--repeats 5]
+     [--experiment-runs 14700] [--mean-travel-s S] [--out FILE]
 """
 
 from __future__ import annotations
@@ -292,6 +300,72 @@ def measure_driver(name: str, driver, lanes, slots: int, world, config, args, li
             "roofline": roofline(cost["per_second"], work, limits, wall)}
 
 
+# ---------------------------------------------------------------- the network's floor
+
+
+def network_flops(controller, batch: int) -> float:
+    """FLOPs of one decision of the controller's Q-network as published (its layers on the
+    grid ``f32[L, H, W]`` and the speed), from XLA's cost of ``network.apply`` on `batch`
+    grids, divided by `batch`: the arithmetic any implementation of this network must do."""
+    layers, rows, cols = controller.grid_config.shape
+    obs = crowdsim.Observation(grid=jnp.zeros((batch, layers, rows, cols), jnp.float32),
+                               speed=jnp.zeros((batch,), jnp.float32))
+    compiled = jax.jit(controller.network.apply).lower(controller.params, obs).compile()
+    return xla_cost(compiled)["flops"] / batch
+
+
+def network_floor(controller, rule: dict, learned: dict, limits: dict, fps: int,
+                  town, experiment_runs: int, mean_travel_s: float | None) -> dict:
+    """Lower bounds on the learned driver's engine time on this machine. A run-second holds
+    ``decisions`` decisions, each at least the Q-network's own FLOPs at the measured matmul
+    rate (:func:`network_flops`), and `fps` frames, each at least its roofline time as
+    compiled (its XLA FLOPs at the matmul rate or its bytes at the in-cache bandwidth,
+    whichever is longer). Returns the bound on the learned engine's run-seconds/s, its ratio
+    to the rule driver's engine measured in this run (one device each), and the least time the
+    network's arithmetic alone takes for ``experiment_runs`` runs: at the town's speed limit (a
+    hard bound: every path driven at 10 m/s without a stop) and, when given, at a mean travel
+    time of `mean_travel_s` seconds per run."""
+    decisions = learned["cost"]["decisions_per_second"]
+    runs = learned["work_per_call"]["decision"] // decisions
+    flops = network_flops(controller, int(runs))
+    per_decision_s = flops / limits["flops_per_s"]
+    frame = learned["cost"]["frame"]  # one frame of all `runs` lanes
+    frame_s = max(frame["flops"] / limits["flops_per_s"],
+                  frame["bytes"] / limits["cache_bytes_per_s"]) / runs
+    best_run_second_s = decisions * per_decision_s + fps * frame_s
+    rule_run_s_per_s = runs / rule["roofline"]["wall_s"]
+    speed_limit = rollout.SimConfig().vehicle.speed_limit
+    free_flow_s = float(np.mean([p.length_m for p in town.paths])) / speed_limit
+    travel = {"speed_limit": free_flow_s} | ({"given": mean_travel_s} if mean_travel_s else {})
+    return {"network_flops_per_decision": flops,
+            "decision_limit_at_matmul_rate": 1.0 / per_decision_s,
+            "decisions_per_run_second_s": decisions * per_decision_s,
+            "frames_per_run_second_s": fps * frame_s,
+            "learned_run_seconds_per_s_limit": 1.0 / best_run_second_s,
+            "rule_run_seconds_per_s": rule_run_s_per_s,
+            "learned_over_rule_limit": 1.0 / (best_run_second_s * rule_run_s_per_s),
+            "experiment_runs": experiment_runs,
+            "experiment_floor_s": {k: experiment_runs * t * decisions * per_decision_s
+                                   for k, t in travel.items()},
+            "mean_travel_s": travel}
+
+
+def print_floor(f: dict) -> None:
+    print(f"\n[the network's floor] {f['network_flops_per_decision']:.0f} FLOP per decision "
+          f"(XLA's cost of the Q-network on the grid): at most "
+          f"{f['decision_limit_at_matmul_rate']:.3e} decisions/s at the matmul rate")
+    print(f"  a run-second at best: decisions {1e3 * f['decisions_per_run_second_s']:.4f} ms "
+          f"+ frames at their roofline {1e3 * f['frames_per_run_second_s']:.4f} ms; the learned "
+          f"engine at most {f['learned_run_seconds_per_s_limit']:.0f} run-seconds/s against the "
+          f"rule driver's {f['rule_run_seconds_per_s']:.0f} measured: at most "
+          f"{f['learned_over_rule_limit']:.3f}x")
+    for k, t in f["mean_travel_s"].items():
+        what = ("every path at the speed limit" if k == "speed_limit"
+                else "the given mean travel time")
+        print(f"  {f['experiment_runs']} runs of {t:.1f} s ({what}): the network's "
+              f"arithmetic alone takes {f['experiment_floor_s'][k]:.1f} s")
+
+
 # ---------------------------------------------------------------- report
 
 
@@ -373,6 +447,10 @@ def run(args) -> dict:
         out[name] = measure_driver(name, driver, lanes, slots, world, config, args, limits,
                                    counted_once)
         print_driver(name, out[name], config.fps)
+    out["floor"] = network_floor(drivers["learned"].controller, out["rule"], out["learned"],
+                                 limits, config.fps, town, args.experiment_runs,
+                                 args.mean_travel_s)
+    print_floor(out["floor"])
     return out
 
 
@@ -385,9 +463,15 @@ def main(argv=None) -> None:
     ap.add_argument("--bandwidth-mib", type=int, default=256,
                     help="array size of the DRAM bandwidth copy (MiB)")
     ap.add_argument("--matmul-n", type=int, default=1024)
+    ap.add_argument("--experiment-runs", type=int, default=14_700,
+                    help="runs of the experiment whose floor is printed (147 x 100)")
+    ap.add_argument("--mean-travel-s", type=float, default=None,
+                    help="also the floor at this mean travel time per run (seconds)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results_roofline.json"))
     args = ap.parse_args(argv)
-    for name in ("runs", "repeats", "bandwidth_mib", "matmul_n"):
+    if args.mean_travel_s is not None and not args.mean_travel_s > 0:
+        ap.error(f"--mean-travel-s: must be positive (got {args.mean_travel_s!r})")
+    for name in ("runs", "repeats", "bandwidth_mib", "matmul_n", "experiment_runs"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: must be a positive integer")
     check_or_exit(output_file, "--out", args.out)  # before any measurement

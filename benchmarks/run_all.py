@@ -212,7 +212,8 @@ def bench_roofline(sizes: dict) -> list[dict]:
     import bench_roofline
 
     args = argparse.Namespace(runs=sizes["runs"], repeats=sizes["repeats"],
-                               traversal="A Fri 17:00", bandwidth_mib=256, matmul_n=1024)
+                               traversal="A Fri 17:00", bandwidth_mib=256, matmul_n=1024,
+                               experiment_runs=14_700, mean_travel_s=None)
     d = bench_roofline.run(args)
     rows = []
     for name, unit in (("rule", "pedestrian_step"), ("learned", "decision")):
@@ -229,6 +230,21 @@ def bench_roofline(sizes: dict) -> list[dict]:
                         if name == "rule" else []),
             "figures": {"limits": d["limits"], name: d[name]},
         })
+    f = d["floor"]
+    rows.append({
+        "name": "the learned driver's floor (bench_roofline)",
+        "sizes": f"the network's {f['network_flops_per_decision']:.4g} FLOP per decision, "
+                 f"{d['learned']['cost']['decisions_per_second']} decisions per run-second, "
+                 f"the engine's frames as measured",
+        "figure": f"learned engine at most {f['learned_run_seconds_per_s_limit']:.4g} "
+                  f"run-seconds/s; {f['experiment_runs']} runs at the speed limit at least "
+                  f"{f['experiment_floor_s']['speed_limit']:.1f} s of network arithmetic",
+        "baseline": f"rule driver: {f['rule_run_seconds_per_s']:.4g} run-seconds/s (same run)",
+        "ratio": f["learned_over_rule_limit"],
+        "targets": [target("0.7x the rule driver within reach",
+                           f["learned_over_rule_limit"] >= 0.7)],
+        "figures": f,
+    })
     return rows
 
 
