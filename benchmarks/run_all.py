@@ -235,7 +235,7 @@ def bench_roofline(sizes: dict) -> list[dict]:
         "name": "the learned driver's floor (bench_roofline)",
         "sizes": f"the network's {f['network_flops_per_decision']:.4g} FLOP per decision, "
                  f"{d['learned']['cost']['decisions_per_second']} decisions per run-second, "
-                 f"the engine's frames as measured",
+                 f"each frame at its roofline",
         "figure": f"learned engine at most {f['learned_run_seconds_per_s_limit']:.4g} "
                   f"run-seconds/s; {f['experiment_runs']} runs at the speed limit at least "
                   f"{f['experiment_floor_s']['speed_limit']:.1f} s of network arithmetic",
