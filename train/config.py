@@ -64,6 +64,10 @@ class TrainConfig:
     loss: str = "huber"  # "huber" or "mse"
     gamma: float = 0.99
     double: bool = True  # False: the plain DQN target (max over the target network)
+    # Multi-step targets: the discounted rewards of up to n_step successive decisions of the same
+    # env (fewer where its episode ends or the replay no longer or not yet holds them), then
+    # gamma^m x the target network's value; 1 is the one-step Double DQN target of the paper.
+    n_step: int = 1
     # Replay
     buffer_size: int = 50_000
     learning_starts: int = 750  # transitions in the buffer before the first update
@@ -166,7 +170,7 @@ def validate(c: TrainConfig) -> None:
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",
-                 "compact_slots", "town_pool"):
+                 "compact_slots", "town_pool", "n_step"):
         checks.append((name, _positive_int(getattr(c, name)), "a positive integer"))
     for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed"):
         v = getattr(c, name)
@@ -215,6 +219,11 @@ def validate(c: TrainConfig) -> None:
         ("buffer_size", c.buffer_size >= c.num_envs, f">= num_envs = {c.num_envs}"),
         ("learning_starts", c.learning_starts <= c.buffer_size,
          f"<= buffer_size = {c.buffer_size}"),
+        # an env's next transition is num_envs slots further on, also across the ring's end
+        ("buffer_size", c.n_step == 1 or c.buffer_size % c.num_envs == 0,
+         f"a multiple of num_envs = {c.num_envs} with n_step > 1"),
+        ("n_step", c.n_step == 1 or c.network != "small_safe",
+         "1 with the safety critic (its target is one-step)"),
     ]
     for name, ok, what in relations:
         if not ok:

@@ -16,6 +16,10 @@ checkpoints between them) ends where the uninterrupted run ends.
 
 Transitions keep ``info["final_observation"]`` as the next observation (the env auto-resets) and
 ``terminated`` apart from ``truncated``: the target bootstraps on truncation, not on termination.
+With ``n_step > 1`` the replay still stores one-step transitions, each with the iteration that
+stored it; an update reads each sampled transition's next ``n_step - 1`` of the same env from
+the ring (:func:`n_step_window`) and bootstraps after the last one its episode and the buffer
+allow.
 """
 
 from __future__ import annotations
@@ -45,6 +49,9 @@ class Transition:
     next_obs: Any  # observation after the step (the terminal one if the episode ended)
     terminated: jax.Array  # bool[]: no bootstrap (collision / goal); truncation bootstraps
     collided: jax.Array  # bool[]: the step ended in a collision (the safety critic's target)
+    # bool[]: the episode was cut at its time limit here (multi-step targets stop at it)
+    truncated: Any = None
+    iteration: Any = None  # i32[]: the trainer's iteration that stored it (adjacency, n_step)
 
 
 @struct.dataclass
@@ -130,6 +137,32 @@ def value_unrescale(y, eps: float = RESCALE_EPS):
     return jnp.sign(y) * (root**2 - 1.0)
 
 
+def n_step_window(storage, indices, n_step: int, n_envs: int, gamma: float):
+    """Multi-step returns from a ring of one-step transitions stored ``n_envs`` per iteration.
+
+    storage: the replay's :class:`Transition` storage (leading axis [capacity], with
+    ``truncated`` and ``iteration``); indices i32[B]: sampled slots. The transition an env
+    stored one iteration later sits ``n_envs`` slots further on (modulo the capacity, a
+    multiple of ``n_envs``). Step k of the window is used while steps 0..k-1 did not end the
+    episode (terminated or truncated) and slot k holds the iteration after step k-1's (not yet
+    written, or overwritten: not used). Returns (reward f32[B]: sum over the m used steps of
+    gamma^k r_k, discount f32[B]: gamma^m, last i32[B]: the slot of step m - 1, whose
+    ``next_obs`` and ``terminated`` the target bootstraps from).
+    """
+    capacity = storage.reward.shape[0]
+    k = jnp.arange(n_step, dtype=jnp.int32)
+    slots = (indices[None, :] + n_envs * k[:, None]) % capacity  # i32[n, B]
+    next_of_previous = storage.iteration[slots] == storage.iteration[indices][None] + k[:, None]
+    ended = storage.terminated[slots] | storage.truncated[slots]
+    open_before = jnp.concatenate([jnp.ones_like(ended[:1]), ~ended[:-1]], axis=0)
+    used = jnp.cumprod(next_of_previous & open_before, axis=0).astype(bool)  # bool[n, B]
+    m = jnp.sum(used, axis=0, dtype=jnp.int32)  # >= 1: step 0 is the sampled one
+    powers = jnp.float32(gamma) ** k.astype(jnp.float32)
+    reward = jnp.sum(jnp.where(used, powers[:, None] * storage.reward[slots], 0.0), axis=0)
+    last = jnp.take_along_axis(slots, (m - 1)[None], axis=0)[0]
+    return reward, jnp.float32(gamma) ** m.astype(jnp.float32), last
+
+
 def td_loss(q_taken, targets, weights, kind: str = "huber"):
     """(loss f32[], td f32[B]): importance-weighted mean of Huber(delta = 1) or squared errors."""
     td = q_taken - jax.lax.stop_gradient(targets)
@@ -205,7 +238,7 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
     def taken(values, action):
         return jnp.take_along_axis(values, action[:, None], axis=-1)[:, 0]
 
-    def loss_fn(params, target_params, batch, weights):
+    def loss_fn(params, target_params, batch, weights, gamma):
         out = network.apply(params, batch.obs)
         out_next_online = jax.lax.stop_gradient(network.apply(params, batch.next_obs))
         out_next_target = network.apply(target_params, batch.next_obs)
@@ -215,7 +248,7 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
         a_next = (constrained_greedy(q_next_online, p_next_online, config.critic_threshold)
                   if with_critic else None)
         targets = double_dqn_targets(q_next_online, q_next_target, batch.reward,
-                                     batch.terminated, config.gamma, config.double, a_next,
+                                     batch.terminated, gamma, config.double, a_next,
                                      config.value_rescale)
         loss, td = td_loss(q_taken, targets, weights, config.loss)
         priority = jnp.abs(td)
@@ -231,11 +264,17 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
 
     def update(learner: Learner, rstate: ReplayState, key, beta):
         sample = replay.sample(rstate, key, config.batch_size, beta)
-        batch = sample.items.replace(obs=to_grid(sample.items.obs),
-                                     next_obs=to_grid(sample.items.next_obs))
+        items, gamma = sample.items, config.gamma
+        if config.n_step > 1:
+            reward, gamma, last = n_step_window(rstate.storage, sample.indices, config.n_step,
+                                                config.num_envs, config.gamma)
+            items = items.replace(
+                reward=reward, terminated=rstate.storage.terminated[last],
+                next_obs=jax.tree.map(lambda x: x[last], rstate.storage.next_obs))
+        batch = items.replace(obs=to_grid(items.obs), next_obs=to_grid(items.next_obs))
         weights = sample.weights if config.prioritized else jnp.ones_like(sample.weights)
         (loss, (priority, q_mean)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            learner.params, learner.target_params, batch, weights)
+            learner.params, learner.target_params, batch, weights, gamma)
         upd, opt_state = optimizer.update(grads, learner.opt_state, learner.params)
         params = optax.apply_updates(learner.params, upd)
         if config.prioritized:
@@ -366,7 +405,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         example = Transition(obs=_store(one_obs, store_dtype), action=jnp.zeros((), jnp.int32),
                              reward=jnp.zeros((), jnp.float32),
                              next_obs=_store(one_obs, store_dtype),
-                             terminated=jnp.zeros((), bool), collided=jnp.zeros((), bool))
+                             terminated=jnp.zeros((), bool), collided=jnp.zeros((), bool),
+                             truncated=jnp.zeros((), bool), iteration=jnp.zeros((), jnp.int32))
         learner = Learner(params=params, target_params=params,
                           opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32))
         return TrainState(learner=learner, replay=replay.init(example), env_state=env_state,
@@ -388,7 +428,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),
-                           terminated=terminated, collided=hit)
+                           terminated=terminated, collided=hit, truncated=truncated,
+                           iteration=jnp.full(n_envs, state.iteration, jnp.int32))
         rstate = replay.add(state.replay, trans)
         overflowed = jnp.sum(_overflowed(trans.obs) | _overflowed(trans.next_obs),
                              dtype=jnp.int32)
