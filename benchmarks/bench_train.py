@@ -142,10 +142,12 @@ def _plain_parts(cfg: TrainConfig):
     dtype = jnp.dtype(cfg.obs_dtype)
 
     @jax.jit
-    def make_transition(obs, action, reward, info, terminated):
+    def make_transition(obs, action, reward, info, terminated, truncated, iteration):
         return Transition(obs=_store(obs, dtype), action=action, reward=reward,
                           next_obs=_store(info["final_observation"], dtype),
-                          terminated=terminated, collided=terminated & info["collision"])
+                          terminated=terminated, collided=terminated & info["collision"],
+                          truncated=truncated,
+                          iteration=jnp.full(jnp.shape(terminated), iteration, jnp.int32))
 
     return (env, params, tr, state, make_transition,
             jax.jit(tr.replay.add, donate_argnums=0), jax.jit(tr.update, donate_argnums=(0, 1)))
@@ -175,7 +177,8 @@ def bench_plain_single(cfg: TrainConfig, n_steps: int) -> dict:
                          guide(batch1(env_state), params))[0]
             obs_next, env_state, reward, term, trunc, info = step(k_step, env_state, action,
                                                                   params)
-            replay = add(replay, batch1(make_transition(obs, action, reward, info, term)))
+            replay = add(replay, batch1(make_transition(obs, action, reward, info, term,
+                                                        trunc, t)))
             obs = obs_next
             if (t + 1) % every == 0 and int(replay.size) >= cfg.learning_starts:
                 for k in jax.random.split(k_upd, per_call):
@@ -213,7 +216,8 @@ def bench_plain_vectorised(cfg: TrainConfig, iterations: int) -> dict:
             action = act(learner.params, obs, k_act, eps, guide(env_state, params))
             obs_next, env_state, reward, term, trunc, info = v_step(
                 jax.random.split(k_step, cfg.num_envs), env_state, action, params)
-            replay = add(replay, make_transition(obs, action, reward, info, term))
+            replay = add(replay, make_transition(obs, action, reward, info, term, trunc,
+                                                 it))
             obs = obs_next
             if int(replay.size) >= cfg.learning_starts:
                 for k in jax.random.split(k_upd, cfg.updates_per_iteration):
