@@ -57,6 +57,7 @@ from train.dqn import (  # noqa: E402
     make_env,
     make_guide,
     make_train,
+    window_fields,
 )
 from train.replay import PrioritizedReplay, item_bytes, max_capacity  # noqa: E402
 
@@ -146,8 +147,7 @@ def _plain_parts(cfg: TrainConfig):
         return Transition(obs=_store(obs, dtype), action=action, reward=reward,
                           next_obs=_store(info["final_observation"], dtype),
                           terminated=terminated, collided=terminated & info["collision"],
-                          truncated=truncated,
-                          iteration=jnp.full(jnp.shape(terminated), iteration, jnp.int32))
+                          **window_fields(cfg, truncated, iteration))
 
     return (env, params, tr, state, make_transition,
             jax.jit(tr.replay.add, donate_argnums=0), jax.jit(tr.update, donate_argnums=(0, 1)))

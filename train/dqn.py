@@ -16,10 +16,10 @@ checkpoints between them) ends where the uninterrupted run ends.
 
 Transitions keep ``info["final_observation"]`` as the next observation (the env auto-resets) and
 ``terminated`` apart from ``truncated``: the target bootstraps on truncation, not on termination.
-With ``n_step > 1`` the replay still stores one-step transitions, each with the iteration that
-stored it; an update reads each sampled transition's next ``n_step - 1`` of the same env from
-the ring (:func:`n_step_window`) and bootstraps after the last one its episode and the buffer
-allow.
+With ``n_step > 1`` the replay still stores one-step transitions, each also with its truncation
+and the iteration that stored it; an update reads each sampled transition's next
+``n_step - 1`` of the same env from the ring (:func:`n_step_window`) and bootstraps after the
+last one its episode and the buffer allow.
 """
 
 from __future__ import annotations
@@ -49,9 +49,10 @@ class Transition:
     next_obs: Any  # observation after the step (the terminal one if the episode ended)
     terminated: jax.Array  # bool[]: no bootstrap (collision / goal); truncation bootstraps
     collided: jax.Array  # bool[]: the step ended in a collision (the safety critic's target)
-    # bool[]: the episode was cut at its time limit here (multi-step targets stop at it)
+    # Kept only with n_step > 1 (None otherwise, see window_fields): bool[], the episode was
+    # cut at its time limit here; i32[], the trainer's iteration that stored it (adjacency)
     truncated: Any = None
-    iteration: Any = None  # i32[]: the trainer's iteration that stored it (adjacency, n_step)
+    iteration: Any = None
 
 
 @struct.dataclass
@@ -135,6 +136,16 @@ def value_unrescale(y, eps: float = RESCALE_EPS):
     """The inverse of :func:`value_rescale`, elementwise."""
     root = (jnp.sqrt(1.0 + 4.0 * eps * (jnp.abs(y) + 1.0 + eps)) - 1.0) / (2.0 * eps)
     return jnp.sign(y) * (root**2 - 1.0)
+
+
+def window_fields(config: TrainConfig, truncated, iteration) -> dict:
+    """The :class:`Transition` fields multi-step targets read: ``truncated`` (bool[...]) and
+    ``iteration`` (i32[...], broadcast to its shape) with ``config.n_step > 1``, none with the
+    one-step target (its replay stores no more than it reads)."""
+    if config.n_step == 1:
+        return {}
+    return {"truncated": truncated,
+            "iteration": jnp.full(jnp.shape(truncated), iteration, jnp.int32)}
 
 
 def n_step_window(storage, indices, n_step: int, n_envs: int, gamma: float):
@@ -406,7 +417,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                              reward=jnp.zeros((), jnp.float32),
                              next_obs=_store(one_obs, store_dtype),
                              terminated=jnp.zeros((), bool), collided=jnp.zeros((), bool),
-                             truncated=jnp.zeros((), bool), iteration=jnp.zeros((), jnp.int32))
+                             **window_fields(config, jnp.zeros((), bool), 0))
         learner = Learner(params=params, target_params=params,
                           opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32))
         return TrainState(learner=learner, replay=replay.init(example), env_state=env_state,
@@ -428,8 +439,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),
-                           terminated=terminated, collided=hit, truncated=truncated,
-                           iteration=jnp.full(n_envs, state.iteration, jnp.int32))
+                           terminated=terminated, collided=hit,
+                           **window_fields(config, truncated, state.iteration))
         rstate = replay.add(state.replay, trans)
         overflowed = jnp.sum(_overflowed(trans.obs) | _overflowed(trans.next_obs),
                              dtype=jnp.int32)

@@ -114,3 +114,19 @@ def test_the_trainer_stores_adjacency_and_learns_the_toy_task_with_three_step_ta
     assert np.isfinite(float(last.loss_sum))
     # random play returns about 1/3 per episode, the optimum is 8 (epsilon 0.05: about 5.6)
     assert float(last.return_sum) / max(int(last.episodes), 1) > 3.0
+
+
+def test_the_one_step_replay_stores_no_window_fields():
+    import jax
+
+    from tests.train.test_dqn import TINY
+    from tests.train.toy_env import MatchEnv
+    from train.dqn import make_train
+
+    storage = jax.eval_shape(make_train(TrainConfig(**TINY), MatchEnv()).init,
+                             jax.random.key(0)).replay.storage
+    assert storage.truncated is None and storage.iteration is None
+    three = jax.eval_shape(make_train(TrainConfig(**{**TINY, "n_step": 3}), MatchEnv()).init,
+                           jax.random.key(0)).replay.storage
+    assert three.truncated.shape == (TINY["buffer_size"],)
+    assert three.iteration.dtype == np.int32
