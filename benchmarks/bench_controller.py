@@ -7,7 +7,7 @@ reads is part of it. Two ways, timed in the same run on the same batch:
 (a) baseline: build each ego's grid (``crowdsim.observation.observe``) and apply the network to
     the batch of grids (``Controller.act``), what a plain user of the env would write;
 (b) engine: ``Controller.act_among``, which for the ``small`` network sums its patch layer from
-    the pedestrians (``train.networks.small_q_from_cells``) and never builds the grid.
+    the pedestrians in view (``train.networks.small_q_from_pages``) and never builds the grid.
 
 The batch: ``--batch`` egos of the 3-way intersection after ``--frames`` frames of random
 throttle (so cars are among pedestrians). Both are jitted, timed after compilation, median of

@@ -192,11 +192,28 @@ def pedestrian_cells(
     already holds its cell); ``values`` are its layer values there. Arguments as
     :func:`ego_grid`. At most one pedestrian writes any cell.
     """
-    local = to_local(ped_pos, car_pos, car_yaw)
-    row, col, inside = cell_index(local, config)
+    local, row, col, inside = _in_view(ped_pos, ped_active, car_pos, car_yaw, config)
     # Inactive pedestrians and those outside the ROI write nothing; of several in one cell,
     # the lowest slot writes.
-    cell = distinct_cells(row, col, inside & ped_active, config)
+    cell = distinct_cells(row, col, inside, config)
+    return cell, pedestrian_values(local, row, col, ped_vel, ped_dir, car_yaw, car_speed,
+                                   config)
+
+
+def _in_view(ped_pos, ped_active, car_pos, car_yaw, config: ObsConfig):
+    """(local f32[P, 2] m, row i32[P], col i32[P], inside bool[P]): each pedestrian in the
+    ego's frame, its cell, and whether it is active and inside the ROI."""
+    local = to_local(ped_pos, car_pos, car_yaw)
+    row, col, inside = cell_index(local, config)
+    return local, row, col, inside & ped_active
+
+
+def pedestrian_values(local, row, col, ped_vel, ped_dir, car_yaw, car_speed,
+                      config: ObsConfig):
+    """f32[L, K]: the layer values K pedestrians write (their ego-frame positions local
+    f32[K, 2] m and cells row, col i32[K] of :func:`cell_index`; velocities ped_vel and
+    walking directions ped_dir f32[K, 2] in the world frame; the ego's yaw rad and speed m/s),
+    L = ``config.n_pedestrian_layers``, whether or not they are in the ROI."""
     c, s = jnp.cos(car_yaw), jnp.sin(car_yaw)
     rel = ped_vel - car_speed * jnp.stack([c, s])
     rel_speed = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
@@ -212,7 +229,59 @@ def pedestrian_cells(
     if config.velocity:
         layers.append(c * ped_vel[:, 0] + s * ped_vel[:, 1])
         layers.append(-s * ped_vel[:, 0] + c * ped_vel[:, 1])
-    return cell, jnp.stack(layers)
+    return jnp.stack(layers)
+
+
+def _running_count(mask):
+    """i32[P]: how many of mask bool[P] are set up to and including each entry (an inclusive
+    prefix sum by log2(P) shifted adds: XLA's CPU cumsum is a slow windowed reduction)."""
+    count = mask.astype(jnp.int32)
+    shift = 1
+    while shift < count.shape[0]:
+        count = count + jnp.pad(count[:-shift], (shift, 0))
+        shift *= 2
+    return count
+
+
+PAGE_SIZE = 32  # pedestrians in view per page of :func:`pedestrian_pages`
+
+
+def pedestrian_pages(
+    car_pos, car_yaw, car_speed, ped_pos, ped_vel, ped_dir, ped_active, config: ObsConfig,
+    page_size: int = PAGE_SIZE,
+):
+    """:func:`pedestrian_cells` of the pedestrians that write a cell only, `page_size` at a
+    time: (n_pages i32[], page), ``page(q)`` (q i32[] in [0, n_pages)) returning (cell
+    i32[K], values f32[L, K]), K = `page_size`, for the writers of ranks q K to (q + 1) K - 1
+    in slot order (cell ``n_rows * n_cols`` past the last one).
+
+    The pages in order hold exactly the writes of :func:`pedestrian_cells` in slot order (its
+    cells; its values up to a multiply-add's rounding). What a page costs grows with K, not
+    with the slots P: a few dozen of a crowd's hundreds of pedestrians are in view. Arguments
+    as :func:`ego_grid`.
+    """
+    n_cells = config.n_rows * config.n_cols
+    local, row, col, inside = _in_view(ped_pos, ped_active, car_pos, car_yaw, config)
+    cell = distinct_cells(row, col, inside, config)
+    writes = cell < n_cells
+    n_writers = jnp.sum(writes, dtype=jnp.int32)
+    n_pages = (n_writers + page_size - 1) // page_size
+    # The slot of each writer by rank, padded to whole pages with slot 0 (which then writes
+    # nothing: its cell is replaced below).
+    n_slots = cell.shape[0]
+    ranked = -(-n_slots // page_size) * page_size
+    rank = jnp.where(writes, _running_count(writes) - 1, ranked)
+    slot_of = jnp.zeros(ranked, jnp.int32).at[rank].set(
+        jnp.arange(n_slots, dtype=jnp.int32), mode="drop", unique_indices=True)
+
+    def page(q):
+        idx = jax.lax.dynamic_slice_in_dim(slot_of, q * page_size, page_size)
+        ranks = q * page_size + jnp.arange(page_size, dtype=jnp.int32)
+        values = pedestrian_values(local[idx], row[idx], col[idx], ped_vel[idx], ped_dir[idx],
+                                   car_yaw, car_speed, config)
+        return jnp.where(ranks < n_writers, cell[idx], n_cells), values
+
+    return n_pages, page
 
 
 def background(config: ObsConfig, footprint: np.ndarray) -> np.ndarray:
@@ -283,12 +352,25 @@ def observe_cells(car, peds, config: ObsConfig, route=None):
     cell, values = pedestrian_cells(car.pos, car.yaw, car.speed, peds.pos,
                                     ped_lib.velocity(peds), peds.dest - peds.pos, peds.active,
                                     config)
-    path_cell = None
-    if config.path:
-        if route is None:
-            raise ValueError("ObsConfig.path: the path layer needs the car's route")
-        path_cell = path_cells(car.pos, car.yaw, car.seg, route, config)
-    return cell, values, path_cell
+    return cell, values, _path_of(car, config, route)
+
+
+def _path_of(car, config: ObsConfig, route):
+    """The :func:`path_cells` of the car's `route` with the path layer, else None."""
+    if not config.path:
+        return None
+    if route is None:
+        raise ValueError("ObsConfig.path: the path layer needs the car's route")
+    return path_cells(car.pos, car.yaw, car.seg, route, config)
+
+
+def observe_pages(car, peds, config: ObsConfig, route=None, page_size: int = PAGE_SIZE):
+    """:func:`observe_cells` with the pedestrians in view as :func:`pedestrian_pages`:
+    (n_pages i32[], page, path_cell)."""
+    n_pages, page = pedestrian_pages(car.pos, car.yaw, car.speed, peds.pos,
+                                     ped_lib.velocity(peds), peds.dest - peds.pos,
+                                     peds.active, config, page_size)
+    return n_pages, page, _path_of(car, config, route)
 
 
 def observe(car, peds, config: ObsConfig, footprint: np.ndarray, route=None) -> Observation:

@@ -124,17 +124,18 @@ class Controller:
         """i32[]: the greedy action of one ego `car` among `peds` (a crowdsim ``Vehicle`` and
         ``Pedestrians``) on its grid, `footprint` bool[rows, cols] the ego's cells, `route` the
         car's ``Route`` (for a grid with the path layer). Equal to ``act(observe(car, peds,
-        grid_config, footprint, route))``; the ``small`` network computes it from the
-        pedestrians without building the grid (:func:`train.networks.small_q_from_cells`)."""
-        from crowdsim.observation import background, observe, observe_cells
-        from train.networks import SmallQNetwork, small_q_from_cells
+        grid_config, footprint, route))`` up to float summation order; the ``small`` network
+        computes it from the pedestrians in view without building the grid
+        (:func:`train.networks.small_q_from_pages`)."""
+        from crowdsim.observation import background, observe, observe_pages
+        from train.networks import SmallQNetwork, small_q_from_pages
 
         config = self.grid_config
         network = self.network
         if not isinstance(network, SmallQNetwork):
             return self.act(observe(car, peds, config, footprint, route))
-        cell, values, path_cell = observe_cells(car, peds, config, route)
-        out = small_q_from_cells(network, self.params, cell, values, car.speed,
+        n_pages, page, path_cell = observe_pages(car, peds, config, route)
+        out = small_q_from_pages(network, self.params, n_pages, page, car.speed,
                                  background(config, footprint), config.n_rows, config.n_cols,
                                  path_cell)
         return self.decide(out)

@@ -18,6 +18,7 @@ headings / 180 degrees, the added layers as they are); the grid may be stored as
 from __future__ import annotations
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 SPEED_SCALE_MPS = 10.0  # the speed limit
@@ -220,35 +221,35 @@ def layer_scale(n_layers: int):
                      + [1.0] * (n_layers - 3), jnp.float32)
 
 
-# Up to this many pedestrian slots the fused patch layer gathers each pedestrian's kernel rows
-# (cost ~ slots); above it, it scatters into im2col rows and multiplies (cost ~ grid cells).
-# On a 2-core CPU at batch 1024 the two cross between 64 and 96 slots (gather 9 ms at 32 slots,
-# 51 ms at 192; im2col 22-29 ms at any number).
-GATHER_MAX_SLOTS = 64
-
-
 def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, background,
-                       n_rows: int, n_cols: int, path_cell=None, method: str = "auto"):
+                       n_rows: int, n_cols: int, path_cell=None):
     """f32[n_actions] (f32[2 * n_actions] with the critic): :class:`SmallQNetwork`'s outputs
-    for one ego, from what each pedestrian
-    (and the path) writes into its grid instead of the grid (equal to ``network.apply(params,
-    obs)`` up to float summation order).
+    for one ego, from what each pedestrian (and the path) writes into its grid instead of the
+    grid: :func:`small_q_from_pages` with all P pedestrians on one page.
 
     cell i32[P], values f32[Lp, P]: :func:`crowdsim.observation.pedestrian_cells` (cells
-    ``n_rows * n_cols`` write nothing); speed f32[] m/s; background f32[L, n_rows * n_cols]:
-    :func:`crowdsim.observation.background`; path_cell i32[K]: the path layer's cells
-    (:func:`crowdsim.observation.path_cells`, the last layer) or None without it. The patch
-    layer is linear in the grid: that of the background (a constant) plus that of what the
-    pedestrians and the path add to it (layer 0 adds only where the background is 0: a
-    pedestrian on the ego footprint writes the 1 already there). `method` says how that part
-    is computed, both exactly: "gather" (each pedestrian's kernel rows, scatter-added to its
-    patch), "im2col" (what they add written into the patch layer's im2col rows, then one
-    matmul with the kernel) or "auto" (gather up to ``GATHER_MAX_SLOTS`` slots, the cheaper).
+    ``n_rows * n_cols`` write nothing); the other arguments as :func:`small_q_from_pages`.
     """
-    if method not in ("auto", "gather", "im2col"):
-        raise ValueError(f"method: expected 'auto', 'gather' or 'im2col' (got {method!r})")
-    if method == "auto":
-        method = "gather" if cell.shape[0] <= GATHER_MAX_SLOTS else "im2col"
+    return small_q_from_pages(network, params, 1, lambda q: (cell, values), speed, background,
+                              n_rows, n_cols, path_cell)
+
+
+def small_q_from_pages(network: SmallQNetwork, params, n_pages, page, speed, background,
+                       n_rows: int, n_cols: int, path_cell=None):
+    """f32[n_actions] (f32[2 * n_actions] with the critic): :class:`SmallQNetwork`'s outputs
+    for one ego from what the pedestrians in view write into its grid, a page at a time
+    (equal to ``network.apply(params, obs)`` up to float summation order).
+
+    n_pages i32[] and page (i32[] -> (cell i32[K], values f32[Lp, K])):
+    :func:`crowdsim.observation.pedestrian_pages` (cells ``n_rows * n_cols`` write nothing);
+    speed f32[] m/s; background f32[L, n_rows * n_cols]: :func:`crowdsim.observation.background`;
+    path_cell i32[K'] the path layer's cells (:func:`crowdsim.observation.path_cells`, the
+    last layer) or None without it. The patch layer is linear in the grid: that of the
+    background (a constant) plus that of what the pedestrians and the path add to it (layer 0
+    adds only where the background is 0: a pedestrian on the ego footprint writes the 1
+    already there), each written cell's kernel rows scatter-added to its patch, page by page.
+    Its cost grows with the pedestrians in view, not with the slots of the crowd.
+    """
     p = params["params"]
     bg = jnp.asarray(background)
     n_layers = bg.shape[0]
@@ -262,58 +263,36 @@ def small_q_from_cells(network: SmallQNetwork, params, cell, values, speed, back
     base = base.reshape(1, n_layers, n_rows // PATCH, PATCH, n_pc, PATCH)
     base = jnp.einsum("blhpwq,lpqf->bhwf", base, kernel)[0].reshape(n_patch, f)
 
-    n_ped = values.shape[0]
-    safe = jnp.where(cell < n_rows * n_cols, cell, 0)
-    delta = values.at[0].set(1.0 - bg[0][safe]) * scale[:n_ped, None]  # layer 0 over the base
-    writes = [(cell, delta, slice(0, n_ped))]
+    def add_page(q, added):
+        cell, values = page(q)
+        n_ped = values.shape[0]
+        safe = jnp.where(cell < n_rows * n_cols, cell, 0)
+        delta = values.at[0].set(1.0 - bg[0][safe]) * scale[:n_ped, None]  # layer 0 over base
+        return _add_patches(added, kernel, cell, delta, slice(0, n_ped), n_rows, n_cols)
+
+    added = jax.lax.fori_loop(0, n_pages, add_page, jnp.zeros((n_patch, f), jnp.float32))
     if path_cell is not None:
-        ones = jnp.full((1, path_cell.shape[0]), scale[n_ped], jnp.float32)
-        writes.append((path_cell, ones, slice(n_ped, n_ped + 1)))
-    added = _gather_patches if method == "gather" else _im2col_patches
-    patches = base + added(kernel, writes, n_rows, n_cols) + p["patch_bias"]
-    patches = patches.reshape(1, n_rows // PATCH, n_pc, f)
+        ones = jnp.full((1, path_cell.shape[0]), scale[-1], jnp.float32)
+        added = _add_patches(added, kernel, path_cell, ones, slice(n_layers - 1, n_layers),
+                             n_rows, n_cols)
+    patches = (base + added + p["patch_bias"]).reshape(1, n_rows // PATCH, n_pc, f)
     speed = jnp.asarray(speed, jnp.float32).reshape(1, 1) / SPEED_SCALE_MPS
     return jnp.concatenate([small_head(network, head).apply({"params": p[head]}, patches, speed)
                             for head in head_names(network)], axis=-1)[0]
 
 
-def _cell_parts(cells, n_rows: int, n_cols: int):
-    """(inside bool[K], patch i32[K], row and column within the patch i32[K]) of flat cells of
-    the grid, the columns padded by one on each side."""
+def _add_patches(added, kernel, cells, delta, layers, n_rows: int, n_cols: int):
+    """`added` f32[patches, F] plus the patch layer of what cells i32[K] add (delta f32[l, K]
+    on kernel layers `layers`): each written cell's kernel rows, scatter-added to its patch.
+    Cells ``n_rows * n_cols`` add nothing."""
+    n_patch = added.shape[0]
     inside = cells < n_rows * n_cols
     safe = jnp.where(inside, cells, 0)
-    row, col = safe // n_cols, safe % n_cols + 1
+    row, col = safe // n_cols, safe % n_cols + 1  # columns padded by one on each side
     patch = (row // PATCH) * ((n_cols + 2) // PATCH) + col // PATCH
-    return inside, patch, row % PATCH, col % PATCH
-
-
-def _gather_patches(kernel, writes, n_rows: int, n_cols: int):
-    """f32[patches, F]: the patch layer of what `writes` add ((cells i32[K], delta f32[l, K],
-    layers) each), by each written cell's kernel rows scatter-added to its patch."""
-    n_patch = n_rows // PATCH * ((n_cols + 2) // PATCH)
-    out = jnp.zeros((n_patch, kernel.shape[-1]), jnp.float32)
-    for cells, delta, layers in writes:
-        inside, patch, r, c = _cell_parts(cells, n_rows, n_cols)
-        rows_k = kernel[layers][:, r, c, :]  # f32[l, K, F]
-        contrib = jnp.einsum("lk,lkf->kf", jnp.where(inside[None, :], delta, 0.0), rows_k)
-        out = out.at[jnp.where(inside, patch, n_patch)].add(contrib, mode="drop")
-    return out
-
-
-def _im2col_patches(kernel, writes, n_rows: int, n_cols: int):
-    """:func:`_gather_patches` by one scatter of what `writes` add into the patch layer's
-    im2col rows (PATCH x PATCH x L values per patch), then one matmul with the kernel: no
-    per-cell gather of kernel rows, which XLA's CPU backend does slowly."""
-    n_layers, f = kernel.shape[0], kernel.shape[-1]
-    n_patch = n_rows // PATCH * ((n_cols + 2) // PATCH)
-    width = n_patch * PATCH * PATCH
-    rows = jnp.zeros((width, n_layers), jnp.float32)
-    for cells, delta, layers in writes:
-        inside, patch, r, c = _cell_parts(cells, n_rows, n_cols)
-        at = jnp.where(inside, (patch * PATCH + r) * PATCH + c, width)
-        rows = rows.at[at, layers].add(delta.T, mode="drop")
-    weights = kernel.transpose(1, 2, 0, 3).reshape(PATCH * PATCH * n_layers, f)
-    return rows.reshape(n_patch, PATCH * PATCH * n_layers) @ weights
+    rows_k = kernel[layers][:, row % PATCH, col % PATCH, :]  # f32[l, K, F]
+    contrib = jnp.einsum("lk,lkf->kf", jnp.where(inside[None, :], delta, 0.0), rows_k)
+    return added.at[jnp.where(inside, patch, n_patch)].add(contrib, mode="drop")
 
 
 NETWORKS = {"paper": PaperQNetwork, "light": LightQNetwork, "small": SmallQNetwork,

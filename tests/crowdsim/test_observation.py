@@ -349,3 +349,52 @@ def test_path_layer_marks_the_route_ahead_and_pedestrians_keep_it():
     assert with_ped[0].sum() == grid[0].sum() + 1
     with pytest.raises(ValueError, match="path"):
         jax.jit(lambda car, peds: observe(car, peds, cfg, fp))(car, peds)
+
+
+_CELLS_AND_PAGES_CFG = ObsConfig(subcell=True, velocity=True)
+
+
+@functools.cache
+def _cells_and_pages(page_size: int):
+    """jit: (cell, values) of pedestrian_cells, and every page of pedestrian_pages stacked
+    (as many pages as the slots could fill) with the page count."""
+    from crowdsim.observation import pedestrian_cells, pedestrian_pages
+
+    cfg = _CELLS_AND_PAGES_CFG
+
+    def both(*args):
+        cell, values = pedestrian_cells(*args, cfg)
+        n_pages, page = pedestrian_pages(*args, cfg, page_size)
+        most = -(-args[3].shape[0] // page_size)
+        pages = jax.vmap(page)(jnp.arange(most, dtype=jnp.int32))
+        return cell, values, pages, n_pages
+
+    return jax.jit(both)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 40), page_size=st.sampled_from([1, 3, 8]),
+       spread=st.sampled_from([4.0, 12.0, 30.0]))
+def test_pages_hold_exactly_the_writes_of_pedestrian_cells_in_slot_order(seed, n, page_size,
+                                                                         spread):
+    """Crowds with shared cells, pedestrians out of view and inactive slots: the pages, in
+    order, write the cells pedestrian_cells writes, in slot order, with its values, and the
+    page count is that of the writers."""
+    rng = np.random.default_rng(seed)
+    car = rng.uniform(-5, 5, 2).astype(np.float32)
+    pos = (car + rng.uniform(-spread, spread, (n, 2))).astype(np.float32)
+    pos[rng.uniform(size=n) < 0.3] = pos[0]  # some share slot 0's cell
+    vel = rng.uniform(-1.8, 1.8, (n, 2)).astype(np.float32)
+    args = (car, np.float32(rng.uniform(-np.pi, np.pi)), np.float32(rng.uniform(0, 10)), pos,
+            vel, vel, rng.uniform(size=n) < 0.8)
+    cell, values, (p_cell, p_values), n_pages = _cells_and_pages(page_size)(*args)
+    n_cells = _CELLS_AND_PAGES_CFG.n_rows * _CELLS_AND_PAGES_CFG.n_cols
+    cell, values = np.asarray(cell), np.asarray(values)
+    p_cell = np.asarray(p_cell).reshape(-1)  # [pages * K] in rank order
+    p_values = np.asarray(p_values).transpose(1, 0, 2).reshape(values.shape[0], -1)
+    writes, paged = cell < n_cells, p_cell < n_cells
+    np.testing.assert_array_equal(p_cell[paged], cell[writes])
+    # the same arithmetic on other vector widths: equal up to a multiply-add's rounding
+    np.testing.assert_allclose(p_values[:, paged], values[:, writes], rtol=1e-6, atol=1e-6)
+    assert not paged[int(n_pages) * page_size:].any()  # nothing past the last page
+    assert int(n_pages) == -(-int(writes.sum()) // page_size)

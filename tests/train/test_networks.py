@@ -113,8 +113,9 @@ def test_small_q_from_cells_equals_the_network_on_the_grid(name):
         footprint_mask,
         observe,
         observe_cells,
+        observe_pages,
     )
-    from train.networks import small_q_from_cells
+    from train.networks import small_q_from_cells, small_q_from_pages
 
     config = ObsConfig(subcell=True, velocity=True, path=True)
     env, params = crowdsim.make("intersection-3way", obs=config)
@@ -147,23 +148,29 @@ def test_small_q_from_cells_equals_the_network_on_the_grid(name):
     apply = jax.jit(net.apply)
     dense = np.asarray(apply(p, grids))
 
-    @functools.partial(jax.jit, static_argnames="method")
-    def fused(cars, peds, method):
+    @functools.partial(jax.jit, static_argnames="page_size")
+    def fused(cars, peds, page_size):
+        """All slots on one page (page_size 0), or the pedestrians in view `page_size` at a
+        time; also each ego's page count."""
         def one(car, ped):
-            cell, values, path_cell = observe_cells(car, ped, config, route)
-            return small_q_from_cells(net, p, cell, values, car.speed, background(config, fp),
-                                      config.n_rows, config.n_cols, path_cell, method=method)
+            if not page_size:
+                cell, values, path_cell = observe_cells(car, ped, config, route)
+                return small_q_from_cells(net, p, cell, values, car.speed,
+                                          background(config, fp), config.n_rows,
+                                          config.n_cols, path_cell), jnp.int32(1)
+            n_pages, page, path_cell = observe_pages(car, ped, config, route, page_size)
+            return small_q_from_pages(net, p, n_pages, page, car.speed, background(config, fp),
+                                      config.n_rows, config.n_cols, path_cell), n_pages
         return jax.vmap(one)(cars, peds)
 
     empty = st.peds.replace(active=jnp.zeros_like(st.peds.active))
     e_dense = np.asarray(apply(p, grids_of(st.car, empty)))
     assert not np.allclose(e_dense, dense)
-    for method in ("gather", "im2col"):  # both ways of the patch layer
-        got = np.asarray(fused(st.car, st.peds, method))
-        np.testing.assert_allclose(got, dense, rtol=1e-5, atol=1e-5)
-        # With nobody about, both are the background's Q-values (and differ from the above).
-        np.testing.assert_allclose(np.asarray(fused(st.car, empty, method)), e_dense,
+    for page_size in (0, 4, 32):
+        got, n_pages = fused(st.car, st.peds, page_size)
+        np.testing.assert_allclose(np.asarray(got), dense, rtol=1e-5, atol=1e-5)
+        if page_size == 4:
+            assert int(jnp.max(n_pages)) >= 3  # several pages were summed
+        # With nobody about, each is the background's Q-values (and differ from the above).
+        np.testing.assert_allclose(np.asarray(fused(st.car, empty, page_size)[0]), e_dense,
                                    rtol=1e-5, atol=1e-5)
-    with pytest.raises(ValueError, match="method"):
-        small_q_from_cells(net, p, jnp.zeros(3, jnp.int32), jnp.zeros((7, 3)), 0.0,
-                           background(config, fp), config.n_rows, config.n_cols, method="x")
