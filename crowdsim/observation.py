@@ -243,7 +243,7 @@ def _running_count(mask):
     return count
 
 
-PAGE_SIZE = 32  # pedestrians in view per page of :func:`pedestrian_pages`
+PAGE_SIZE = 4  # writers per page of :func:`pedestrian_pages` (fastest of 2-48 in the engine)
 
 
 def pedestrian_pages(
