@@ -31,8 +31,9 @@ the runs, so this is the limit per device):
 4. The compiled step's median wall time (``common.median_time``) and the pedestrian-steps/s and
    decisions/s it reaches, as a fraction of that limit (the fraction does not depend on what is
    counted as a step: both sides divide the same work).
-5. The learned driver's floor: the controller's Q-network as published costs a fixed number of
-   FLOPs per decision (XLA's cost of ``network.apply`` on the grid), and the engine makes
+5. The learned driver's floor: a decision of the controller's Q-network costs a fixed number of
+   FLOPs (XLA's cost of the ``small`` network's head on its patch layer, which the engine sums
+   from the pedestrians in view, or of ``network.apply`` on the grid), and the engine makes
    ``fps / decision_frames`` decisions per run-second (15 for the shipped controller, which
    decides at every frame). At the matmul rate, plus each frame at its own roofline time, that
    bounds the learned engine's run-seconds/s (printed against the rule driver's, measured
@@ -304,13 +305,30 @@ def measure_driver(name: str, driver, lanes, slots: int, world, config, args, li
 
 
 def network_flops(controller, batch: int) -> float:
-    """FLOPs of one decision of the controller's Q-network as published (its layers on the
-    grid ``f32[L, H, W]`` and the speed), from XLA's cost of ``network.apply`` on `batch`
-    grids, divided by `batch`: the arithmetic any implementation of this network must do."""
+    """FLOPs of one engine decision's dense arithmetic, from XLA's cost on `batch` egos
+    divided by `batch`. For the ``small`` network, its heads on the patch layer (a conv and
+    two FC layers): the engine sums the patch layer itself from the few pedestrians in view
+    (``train.networks.small_q_from_pages``, about 224 FLOP per pedestrian, not counted), so
+    this is the arithmetic any implementation of the decision must do. For the other networks,
+    ``network.apply`` on the grid ``f32[L, H, W]``, which the engine builds for them."""
+    from train.networks import PATCH, SmallQNetwork, head_names, small_head
+
+    network = controller.network
     layers, rows, cols = controller.grid_config.shape
-    obs = crowdsim.Observation(grid=jnp.zeros((batch, layers, rows, cols), jnp.float32),
-                               speed=jnp.zeros((batch,), jnp.float32))
-    compiled = jax.jit(controller.network.apply).lower(controller.params, obs).compile()
+    speed = jnp.zeros((batch,), jnp.float32)
+    if isinstance(network, SmallQNetwork):
+        p = controller.params["params"]
+        patches = jnp.zeros((batch, rows // PATCH, (cols + 2) // PATCH, network.patch_filters))
+
+        def decide(p, patches, speed):
+            return [small_head(network, head).apply({"params": p[head]}, patches,
+                                                    speed[:, None]) for head in head_names(network)]
+
+        compiled = jax.jit(decide).lower(p, patches, speed).compile()
+    else:
+        obs = crowdsim.Observation(grid=jnp.zeros((batch, layers, rows, cols), jnp.float32),
+                                   speed=speed)
+        compiled = jax.jit(network.apply).lower(controller.params, obs).compile()
     return xla_cost(compiled)["flops"] / batch
 
 
@@ -352,7 +370,7 @@ def network_floor(controller, rule: dict, learned: dict, limits: dict, fps: int,
 
 def print_floor(f: dict) -> None:
     print(f"\n[the network's floor] {f['network_flops_per_decision']:.0f} FLOP per decision "
-          f"(XLA's cost of the Q-network on the grid): at most "
+          f"(XLA's cost of the Q-network's dense layers): at most "
           f"{f['decision_limit_at_matmul_rate']:.3e} decisions/s at the matmul rate")
     print(f"  a run-second at best: decisions {1e3 * f['decisions_per_run_second_s']:.4f} ms "
           f"+ frames at their roofline {1e3 * f['frames_per_run_second_s']:.4f} ms; the learned "

@@ -13,15 +13,17 @@ import crowdsim  # noqa: E402
 from train.controller import load_controller  # noqa: E402
 
 
-def test_network_flops_are_the_small_networks_products_and_a_little_more():
-    # Multiply-adds of the shipped `small` network on the 7 x 40 x 30 grid, 2 FLOPs each:
-    # patch layer 80 patches x (7 x 4 x 4) x 16, conv 3x3 stride 2 on 10 x 8 x 16 -> 5 x 4 x 32,
-    # FC (640 + speed) -> 128, 128 -> 4 outputs.
-    products = 2 * (80 * 112 * 16 + 20 * 144 * 32 + 641 * 128 + 128 * 4)
-    assert products == 636_160
+def test_network_flops_are_the_small_networks_head_products_and_a_little_more():
+    # Multiply-adds of the shipped `small` network's head, 2 FLOPs each: conv 3x3 stride 2 on
+    # the 10 x 8 x 16 patch layer -> 5 x 4 x 32, FC (640 + speed) -> 128, 128 -> 4 outputs.
+    # (The patch layer, 80 patches x (7 x 4 x 4) x 16 on the grid, the engine sums from the
+    # pedestrians in view instead.)
+    products = 2 * (20 * 144 * 32 + 641 * 128 + 128 * 4)
+    assert products == 349_440
     flops = bench_roofline.network_flops(load_controller(None), batch=8)
-    # the rest is elementwise: the grid's scaling (8,400 values), biases, ReLUs, pooling pads
-    assert products <= flops <= products + 8_400 * 5
+    # the rest is elementwise (ReLUs of 1,280 + 640 + 128 values, biases) and what XLA's
+    # rewrites of the compiled products add: a few percent
+    assert products <= flops <= 1.05 * products
 
 
 def test_the_floor_adds_the_frames_roofline_and_the_networks_arithmetic():
