@@ -260,6 +260,8 @@ def pedestrian_pages(
     with the slots P: a few dozen of a crowd's hundreds of pedestrians are in view. Arguments
     as :func:`ego_grid`.
     """
+    if isinstance(page_size, bool) or not isinstance(page_size, int) or page_size < 1:
+        raise ValueError(f"page_size: must be a positive integer (got {page_size!r})")
     n_cells = config.n_rows * config.n_cols
     local, row, col, inside = _in_view(ped_pos, ped_active, car_pos, car_yaw, config)
     cell = distinct_cells(row, col, inside, config)
@@ -270,9 +272,11 @@ def pedestrian_pages(
     # nothing: its cell is replaced below).
     n_slots = cell.shape[0]
     ranked = -(-n_slots // page_size) * page_size
-    rank = jnp.where(writes, _running_count(writes) - 1, ranked)
-    slot_of = jnp.zeros(ranked, jnp.int32).at[rank].set(
-        jnp.arange(n_slots, dtype=jnp.int32), mode="drop", unique_indices=True)
+    slots = jnp.arange(n_slots, dtype=jnp.int32)
+    # every index distinct: the writers' ranks, and past the end for the others (dropped)
+    rank = jnp.where(writes, _running_count(writes) - 1, ranked + slots)
+    slot_of = jnp.zeros(ranked, jnp.int32).at[rank].set(slots, mode="drop",
+                                                        unique_indices=True)
 
     def page(q):
         idx = jax.lax.dynamic_slice_in_dim(slot_of, q * page_size, page_size)

@@ -398,3 +398,12 @@ def test_pages_hold_exactly_the_writes_of_pedestrian_cells_in_slot_order(seed, n
     np.testing.assert_allclose(p_values[:, paged], values[:, writes], rtol=1e-6, atol=1e-6)
     assert not paged[int(n_pages) * page_size:].any()  # nothing past the last page
     assert int(n_pages) == -(-int(writes.sum()) // page_size)
+
+
+@pytest.mark.parametrize("page_size", [0, -2, 1.5, True])
+def test_pages_need_a_positive_whole_page_size(page_size):
+    from crowdsim.observation import pedestrian_pages
+
+    z = np.zeros((3, 2), np.float32)
+    with pytest.raises(ValueError, match="page_size"):
+        pedestrian_pages(z[0], 0.0, 0.0, z, z, z, np.ones(3, bool), CFG, page_size)
