@@ -85,6 +85,10 @@ class TrainConfig:
     replay_obs: str = "grid"
     compact_slots: int = 64
     target_update_every: int = 2000  # updates between copies of the online network
+    # Polyak averaging instead of copies: with target_tau > 0 the target network moves
+    # target_tau of the way to the online one at every update (target_update_every unused);
+    # 0 (the paper's) copies it every target_update_every updates.
+    target_tau: float = 0.0
     # Exploration: epsilon decays linearly from eps_start to eps_end over eps_decay_steps
     # (the paper decays it by 0.99 per episode, reaching 0.05 after ~300 of its 450 episodes,
     # i.e. about two thirds of the run).
@@ -186,6 +190,7 @@ def validate(c: TrainConfig) -> None:
         ("optimizer_eps", finite(c.optimizer_eps) and c.optimizer_eps > 0, "> 0"),
         ("max_grad_norm", finite(c.max_grad_norm) and c.max_grad_norm >= 0, ">= 0"),
         ("gamma", finite(c.gamma) and 0 <= c.gamma <= 1, "in [0, 1]"),
+        ("target_tau", finite(c.target_tau) and 0 <= c.target_tau <= 1, "in [0, 1]"),
         ("per_alpha", finite(c.per_alpha) and c.per_alpha >= 0, ">= 0"),
         ("per_eps", finite(c.per_eps) and c.per_eps > 0, "> 0"),
         ("beta_start", finite(c.beta_start) and 0 <= c.beta_start <= 1, "in [0, 1]"),

@@ -231,6 +231,17 @@ class Trainer(NamedTuple):
     to_grid: Callable = lambda obs: obs
 
 
+def _next_target(target_params, params, updates, config: TrainConfig):
+    """The target network after update number `updates` (i32[]): Polyak-averaged,
+    ``target + target_tau * (online - target)``, when ``config.target_tau > 0``; else the
+    online network on every ``target_update_every``-th update and unchanged otherwise."""
+    if config.target_tau > 0:
+        tau = config.target_tau
+        return jax.tree.map(lambda t, p: t + tau * (p - t), target_params, params)
+    sync = (updates % config.target_update_every) == 0
+    return jax.tree.map(lambda t, p: jnp.where(sync, p, t), target_params, params)
+
+
 def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedReplay,
                 to_grid: Callable = lambda obs: obs):
     """One prioritized Double DQN update on a sampled batch, and the target sync it calls for.
@@ -291,8 +302,7 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
         if config.prioritized:
             rstate = replay.update(rstate, sample.indices, priority)
         updates = learner.updates + 1
-        sync = (updates % config.target_update_every) == 0
-        target = jax.tree.map(lambda t, p: jnp.where(sync, p, t), learner.target_params, params)
+        target = _next_target(learner.target_params, params, updates, config)
         learner = Learner(params=params, target_params=target, opt_state=opt_state,
                           updates=updates)
         return learner, rstate, (loss, q_mean)

@@ -119,6 +119,26 @@ def test_hard_target_sync_every_n_updates(tiny):
             assert same_as_online
 
 
+def test_polyak_target_moves_tau_of_the_way_at_every_update(tiny):
+    """target_tau > 0: after each update, target = old target + tau (new online - old target),
+    computed here in NumPy from the two networks the trainer hands back."""
+    _, _, state = tiny
+    tau = 0.25
+    tr = make_train(TrainConfig(**{**TINY, "target_tau": tau}), MatchEnv())
+    upd = jax.jit(tr.update)
+    learner, replay = state.learner, state.replay
+    for i in range(3):
+        old_target = jax.device_get(learner.target_params)
+        learner, replay, _ = upd(learner, replay, jax.random.key(20 + i), 0.5)
+        expected = jax.tree.map(lambda t, p: t + np.float32(tau) * (np.asarray(p) - t),
+                                old_target, jax.device_get(learner.params))
+        chex.assert_trees_all_close(jax.device_get(learner.target_params), expected,
+                                    rtol=1e-6, atol=1e-7)
+        moved = jax.tree.map(lambda a, b: not np.array_equal(a, np.asarray(b)), old_target,
+                             learner.target_params)
+        assert any(jax.tree.leaves(moved))
+
+
 def test_stored_transitions_keep_termination_and_final_observation(tiny):
     _, _, state = tiny
     s = state.replay.storage
@@ -174,7 +194,8 @@ def test_tiny_config_learns_the_toy_task(tiny):
                                           ("action_repeat", 0), ("reward", "other"),
                                           ("guide_prob", 1.5), ("guide_gap_m", float("nan")),
                                           ("collision_scale", float("inf")),
-                                          ("obs_subcell", 1), ("prioritized", 0)])
+                                          ("obs_subcell", 1), ("prioritized", 0),
+                                          ("target_tau", -0.1), ("target_tau", 1.5)])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})
