@@ -118,6 +118,15 @@ class TrainConfig:
     # "safe": a collision costs this many times the best return any training episode can
     # reach (train.shaping.best_return on the longest training path).
     collision_margin: float = 2.0
+    # A constrained objective (Lagrangian): with collision_rate_target > 0 the learner's
+    # targets charge every collision another collision_multiplier x the best return (reward
+    # "safe": train.shaping.best_return; other rewards: x 1) on top of the stored reward's
+    # own price. The multiplier starts at 0 and after every chunk takes one step of dual
+    # ascent, lagrange_lr x (the fraction of the chunk's episodes that ended in a collision -
+    # collision_rate_target), kept in [0, lagrange_max]. 0: the fixed price alone.
+    collision_rate_target: float = 0.0
+    lagrange_lr: float = 10.0
+    lagrange_max: float = 18.0
     # True: the network's Q-values live in the space of R2D2's invertible value rescaling
     # (train.dqn.value_rescale), so that a Huber loss of delta 1 carries returns of hundreds
     # (a large collision_margin); the greedy actions are the same argmax.
@@ -208,6 +217,10 @@ def validate(c: TrainConfig) -> None:
         ("town_fraction", finite(c.town_fraction) and 0 <= c.town_fraction <= 1, "in [0, 1]"),
         ("town_stretch_m", finite(c.town_stretch_m) and c.town_stretch_m >= 20, ">= 20 m"),
         ("collision_margin", finite(c.collision_margin) and c.collision_margin > 1, "> 1"),
+        ("collision_rate_target",
+         finite(c.collision_rate_target) and 0 <= c.collision_rate_target < 1, "in [0, 1)"),
+        ("lagrange_lr", finite(c.lagrange_lr) and c.lagrange_lr >= 0, ">= 0"),
+        ("lagrange_max", finite(c.lagrange_max) and c.lagrange_max >= 0, ">= 0"),
         ("critic_gamma", finite(c.critic_gamma) and 0 <= c.critic_gamma < 1, "in [0, 1)"),
         ("critic_threshold", finite(c.critic_threshold) and 0 < c.critic_threshold <= 1,
          "in (0, 1]"),

@@ -76,6 +76,9 @@ class TrainState:
     key: jax.Array  # PRNG key
     iteration: jax.Array  # i32[]: iterations done (each = num_envs env steps)
     episode_return: jax.Array  # f32[num_envs]: discounted-free return of the running episodes
+    # f32[]: the Lagrange multiplier of the collision constraint, in units of the best return
+    # (TrainConfig.collision_rate_target; 0 and unchanged without one; dual_ascent_step)
+    collision_multiplier: jax.Array
 
 
 @struct.dataclass
@@ -98,6 +101,7 @@ class ChunkMetrics:
     # i32[]: transitions stored in the chunk whose observation or next observation dropped
     # pedestrians (more than compact_slots wrote cells; replay_obs "compact" only, else 0)
     overflowed: jax.Array
+    collision_multiplier: jax.Array  # f32[]: the Lagrange multiplier after the chunk
 
 
 def double_dqn_targets(q_next_online, q_next_target, reward, terminated, gamma, double=True,
@@ -148,7 +152,28 @@ def window_fields(config: TrainConfig, truncated, iteration) -> dict:
             "iteration": jnp.full(jnp.shape(truncated), iteration, jnp.int32)}
 
 
-def n_step_window(storage, indices, n_step: int, n_envs: int, gamma: float):
+def priced_reward(reward, collided, collision_price):
+    """f32[...]: `reward` with `collision_price` (reward units, f32[]) more charged where
+    `collided` (bool[...])."""
+    return reward - collision_price * collided.astype(jnp.float32)
+
+
+def dual_ascent_step(multiplier, collisions, episodes, config: TrainConfig):
+    """f32[]: the collision multiplier after one chunk: ``multiplier + lagrange_lr x (rate -
+    collision_rate_target)``, rate = `collisions` / `episodes` (i32[]: the chunk's episodes
+    that ended in a collision, and all that ended), kept in [0, ``lagrange_max``]; unchanged
+    when no episode ended or without a rate target. The gradient step on the dual of
+    "collision rate at most the target" (projected onto lambda >= 0)."""
+    if config.collision_rate_target <= 0:
+        return multiplier
+    rate = collisions.astype(jnp.float32) / jnp.maximum(episodes, 1).astype(jnp.float32)
+    moved = jnp.clip(multiplier + config.lagrange_lr * (rate - config.collision_rate_target),
+                     0.0, config.lagrange_max)
+    return jnp.where(episodes > 0, moved, multiplier).astype(jnp.float32)
+
+
+def n_step_window(storage, indices, n_step: int, n_envs: int, gamma: float,
+                  collision_price=0.0):
     """Multi-step returns from a ring of one-step transitions stored ``n_envs`` per iteration.
 
     storage: the replay's :class:`Transition` storage (leading axis [capacity], with
@@ -157,8 +182,9 @@ def n_step_window(storage, indices, n_step: int, n_envs: int, gamma: float):
     multiple of ``n_envs``). Step k of the window is used while steps 0..k-1 did not end the
     episode (terminated or truncated) and slot k holds the iteration after step k-1's (not yet
     written, or overwritten: not used). Returns (reward f32[B]: sum over the m used steps of
-    gamma^k r_k, discount f32[B]: gamma^m, last i32[B]: the slot of step m - 1, whose
-    ``next_obs`` and ``terminated`` the target bootstraps from).
+    gamma^k r_k, each r_k charged `collision_price` (f32[]) more on a collision, discount
+    f32[B]: gamma^m, last i32[B]: the slot of step m - 1, whose ``next_obs`` and
+    ``terminated`` the target bootstraps from).
     """
     capacity = storage.reward.shape[0]
     k = jnp.arange(n_step, dtype=jnp.int32)
@@ -169,7 +195,8 @@ def n_step_window(storage, indices, n_step: int, n_envs: int, gamma: float):
     used = jnp.cumprod(next_of_previous & open_before, axis=0).astype(bool)  # bool[n, B]
     m = jnp.sum(used, axis=0, dtype=jnp.int32)  # >= 1: step 0 is the sampled one
     powers = jnp.float32(gamma) ** k.astype(jnp.float32)
-    reward = jnp.sum(jnp.where(used, powers[:, None] * storage.reward[slots], 0.0), axis=0)
+    r_k = priced_reward(storage.reward[slots], storage.collided[slots], collision_price)
+    reward = jnp.sum(jnp.where(used, powers[:, None] * r_k, 0.0), axis=0)
     last = jnp.take_along_axis(slots, (m - 1)[None], axis=0)[0]
     return reward, jnp.float32(gamma) ** m.astype(jnp.float32), last
 
@@ -221,7 +248,8 @@ class Trainer(NamedTuple):
     init: Callable  # key -> TrainState
     run_chunk: Callable  # TrainState -> (TrainState, ChunkMetrics)
     train: Callable  # key -> (TrainState, ChunkMetrics[num_chunks])
-    # (Learner, ReplayState, key, beta) -> (Learner, ReplayState, (loss, mean Q))
+    # (Learner, ReplayState, key, beta, collision_price=0) -> (Learner, ReplayState,
+    # (loss, mean Q))
     update: Callable
     act: Callable  # (params, obs[B], key, epsilon) -> i32[B]
     network: Any  # the flax module
@@ -246,8 +274,10 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
                 to_grid: Callable = lambda obs: obs):
     """One prioritized Double DQN update on a sampled batch, and the target sync it calls for.
 
-    ``update(learner, replay_state, key, beta) -> (learner, replay_state, (loss f32[],
-    q f32[]))``. `to_grid` turns stored observations (batched) into what the network takes.
+    ``update(learner, replay_state, key, beta, collision_price=0) -> (learner, replay_state,
+    (loss f32[], q f32[]))``. `to_grid` turns stored observations (batched) into what the
+    network takes. `collision_price` (f32[], reward units) is charged on every sampled
+    collision on top of its stored reward (the constrained objective's multiplier).
     A network with a safety critic (:mod:`train.safety`) adds the critic's cross-entropy
     (unweighted) to the loss, both heads bootstrap at the action of the online network's
     constrained rule, and a transition's priority is its TD error plus the critic's error.
@@ -284,12 +314,14 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
             loss, priority = loss + c_loss, priority + jnp.abs(c_err)
         return loss, (priority, jnp.mean(q_taken))
 
-    def update(learner: Learner, rstate: ReplayState, key, beta):
+    def update(learner: Learner, rstate: ReplayState, key, beta, collision_price=0.0):
         sample = replay.sample(rstate, key, config.batch_size, beta)
         items, gamma = sample.items, config.gamma
+        items = items.replace(reward=priced_reward(items.reward, items.collided,
+                                                   collision_price))
         if config.n_step > 1:
             reward, gamma, last = n_step_window(rstate.storage, sample.indices, config.n_step,
-                                                config.num_envs, config.gamma)
+                                                config.num_envs, config.gamma, collision_price)
             items = items.replace(
                 reward=reward, terminated=rstate.storage.terminated[last],
                 next_obs=jax.tree.map(lambda x: x[last], rstate.storage.next_obs))
@@ -403,6 +435,12 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     use_guide = config.guide_prob > 0
     if use_guide:
         v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
+    # The collision multiplier's unit in reward units: the best return of any episode under
+    # the "safe" reward, one reward unit under the others.
+    multiplier_unit = 0.0
+    if config.collision_rate_target > 0:
+        multiplier_unit = (safe_reward_of(config, env_params).collision_cost
+                           / config.collision_margin if config.reward == "safe" else 1.0)
 
     def act(params, obs, key, epsilon, guide=None):
         """Actions i32[B] for a batch of observations: with probability epsilon an exploratory
@@ -432,7 +470,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                           opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32))
         return TrainState(learner=learner, replay=replay.init(example), env_state=env_state,
                           obs=obs, key=k_run, iteration=jnp.asarray(0, jnp.int32),
-                          episode_return=jnp.zeros(n_envs, jnp.float32))
+                          episode_return=jnp.zeros(n_envs, jnp.float32),
+                          collision_multiplier=jnp.zeros((), jnp.float32))
 
     def iteration(state: TrainState, _):
         key, k_act, k_step, k_upd = jax.random.split(state.key, 4)
@@ -464,11 +503,12 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         # iterations only. Only the tree and the learner go through the scan carry; the
         # storage is read from the closure.
         storage = rstate.storage
+        price = state.collision_multiplier * multiplier_unit
 
         def one(c, k):
             lrn, nodes, maxp = c
             rs = rstate.replace(nodes=nodes, max_priority=maxp)
-            lrn, rs, (loss, q) = update(lrn, rs, k, beta)
+            lrn, rs, (loss, q) = update(lrn, rs, k, beta, price)
             return (lrn, rs.nodes, rs.max_priority), (loss, q)
 
         (learner, nodes, maxp), (loss, q) = jax.lax.scan(
@@ -504,11 +544,15 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         }
         new = TrainState(learner=learner, replay=rstate, env_state=env_state, obs=obs, key=key,
                          iteration=state.iteration + 1,
-                         episode_return=jnp.where(done, 0.0, ep_ret))
+                         episode_return=jnp.where(done, 0.0, ep_ret),
+                         collision_multiplier=state.collision_multiplier)
         return new, stats
 
     def run_chunk(state: TrainState):
         state, s = jax.lax.scan(iteration, state, None, length=config.iterations_per_chunk)
+        multiplier = dual_ascent_step(state.collision_multiplier, jnp.sum(s["collisions"]),
+                                      jnp.sum(s["episodes"]), config)
+        state = state.replace(collision_multiplier=multiplier)
         metrics = ChunkMetrics(
             env_steps=state.iteration * n_envs,
             updates=state.learner.updates,
@@ -524,6 +568,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
             epsilon=s["epsilon"][-1],
             beta=s["beta"][-1],
             overflowed=jnp.sum(s["overflowed"]),
+            collision_multiplier=multiplier,
         )
         return state, metrics
 

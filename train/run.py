@@ -63,6 +63,8 @@ def chunk_records(m: ChunkMetrics, chunk: int) -> list[dict]:
             "beta": float(m.beta[s]),
             # stored transitions that dropped pedestrians (replay_obs "compact": K too small)
             "overflowed": int(m.overflowed[s]),
+            # the constrained objective's Lagrange multiplier (units of the best return)
+            "collision_multiplier": float(m.collision_multiplier[s]),
         })
     return out
 
@@ -76,23 +78,28 @@ def _jsonl(records: list[dict]) -> str:
 
 
 def plot_learning_curve(records: list[dict], path: str | Path, title: str = "") -> None:
-    """Mean episode return and success fraction per chunk against env steps, one line per seed."""
+    """Mean episode return, success and collision fractions per chunk against env steps, one
+    line per seed; and the collision multiplier where the objective is constrained."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    panels = [("mean_return", "mean episode return"),
+              ("success_rate", "success fraction (per chunk)"),
+              ("collision_rate", "collision fraction (per chunk)")]
+    if any(r.get("collision_multiplier") for r in records):
+        panels.append(("collision_multiplier", "collision multiplier (x best return)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6))
     seeds = sorted({r["seed_index"] for r in records})
     for s in seeds:
         rs = [r for r in records if r["seed_index"] == s]
         x = [r["env_steps"] for r in rs]
-        for ax, key in zip(axes, ("mean_return", "success_rate")):
-            y = [np.nan if r[key] is None else r[key] for r in rs]
+        for ax, (key, _) in zip(axes, panels):
+            y = [np.nan if r.get(key) is None else r[key] for r in rs]
             ax.plot(x, y, label=f"seed {s}")
-    axes[0].set_ylabel("mean episode return")
-    axes[1].set_ylabel("success fraction (per chunk)")
-    for ax in axes:
+    for ax, (_, label) in zip(axes, panels):
+        ax.set_ylabel(label)
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
