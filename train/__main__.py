@@ -111,9 +111,12 @@ def main(argv=None) -> int:
 
     def progress(r):
         bar.update(1)
-        bar.set_postfix(steps=r["env_steps"], ret=f"{r['mean_return']:.2f}",
-                        succ=f"{r['success_rate']:.2f}", coll=f"{r['collision_rate']:.2f}",
-                        eps=f"{r['epsilon']:.2f}")
+        shown = dict(steps=r["env_steps"], ret=f"{r['mean_return']:.2f}",
+                     succ=f"{r['success_rate']:.2f}", coll=f"{r['collision_rate']:.2f}",
+                     eps=f"{r['epsilon']:.2f}")
+        if config.collision_rate_target > 0:  # the constrained objective's multiplier
+            shown["mult"] = f"{r['collision_multiplier']:.2f}"
+        bar.set_postfix(**shown)
 
     try:
         state, records = run(config, args.out, resume=args.resume, progress=progress,
