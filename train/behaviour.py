@@ -5,9 +5,9 @@ The env and its worlds are the trainer's (:func:`train.dqn.make_env` of the reci
 training reward, decision interval and, for a mixed-world recipe, its pool of 3-way and town
 stretch worlds). ``n_envs`` episodes start at once and run for ``decisions`` decisions each
 (auto-reset, as in training); an exploratory decision (probability ``epsilon``) is the creeping
-guide's action with the recipe's ``guide_prob``, else uniformly random, as
-:func:`train.dqn.make_train`'s ``act``. Episodes start from ``fold_in(key(seed), TAG)``, a root
-neither the trainer nor the experiment uses.
+guide's action with the recipe's ``guide_prob``, else uniformly random
+(:func:`train.dqn.epsilon_greedy`, as the trainer's ``act``). Episodes start from
+``fold_in(key(seed), TAG)``, a root neither the trainer nor the experiment uses.
 
 Command line::
 
@@ -39,7 +39,7 @@ def training_world_collisions(network, params, config, epsilon: float, n_envs: i
     "town_collisions", "collision_rate", "collision_rate_low", "collision_rate_high"}`` (the
     rate's Wilson 95% interval in %)."""
     from crowdsim.evaluate import wilson_interval_pct
-    from train.dqn import greedy_actions, make_env, make_guide
+    from train.dqn import epsilon_greedy, greedy_actions, make_env, make_guide
 
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon: must be in [0, 1] (got {epsilon!r})")
@@ -53,13 +53,9 @@ def training_world_collisions(network, params, config, epsilon: float, n_envs: i
                if config.guide_prob > 0 else None)
 
     def decide(obs, state, key):
-        k_u, k_a, k_g = jax.random.split(key, 3)
         greedy = greedy_actions(network, params, obs, config.critic_threshold)
-        rand = jax.random.randint(k_a, (n_envs,), 0, env.num_actions, jnp.int32)
-        if v_guide is not None:
-            use = jax.random.uniform(k_g, (n_envs,)) < config.guide_prob
-            rand = jnp.where(use, v_guide(state, env_params), rand)
-        return jnp.where(jax.random.uniform(k_u, (n_envs,)) < epsilon, rand, greedy)
+        guide = v_guide(state, env_params) if v_guide is not None else None
+        return epsilon_greedy(greedy, key, epsilon, env.num_actions, guide, config.guide_prob)
 
     def body(carry, key):
         obs, state, counts = carry

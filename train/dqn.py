@@ -448,13 +448,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         step takes with probability ``config.guide_prob`` (the creeping guide's), else a
         uniformly random one."""
         greedy = greedy_actions(network, params, to_grid(obs), config.critic_threshold)
-        k_u, k_a, k_g = jax.random.split(key, 3)
-        b = greedy.shape[0]
-        explore = jax.random.uniform(k_u, (b,)) < epsilon
-        rand = jax.random.randint(k_a, (b,), 0, env.num_actions, jnp.int32)
-        if guide is not None:
-            rand = jnp.where(jax.random.uniform(k_g, (b,)) < config.guide_prob, guide, rand)
-        return jnp.where(explore, rand, greedy)
+        return epsilon_greedy(greedy, key, epsilon, env.num_actions, guide, config.guide_prob)
 
     def init(key) -> TrainState:
         k_net, k_env, k_run = jax.random.split(key, 3)
@@ -604,6 +598,19 @@ def _overflowed(obs) -> jax.Array:
     if overflow is None:
         return jnp.zeros(jax.tree.leaves(obs)[0].shape[:1], bool)
     return overflow > 0
+
+
+def epsilon_greedy(greedy, key, epsilon, n_actions: int, guide=None, guide_prob: float = 0.0):
+    """i32[B]: the `greedy` actions (i32[B]), each replaced with probability `epsilon` by an
+    exploratory one: `guide`'s (i32[B], when given) with probability `guide_prob`, else one
+    drawn uniformly from the `n_actions`."""
+    k_u, k_a, k_g = jax.random.split(key, 3)
+    b = greedy.shape[0]
+    explore = jax.random.uniform(k_u, (b,)) < epsilon
+    rand = jax.random.randint(k_a, (b,), 0, n_actions, jnp.int32)
+    if guide is not None:
+        rand = jnp.where(jax.random.uniform(k_g, (b,)) < guide_prob, guide, rand)
+    return jnp.where(explore, rand, greedy)
 
 
 def greedy_actions(network, params, obs, threshold=1.0) -> jax.Array:
