@@ -1,5 +1,6 @@
 """Host runner: checkpoint resume equality, metrics file, learning curve, exported controller."""
 
+import dataclasses
 import json
 
 import chex
@@ -129,6 +130,22 @@ def test_the_stage3_recipe_starts_from_the_stage2_network():
     assert stage2.meta["config"]["reward"] == "safe"
     assert stage2.meta["config"]["town_fraction"] == 0.5
     assert stage2.grid_config == stage1.grid_config
+
+
+def test_the_shipped_controller_is_the_batch128_stage3_recipe():
+    """train/configs/town_stage3_batch128.json is the stage-3 recipe with batch 128 and nothing
+    else changed, and the shipped controller's description holds exactly its config."""
+    from pathlib import Path
+
+    from train.controller import load_controller
+
+    root = Path(__file__).resolve().parents[2]
+    recipe = load_config(root / "train" / "configs" / "town_stage3_batch128.json")
+    stage3 = load_config(root / "train" / "configs" / "town_stage3.json")
+    assert recipe == dataclasses.replace(stage3, batch_size=128)
+    shipped = load_controller(root / "train" / "data" / "controller.msgpack")
+    assert shipped.meta["config"] == recipe.to_dict()
+    assert shipped.network_name == recipe.network == "small"
 
 
 def test_the_town_recipe_starts_from_the_stage1_network():
