@@ -177,12 +177,13 @@ def test_every_world_runs_one_walker_model():
     assert world.UNIFORM != world.DEMAND
 
 
-# A run the shipped learned controller drives into a pedestrian (found by simulating runs 0-47
-# of every traversal of the engine fixture's grid: the earliest contact of any of them is
-# A Sat 17:00 run 33's, at 98.8 s); its first N_SECONDS seconds hold that contact. Run 0 of the
-# same traversal is compared too.
-# Runs of the traversal with a contact in their first N_SECONDS, per decision interval.
-LEARNED_TRAVERSAL, LEARNED_RUNS, N_SECONDS = ("A", "Sat", "17:00"), {1: (23, 0), 3: (33, 0)}, 100
+# Per decision interval, a traversal of the engine fixture's grid and a run of it that the
+# shipped learned controller drives into a pedestrian within its first N_SECONDS (found with
+# train.diagnose.diagnose_town on runs 0-95 of every traversal of that grid, key(11): deciding
+# every frame, A Sat 17:00 run 69 at 93.3 s; every 3 frames, A Sat 13:00 run 28 at 14.3 s).
+# Run 0 of the same traversal is compared too.
+LEARNED_RUNS = {1: (("A", "Sat", "17:00"), (69, 0)), 3: (("A", "Sat", "13:00"), (28, 0))}
+N_SECONDS = 100
 
 
 def _frame_record(car, peds):
@@ -207,7 +208,7 @@ def test_env_episode_and_engine_run_agree_frame_by_frame_under_the_learned_contr
     driver = make_dqn_driver(decision_frames=decision_frames)  # the shipped controller
     ctrl, hold = driver.controller, driver.frames_per_decision
     assert hold == ctrl.decision_frames == decision_frames
-    path, day, time = LEARNED_TRAVERSAL
+    (path, day, time), runs = LEARNED_RUNS[decision_frames]
     grid = crowdsim.traversal_grid(town, paths=["A", "C"], days=["Mon", "Sat"],
                                    times=["13:00", "17:00"])  # the engine fixture's grid
     t = grid.index(path, day, time)
@@ -258,7 +259,7 @@ def test_env_episode_and_engine_run_agree_frame_by_frame_under_the_learned_contr
     both = jax.jit(lambda key, n_slots: (episode(key), engine(key, n_slots)), static_argnums=1)
     count = jax.jit(lambda k: jnp.sum(rollout.init_run(k, p_i, d_i, h_i, world_)[1].active))
     contacts_seen = 0
-    for r in LEARNED_RUNS[decision_frames]:
+    for r in runs:
         key = rollout.run_keys(KEY, np.array([t]), np.array([r]))[0]
         n_active = int(count(key))
         n_slots = rollout.slot_bucket(n_active)  # as the engine picks it for this run
