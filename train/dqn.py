@@ -276,8 +276,9 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
 
     ``update(learner, replay_state, key, beta, collision_price=0) -> (learner, replay_state,
     (loss f32[], q f32[]))``. `to_grid` turns stored observations (batched) into what the
-    network takes. `collision_price` (f32[], reward units) is charged on every sampled
-    collision on top of its stored reward (the constrained objective's multiplier).
+    network takes. With ``config.collision_rate_target > 0`` `collision_price` (f32[], reward
+    units) is charged on every sampled collision on top of its stored reward (the constrained
+    objective's multiplier); without one the stored rewards are used as they are.
     A network with a safety critic (:mod:`train.safety`) adds the critic's cross-entropy
     (unweighted) to the loss, both heads bootstrap at the action of the online network's
     constrained rule, and a transition's priority is its TD error plus the critic's error.
@@ -286,6 +287,7 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
 
     n = network.n_actions
     with_critic = bool(getattr(network, "critic", False))
+    constrained = config.collision_rate_target > 0  # else no collision is repriced
 
     def taken(values, action):
         return jnp.take_along_axis(values, action[:, None], axis=-1)[:, 0]
@@ -317,11 +319,13 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
     def update(learner: Learner, rstate: ReplayState, key, beta, collision_price=0.0):
         sample = replay.sample(rstate, key, config.batch_size, beta)
         items, gamma = sample.items, config.gamma
-        items = items.replace(reward=priced_reward(items.reward, items.collided,
-                                                   collision_price))
+        if constrained and config.n_step == 1:
+            items = items.replace(reward=priced_reward(items.reward, items.collided,
+                                                       collision_price))
         if config.n_step > 1:
             reward, gamma, last = n_step_window(rstate.storage, sample.indices, config.n_step,
-                                                config.num_envs, config.gamma, collision_price)
+                                                config.num_envs, config.gamma,
+                                                collision_price if constrained else 0.0)
             items = items.replace(
                 reward=reward, terminated=rstate.storage.terminated[last],
                 next_obs=jax.tree.map(lambda x: x[last], rstate.storage.next_obs))
