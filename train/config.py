@@ -89,6 +89,13 @@ class TrainConfig:
     # target_tau of the way to the online one at every update (target_update_every unused);
     # 0 (the paper's) copies it every target_update_every updates.
     target_tau: float = 0.0
+    # Weight averaging (Polyak 1992; for DQN, Nikishin et al. 2018): an exponential moving
+    # average of the online network's weights, taken after every update,
+    # average += (1 - average_decay) x (online - average), from the starting weights. With
+    # average_decay > 0 the snapshots and the exported controller are that average (the
+    # online network still acts and learns, and is also written, to RUN/online/snapshots);
+    # 0: off, the online network is exported.
+    average_decay: float = 0.0
     # Exploration: epsilon decays linearly from eps_start to eps_end over eps_decay_steps
     # (the paper decays it by 0.99 per episode, reaching 0.05 after ~300 of its 450 episodes,
     # i.e. about two thirds of the run).
@@ -200,6 +207,7 @@ def validate(c: TrainConfig) -> None:
         ("max_grad_norm", finite(c.max_grad_norm) and c.max_grad_norm >= 0, ">= 0"),
         ("gamma", finite(c.gamma) and 0 <= c.gamma <= 1, "in [0, 1]"),
         ("target_tau", finite(c.target_tau) and 0 <= c.target_tau <= 1, "in [0, 1]"),
+        ("average_decay", finite(c.average_decay) and 0 <= c.average_decay < 1, "in [0, 1)"),
         ("per_alpha", finite(c.per_alpha) and c.per_alpha >= 0, ">= 0"),
         ("per_eps", finite(c.per_eps) and c.per_eps > 0, "> 0"),
         ("beta_start", finite(c.beta_start) and 0 <= c.beta_start <= 1, "in [0, 1]"),

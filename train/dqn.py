@@ -63,6 +63,9 @@ class Learner:
     target_params: Any  # target network parameters (same structure)
     opt_state: Any  # optax state
     updates: jax.Array  # i32[]: gradient updates done
+    # the moving average of the online parameters (TrainConfig.average_decay; the online
+    # parameters themselves when it is 0)
+    average_params: Any
 
 
 @struct.dataclass
@@ -270,6 +273,15 @@ def _next_target(target_params, params, updates, config: TrainConfig):
     return jax.tree.map(lambda t, p: jnp.where(sync, p, t), target_params, params)
 
 
+def next_average(average_params, params, config: TrainConfig):
+    """The weight average after an update to `params`: ``average + (1 - average_decay) x
+    (params - average)`` when ``config.average_decay > 0``, else `params` itself."""
+    if config.average_decay <= 0:
+        return params
+    rate = 1.0 - config.average_decay
+    return jax.tree.map(lambda a, p: a + rate * (p - a), average_params, params)
+
+
 def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedReplay,
                 to_grid: Callable = lambda obs: obs):
     """One prioritized Double DQN update on a sampled batch, and the target sync it calls for.
@@ -340,7 +352,8 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
         updates = learner.updates + 1
         target = _next_target(learner.target_params, params, updates, config)
         learner = Learner(params=params, target_params=target, opt_state=opt_state,
-                          updates=updates)
+                          updates=updates,
+                          average_params=next_average(learner.average_params, params, config))
         return learner, rstate, (loss, q_mean)
 
     return update
@@ -465,7 +478,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                              terminated=jnp.zeros((), bool), collided=jnp.zeros((), bool),
                              **window_fields(config, jnp.zeros((), bool), 0))
         learner = Learner(params=params, target_params=params,
-                          opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32))
+                          opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32),
+                          average_params=params)
         return TrainState(learner=learner, replay=replay.init(example), env_state=env_state,
                           obs=obs, key=k_run, iteration=jnp.asarray(0, jnp.int32),
                           episode_return=jnp.zeros(n_envs, jnp.float32),

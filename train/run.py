@@ -12,6 +12,10 @@ writes into ``out_dir`` (each file atomically):
   those checkpoints, as controllers (``python -m train.select`` picks one by validation);
 - ``controller.msgpack`` / ``.json`` the final online network of seed 0 (or ``export_seed``).
 
+With weight averaging (``average_decay > 0``) the snapshots and the controller are each seed's
+averaged network, and ``online/snapshots/`` holds the online networks beside them (so
+``python -m train.select RUN/online`` judges the run without the average).
+
 With ``resume=True`` the run continues from the latest checkpoint (the config must match) and
 ends with the same parameters as a run that was never interrupted.
 """
@@ -157,9 +161,13 @@ def run(config: TrainConfig, out_dir: str | Path, resume: bool = False, env=None
                                      or chunk + 1 == config.num_chunks):
                 iteration = int(np.asarray(state.iteration)[0])
                 ckpt.save(iteration, state)
+                name = f"iter{iteration:08d}_seed{{}}.msgpack"
                 for s in range(config.num_seeds):
                     _export(trainer, config, state, s, command,
-                            out / "snapshots" / f"iter{iteration:08d}_seed{s}.msgpack")
+                            out / "snapshots" / name.format(s))
+                    if config.average_decay > 0:
+                        _export(trainer, config, state, s, command,
+                                out / "online" / "snapshots" / name.format(s), online=True)
             if progress is not None:
                 progress(_seed_mean(new))
     finally:
@@ -199,18 +207,25 @@ def start_from_controller(state: TrainState, config: TrainConfig) -> TrainState:
                          f"{theirs_shapes}, the config's network {ours_shapes} (another grid?)")
     loaded = {k: jax.tree.map(lambda x: jax.numpy.repeat(x[None], n, axis=0), theirs[k])
               for k in theirs}
-    # Two buffers of each: the chunk donates its state, and a buffer cannot be donated twice.
-    params, target = ({"params": {k: jax.tree.map(jax.numpy.copy, loaded.get(k, fresh[k]))
-                                  for k in fresh}} for _ in range(2))
+    # A buffer of each for the online, target and averaged networks: the chunk donates its
+    # state, and a buffer cannot be donated twice.
+    params, target, average = ({"params": {k: jax.tree.map(jax.numpy.copy,
+                                                           loaded.get(k, fresh[k]))
+                                           for k in fresh}} for _ in range(3))
     opt_state = jax.vmap(make_optimizer(config).init)(params)
-    learner = state.learner.replace(params=params, target_params=target, opt_state=opt_state)
+    learner = state.learner.replace(params=params, target_params=target, opt_state=opt_state,
+                                    average_params=average)
     return state.replace(learner=learner)
 
 
 def _export(trainer, config: TrainConfig, state: TrainState, seed: int, command: str,
-            path: Path) -> None:
-    """Write seed `seed`'s online network of the (seed-batched) `state` as a controller."""
-    params = jax.tree.map(lambda x: x[seed], state.learner.params)
+            path: Path, online: bool = False) -> None:
+    """Write seed `seed`'s network of the (seed-batched) `state` as a controller: its
+    averaged network with ``config.average_decay > 0`` unless `online`, else its online one."""
+    averaged = config.average_decay > 0 and not online
+    learner = state.learner
+    params = jax.tree.map(lambda x: x[seed], learner.average_params if averaged
+                          else learner.params)
     obs0 = jax.tree.map(lambda x: x[seed, 0], state.obs)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_controller(path, config.network, params, {
@@ -222,6 +237,7 @@ def _export(trainer, config: TrainConfig, state: TrainState, seed: int, command:
         "iteration": int(np.asarray(state.iteration)[seed]),
         "env_steps": int(np.asarray(state.iteration)[seed]) * config.num_envs,
         "action_repeat": int(config.action_repeat),
+        "weights": "average" if averaged else "online",
     })
 
 

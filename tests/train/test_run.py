@@ -144,7 +144,9 @@ def test_the_shipped_controller_is_the_batch128_stage3_recipe():
     stage3 = load_config(root / "train" / "configs" / "town_stage3.json")
     assert recipe == dataclasses.replace(stage3, batch_size=128)
     shipped = load_controller(root / "train" / "data" / "controller.msgpack")
-    assert shipped.meta["config"] == recipe.to_dict()
+    # Fields added since it was trained take their defaults (each off by default).
+    assert TrainConfig(**shipped.meta["config"]) == recipe
+    assert set(shipped.meta["config"]) <= set(recipe.to_dict())
     assert shipped.network_name == recipe.network == "small"
 
 
