@@ -17,6 +17,9 @@ Not a test.
 (e) Replay observations: (a) again with ``replay_obs="compact"`` (train.compact: the replay
     keeps what the pedestrians write, the grid is rebuilt in the update), beside the grid
     mode, and the replay's bytes per transition of both (and the capacity that fits 2 GiB).
+``--config RECIPE.json`` times a recipe (the shipped controller's:
+``train/configs/town_stage3_batch128.json``) from random weights: (a) and the plain loops with
+its grids in the replay, (e) with the compact replay it trains with.
 (f) Roofline: the FLOPs of one update (XLA's cost analysis of the compiled update), the
     update alone timed in a loop, and the rate of a 1024 x 1024 float32 matmul measured in
     the same run: the updates/s this CPU would reach at its matmul rate, against those of the
@@ -24,8 +27,9 @@ Not a test.
 
 "env steps" are decisions (transitions); with ``--action-repeat k`` each is k simulator frames.
 
-Run: .venv/bin/python benchmarks/bench_train.py [--network small] [--num-envs 8]
-     [--action-repeat 3] [--iterations 250] [--plain-steps 600] [--updates 200] [--out F]
+Run: .venv/bin/python benchmarks/bench_train.py [--config RECIPE.json] [--network small]
+     [--num-envs 8] [--action-repeat 3] [--iterations 250] [--plain-steps 600] [--updates 200]
+     [--out F]
 Target: the jitted trainer >= 10x the plain loop (b) in env steps/s and updates/s.
 """
 
@@ -48,8 +52,8 @@ from common import matmul_rate  # noqa: E402
 
 from crowdsim.atomic import write_text  # noqa: E402
 from crowdsim.observation import ObsConfig  # noqa: E402
-from crowdsim.paths import check_or_exit, output_file
-from train.config import TrainConfig  # noqa: E402
+from crowdsim.paths import check_or_exit, input_file, output_file  # noqa: E402
+from train.config import TrainConfig, load_config  # noqa: E402
 from train.dqn import (  # noqa: E402
     Transition,
     _store,
@@ -128,12 +132,13 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _guide_of(cfg: TrainConfig):
+def _guide_of(cfg: TrainConfig, env):
     """The jitted batched exploration guide the trainer consults at every step (None when
-    ``guide_prob`` is 0), so that the plain loops do the same work."""
+    ``guide_prob`` is 0) on `env` (the plain loops' env: a mixed-world one for a town
+    recipe), so that the plain loops do the same work."""
     if cfg.guide_prob == 0:
         return lambda states, params: None
-    return jax.jit(jax.vmap(make_guide(cfg), in_axes=(0, None)))
+    return jax.jit(jax.vmap(make_guide(cfg, env), in_axes=(0, None)))
 
 
 def _plain_parts(cfg: TrainConfig):
@@ -157,7 +162,7 @@ def bench_plain_single(cfg: TrainConfig, n_steps: int) -> dict:
     """(b): one env, a Python loop over its steps, an update every num_envs steps."""
     env, params, tr, state, make_transition, add, update = _plain_parts(cfg)
     act = jax.jit(tr.act)
-    guide = _guide_of(cfg)
+    guide = _guide_of(cfg, env)
     step = jax.jit(env.step)
     obs, env_state = jax.jit(env.reset)(jax.random.key(2), params)
     learner, replay = state.learner, state.replay
@@ -203,7 +208,7 @@ def bench_plain_vectorised(cfg: TrainConfig, iterations: int) -> dict:
     """(c): a Python loop over iterations, each one vmapped step of num_envs envs."""
     env, params, tr, state, make_transition, add, update = _plain_parts(cfg)
     act = jax.jit(tr.act)
-    guide = _guide_of(cfg)
+    guide = _guide_of(cfg, env)
     v_step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
     learner, replay, obs, env_state = state.learner, state.replay, state.obs, state.env_state
     key = jax.random.key(1)
@@ -269,9 +274,13 @@ def bench_tree(capacity: int, add_batch: int, batch: int, n: int = 2000) -> dict
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--network", default=TrainConfig().network, choices=["small", "light", "paper"])
-    ap.add_argument("--num-envs", type=int, default=8)
-    ap.add_argument("--action-repeat", type=int, default=3)
+    ap.add_argument("--config", type=Path, help="a recipe JSON (train/configs/*.json) to time "
+                    "instead of the default config, e.g. the shipped controller's "
+                    "train/configs/town_stage3_batch128.json")
+    ap.add_argument("--network", choices=["small", "light", "paper"],
+                    help="default: the config's (small)")
+    ap.add_argument("--num-envs", type=int, help="default: the config's (8)")
+    ap.add_argument("--action-repeat", type=int, help="default: the config's (3)")
     ap.add_argument("--iterations", type=int, default=250,
                     help="timed iterations of the jitted trainer and of loop (c)")
     ap.add_argument("--plain-steps", type=int, default=600, help="timed env steps of loop (b)")
@@ -279,16 +288,25 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_train.json"))
     args = ap.parse_args()
     check_or_exit(output_file, "--out", args.out)  # before any measurement
+    if args.config is not None:
+        check_or_exit(input_file, "--config", args.config)
+    base = load_config(args.config) if args.config is not None else TrainConfig()
+    chosen = {k: getattr(args, k) for k in ("network", "num_envs", "action_repeat")
+              if getattr(args, k) is not None}
+    base = dataclasses.replace(base, **chosen)
     n = args.iterations
-    cfg = TrainConfig(network=args.network, num_envs=args.num_envs,
-                      action_repeat=args.action_repeat, total_steps=n * args.num_envs,
-                      chunk_steps=n * args.num_envs, learning_starts=750)
+    # Where training starts from is not what is timed: random weights, no init_controller.
+    # (a) and the plain loops store grids, (e) the compact replay, whatever the recipe says.
+    cfg = dataclasses.replace(base, total_steps=n * base.num_envs,
+                              chunk_steps=n * base.num_envs, learning_starts=750,
+                              init_controller="", replay_obs="grid")
     if cfg.iterations_per_chunk * cfg.num_envs < cfg.learning_starts:
         raise SystemExit("--iterations: too few to pass learning_starts in the first chunk")
     machine = {"python": platform.python_version(), "jax": jax.__version__,
                "backend": jax.default_backend(), "cpu": cpu_model(),
                "cpu_count": os.cpu_count(), "load_average_1_5_15": list(os.getloadavg())}
-    sizes = {"network": cfg.network, "num_envs": cfg.num_envs,
+    sizes = {"config": str(args.config) if args.config else "defaults",
+             "town_fraction": cfg.town_fraction, "network": cfg.network, "num_envs": cfg.num_envs,
              "action_repeat": cfg.action_repeat, "batch_size": cfg.batch_size,
              "buffer_size": cfg.buffer_size, "updates_per_iteration": cfg.updates_per_iteration,
              "reward": cfg.reward, "scenario": cfg.scenario, "obs_dtype": cfg.obs_dtype,
