@@ -93,7 +93,7 @@ class TrainConfig:
     # average of the online network's weights, taken after every update,
     # average += (1 - average_decay) x (online - average), from the starting weights. With
     # average_decay > 0 the snapshots and the exported controller are that average (the
-    # online network still acts and learns, and is also written, to RUN/online/snapshots);
+    # online network still acts and learns; its snapshots go to RUN/online/snapshots);
     # 0: off, the online network is exported.
     average_decay: float = 0.0
     # Exploration: epsilon decays linearly from eps_start to eps_end over eps_decay_steps
