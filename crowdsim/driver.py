@@ -3,7 +3,11 @@
 A driver is any callable ``driver(view: DriverInput) -> i32[]`` action index into
 :data:`crowdsim.vehicle.ACTION_THROTTLE`. The rule-based time-to-collision driver below drives the
 Monte Carlo runs by default; a learned policy plugs into the same place (it can build its grid
-observation from the same :class:`DriverInput`).
+observation from the same :class:`DriverInput`). A driver that is a JAX pytree (a
+``flax.struct.dataclass``, or a class registered with ``jax.tree_util``) has its array leaves
+passed to the compiled engine as arguments, so drivers that differ only in those arrays (a
+network's weights) share one compilation (:func:`crowdsim.rollout.driver_parts`); any other
+driver is compiled into its program as a constant, once per driver object.
 """
 
 from __future__ import annotations

@@ -225,11 +225,14 @@ def _frame_record(c, scene):
 
 
 @functools.lru_cache(maxsize=16)
-def _replay_program(driver, config: rollout.SimConfig, n_slots: int, n_seconds: int):
-    """jit: (car, peds, scene) -> (end carry, per-frame records [S, fps, ...], start crowd),
-    one compiled program per driver, config and shape, shared by every replay of them."""
+def _replay_program(structure, config: rollout.SimConfig, n_slots: int, n_seconds: int):
+    """jit: (car, peds, scene, driver leaves) -> (end carry, per-frame records [S, fps, ...],
+    start crowd), one compiled program per driver structure (as the engine's,
+    :func:`crowdsim.rollout.driver_parts`), config and shape, shared by every replay of
+    them."""
 
-    def replay(car, peds, scene):
+    def replay(car, peds, scene, leaves):
+        driver = rollout.rebuild_driver(structure, leaves)
         peds = rollout.compact(peds, n_slots)
 
         def second(c, _):
@@ -281,7 +284,9 @@ def record_run(key, town: Town, path: str, day, time, *, seconds: float | None =
     horizon = rollout.horizon_seconds(town, config)
     n_seconds = horizon if seconds is None else max(1, min(horizon, math.ceil(seconds)))
 
-    end, frames, peds0 = _replay_program(driver, config, n_slots, n_seconds)(car, peds, scene)
+    structure, leaves = rollout.driver_parts(driver)
+    end, frames, peds0 = _replay_program(structure, config, n_slots, n_seconds)(car, peds, scene,
+                                                                                 leaves)
     h = jax.tree.map(lambda x: np.asarray(x).reshape((-1,) + x.shape[2:]), frames)
     arrived = h["car"].arrived
     n_frames = len(arrived) if not arrived.any() else min(

@@ -515,12 +515,33 @@ def _compiled_fill(n_seconds: int, n_slots: int):
     return jax.jit(fill, donate_argnums=0)
 
 
+def driver_parts(driver: Driver):
+    """(structure, leaves): how the engine compiles `driver`. A driver that is a JAX pytree
+    (e.g. ``train.driver.DqnDriver``, whose leaves are the network weights) is compiled once
+    per structure (its treedef: the network, not the weights) and its leaves are arguments of
+    the compiled program, so drivers that differ only in their weights share one compilation;
+    any other driver (a plain function) is a constant of its program: (driver, [])."""
+    leaves, treedef = jax.tree.flatten(driver)
+    if len(leaves) == 1 and leaves[0] is driver:  # not a pytree: the callable is the leaf
+        return driver, []
+    return treedef, leaves
+
+
+def rebuild_driver(structure, leaves) -> Driver:
+    """The driver of :func:`driver_parts`' (structure, leaves)."""
+    if isinstance(structure, jax.tree_util.PyTreeDef):
+        return jax.tree.unflatten(structure, leaves)
+    return structure
+
+
 @functools.lru_cache(maxsize=32)
-def _compiled_advance(driver, config):
-    """jit: advance a batch of lanes until at most `keep_running` (i32[]) are still live."""
+def _compiled_advance(structure, config):
+    """jit: advance a batch of lanes until at most `keep_running` (i32[]) are still live, with
+    the driver of :func:`driver_parts`' `structure` and the leaves given to each call."""
     return jax.jit(
-        lambda lanes, world, keep_running: _advance(
-            lanes, world, driver=driver, config=config, keep_running=keep_running
+        lambda lanes, world, leaves, keep_running: _advance(
+            lanes, world, driver=rebuild_driver(structure, leaves), config=config,
+            keep_running=keep_running,
         )
     )
 
@@ -666,6 +687,8 @@ def simulate_traversals(
     a subset of a larger grid its indices in that grid and its runs are the very same runs
     (same crowds) as in the larger grid's simulation with the same key and driver.
     `progress(done_runs, total_runs)` is called after each chunk.
+    `driver` (default: the rule driver of `config`) is compiled once per object, or, for a
+    pytree driver, once per structure with its leaves as arguments (:func:`driver_parts`).
     """
     if not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
         raise ValueError(f"n_runs: must be a positive integer (got {n_runs!r})")
@@ -726,7 +749,12 @@ def simulate_traversals(
     # still driving, those are set aside and finish together in a narrower batch.
     refill_at = max(quantum, size // 16)
     keep_running = max(SLOT_QUANTUM, size // 16)
-    advance = _compiled_advance(driver, config)
+    structure, driver_leaves = driver_parts(driver)
+    compiled = _compiled_advance(structure, config)
+
+    def advance(lanes, world, keep_running):
+        return compiled(lanes, world, driver_leaves, keep_running)
+
     parts: dict[str, np.ndarray] = {}
     holder = np.full(size, -1)  # the run each lane holds (-1: none)
     n_slots = slot_bucket(n_active[order[:size]].max())

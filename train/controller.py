@@ -65,6 +65,20 @@ class Controller:
             raise ValueError(f"decision_frames: must be a positive integer (got {frames!r})")
         return replace(self, meta={**self.meta, "decision_frames": frames})
 
+    def acting_meta(self) -> dict:
+        """What acting reads of the description (JSON-able): the controller
+        ``Controller(network_name, params, acting_meta())`` acts exactly as this one does, and
+        two controllers of one network with equal acting metas differ only in their weights."""
+        config = self.meta.get("config", {})
+        meta = {"n_actions": self.n_actions, "decision_frames": self.decision_frames,
+                "config": {k: bool(config.get(k, False))
+                           for k in ("obs_subcell", "obs_velocity", "obs_path")}}
+        if getattr(self.network, "critic", False):  # the threshold is read only with a critic
+            meta["critic_threshold"] = self.critic_threshold
+        if "grid_shape" in self.meta:
+            meta["grid_shape"] = list(self.meta["grid_shape"])
+        return meta
+
     @property
     def grid_config(self):
         """The :class:`crowdsim.observation.ObsConfig` of the grid it was trained on: the

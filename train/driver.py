@@ -22,6 +22,7 @@ project's other packages.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,17 +34,38 @@ from crowdsim.observation import ObsConfig, footprint_mask, observe
 from crowdsim.rollout import SimConfig
 
 
+@jax.tree_util.register_pytree_node_class
 @dataclass(frozen=True, eq=False)
 class DqnDriver:
     """A trained controller's greedy action on the town's ego-centric grid
     (``Controller.act``).
 
-    Hashed by identity: the engine compiles once per driver object, with the weights baked in.
+    A JAX pytree whose leaves are the network's weights: the engine compiles once per network
+    (its name, what acting reads of its description, the grid and the footprint) and takes the
+    weights as arguments, so every controller of one architecture drives in one compiled
+    program (``crowdsim.rollout.driver_parts``).
     """
 
     controller: object  # train.controller.Controller
     obs_config: ObsConfig
     footprint: np.ndarray  # bool[rows, cols], the ego's cells of layer 0
+
+    def tree_flatten(self):
+        """(weights, static): the static part is hashable and equal for every controller of
+        one network that acts alike."""
+        static = (self.controller.network_name,
+                  json.dumps(self.controller.acting_meta(), sort_keys=True),
+                  self.obs_config, self.footprint.shape, self.footprint.tobytes())
+        return (self.controller.params,), static
+
+    @classmethod
+    def tree_unflatten(cls, static, children):
+        from train.controller import Controller
+
+        name, meta, obs_config, shape, footprint = static
+        controller = Controller(network_name=name, params=children[0], meta=json.loads(meta))
+        return cls(controller=controller, obs_config=obs_config,
+                   footprint=np.frombuffer(footprint, bool).reshape(shape))
 
     @property
     def frames_per_decision(self) -> int:
