@@ -79,19 +79,21 @@ class DqnDriver:
                                            view.route))
 
 
-def resolve_checkpoint(checkpoint: str | Path | None) -> Path | None:
-    """The controller weights file for ``--checkpoint`` (a file, or a folder holding
-    ``controller.msgpack``); None for the shipped controller. Raises ValueError naming it."""
+def resolve_checkpoint(checkpoint: str | Path | None,
+                       option: str = "--checkpoint") -> Path | None:
+    """The controller weights file for `option` (a file, or a folder holding
+    ``controller.msgpack``); None for the shipped controller. Raises ValueError naming
+    `option` and the path."""
     if checkpoint is None:
         return None
     path = Path(checkpoint)
     if path.is_dir():
         path = path / "controller.msgpack"
     if not path.is_file():
-        raise ValueError(f"--checkpoint: no controller weights at {str(path)!r}")
+        raise ValueError(f"{option}: no controller weights at {str(path)!r}")
     if not path.with_suffix(".json").is_file():
         raise ValueError(
-            f"--checkpoint: {str(path)!r} has no description {path.stem}.json beside it"
+            f"{option}: {str(path)!r} has no description {path.stem}.json beside it"
         )
     return path
 
