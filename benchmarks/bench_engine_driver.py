@@ -9,6 +9,9 @@ Two measurements, in the same run, on this machine:
     second call (compilation excluded); throughput in simulated run-seconds per second and,
     for the controller, decisions per second (15 / k per run-second, k its decision interval in
     frames: 1 for the shipped one, which decides at every 15 FPS frame).
+    The controller runs a third time with its weights compiled into the program as constants
+    (``WeightsAsConstants``: a plain function around the driver, so the engine cannot pass its
+    weights as arguments): what passing them costs or saves.
 (b) the two kernels of an engine second on the same states, on one device (one core): one
     batched controller decision (``DqnDriver``: grid-free, ``Controller.act_among``) and one
     batched frame step, on
@@ -56,6 +59,18 @@ def engine_throughput(town, grid, runs: int, driver) -> dict:
             "collisions": int(res.collisions.sum()), "runs": int(res.collisions.size)}
 
 
+class WeightsAsConstants:
+    """A driver as a plain callable (not a pytree): the engine compiles its weights in as
+    constants, one program per driver object. Same decisions and interval as `driver`."""
+
+    def __init__(self, driver):
+        self.driver = driver
+        self.frames_per_decision = driver.frames_per_decision
+
+    def __call__(self, view):
+        return self.driver(view)
+
+
 def kernel_times(town, label: str, batch: int, repeats: int, driver) -> dict:
     """Median seconds of one batched decision and one batched frame step on `batch` fresh
     runs of traversal `label` ("A Fri 17:00"), pedestrians compacted as the engine does."""
@@ -99,12 +114,15 @@ def run(runs: int = 256, traversals=TRAVERSALS, batch: int = 512, repeats: int =
     dqn, rule = make_driver("dqn", controller), make_driver("rule")
     learned = engine_throughput(town, grid, runs, dqn)
     baseline = engine_throughput(town, grid, runs, rule)
+    constants = engine_throughput(town, grid, runs, WeightsAsConstants(dqn))
     kernels = kernel_times(town, traversals[0], batch, repeats, dqn)
     learned["decisions_per_s"] = learned["run_seconds_per_s"] * kernels[
         "decisions_per_run_second"]
     return {
         "traversals": [grid.label(t) for t in range(len(grid))], "runs_per_traversal": runs,
-        "learned": learned, "rule": baseline,
+        "learned": learned, "rule": baseline, "learned_weights_as_constants": constants,
+        "ratio_constants_over_arguments": constants["run_seconds_per_s"]
+        / learned["run_seconds_per_s"],
         "ratio_rule_over_learned": baseline["run_seconds_per_s"] / learned["run_seconds_per_s"],
         "kernels": kernels,
         "machine": machine(),
@@ -137,14 +155,17 @@ def main(argv=None) -> None:
           f"load average {m['load_average']}")
     print(f"(a) engine, {len(r['traversals'])} traversals x {r['runs_per_traversal']} runs "
           f"({', '.join(r['traversals'])}), compilation excluded:")
-    for name in ("learned", "rule"):
+    for name, label in (("learned", "learned"), ("rule", "rule"),
+                        ("learned_weights_as_constants", "learned, weights as constants")):
         x = r[name]
-        print(f"    {name:<8} {x['wall_s']:7.1f} s for {x['run_seconds']:,} run-seconds: "
+        print(f"    {label:<30} {x['wall_s']:7.1f} s for {x['run_seconds']:,} run-seconds: "
               f"{x['run_seconds_per_s']:9,.0f} run-seconds/s; {x['collisions']} collisions in "
               f"{x['runs']} runs")
     print(f"    learned controller decisions inside the engine: "
           f"{r['learned']['decisions_per_s']:,.0f} decisions/s; the rule driver's engine is "
-          f"{r['ratio_rule_over_learned']:.2f}x faster per run-second")
+          f"{r['ratio_rule_over_learned']:.2f}x faster per run-second; with the weights as "
+          f"constants the learned engine runs {r['ratio_constants_over_arguments']:.3f}x as "
+          f"fast as with them as arguments")
     print(f"(b) kernels on {k['batch']} runs of {r['traversals'][0]} ({k['pedestrian_slots']} "
           f"pedestrian slots): decision {1e3 * k['decision_s']:.2f} ms "
           f"({k['decisions_per_s']:,.0f} decisions/s), frame step {1e3 * k['frame_s']:.2f} ms;"

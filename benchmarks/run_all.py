@@ -201,7 +201,9 @@ def bench_engine_driver(sizes: dict) -> list[dict]:
         "figure": f"{d['learned']['decisions_per_s']:.4g} decisions/s inside the engine; "
                   f"decisions {100 * k['decision_share']:.0f}% of an engine second",
         "baseline": f"rule driver: {d['rule']['run_seconds_per_s']:.4g} run-seconds/s "
-                    f"(learned: {d['learned']['run_seconds_per_s']:.4g})",
+                    f"(learned: {d['learned']['run_seconds_per_s']:.4g}; with its weights as "
+                    f"constants of the program: "
+                    f"{d['learned_weights_as_constants']['run_seconds_per_s']:.4g})",
         "ratio": d["ratio_rule_over_learned"],
         "targets": [],
         "figures": d,

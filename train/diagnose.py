@@ -43,6 +43,12 @@ or its side. One NumPy classifier, :func:`classify_contacts`, serves both worlds
   :func:`train.evaluate.evaluate_controller` holds the controller's); the frames of every
   episode are recorded in a jitted ``lax.scan`` and those with a collision classified.
 
+Time-outs (town runs that reach the horizon before the car arrives) are replayed the same way
+and :func:`stall_profile` says what the car stood still for: of its stopped frames (speed below
+``STOPPED_MPS``), how many seconds the nearest walker ahead of the car's centre within
+``STALL_NEAR_M`` was walking on the sidewalk, waiting at the kerb, on the carriageway, or had
+given up its wait (:func:`crowdsim.render.walker_states`), or nobody was there.
+
 Drivers: ``dqn`` (the shipped controller or ``--checkpoint``), ``rule`` (crowdsim's
 time-to-collision driver) and ``guide`` (:func:`train.guide.guide_action`, privileged: it reads
 the true state; held for the controller's training interval, ``action_repeat``, and with the
@@ -88,6 +94,9 @@ DEFAULT_RUNS = 3
 DEFAULT_EPISODES = 256
 DEFAULT_OUT = "results/diagnose"  # a folder per driver below it
 _BACK_CHUNK = 64  # frames scanned back at a time (each against every box up to the contact)
+STOPPED_MPS = 0.1  # a car slower than this stands still
+STALL_NEAR_M = 10.0  # a walker ahead within this distance of the car's centre is "there"
+NOBODY = "nobody"
 
 
 @dataclass(frozen=True)
@@ -273,6 +282,42 @@ def frames_per_decision(driver) -> int:
 # ------------------------------------------------------------------------------------- town
 
 
+def stall_profile(car_xy, car_yaw, car_speed, ped_xy, ped_active, ped_state, fps: int,
+                  near_m: float = STALL_NEAR_M) -> dict:
+    """What the car stood still for, over F recorded frames of one run.
+
+    car_xy f32[F, 2] m, car_yaw f32[F] rad, car_speed f32[F] m/s; ped_xy f32[F, P, 2] m,
+    ped_active bool[F, P], ped_state i8[F, P] (:func:`crowdsim.render.walker_states`); `fps`
+    frames per second. Returns ``{"seconds", "stopped_s", "longest_stop_s", "nearest": {state
+    name or NOBODY: stopped seconds}}``: a frame is stopped when the car is slower than
+    ``STOPPED_MPS``; its walker is the nearest active one ahead of the car's centre (positive
+    distance along its heading) within `near_m` of it.
+    """
+    from crowdsim.render import STATE_NAMES
+
+    car_xy, ped_xy = np.asarray(car_xy, np.float64), np.asarray(ped_xy, np.float64)
+    stopped = np.asarray(car_speed) < STOPPED_MPS
+    rel = ped_xy - car_xy[:, None, :]
+    heading = np.stack([np.cos(car_yaw), np.sin(car_yaw)], axis=-1)[:, None, :]
+    ahead = np.sum(rel * heading, axis=-1) > 0.0
+    dist = np.where(ahead & np.asarray(ped_active, bool), np.hypot(rel[..., 0], rel[..., 1]),
+                    np.inf)
+    dist = np.concatenate([dist, np.full((len(dist), 1), np.inf)], axis=-1)  # P may be 0
+    state = np.concatenate([np.asarray(ped_state), np.zeros((len(dist), 1), np.int8)], axis=-1)
+    nearest = np.argmin(dist, axis=-1)[:, None]
+    there = np.take_along_axis(dist, nearest, -1)[:, 0] <= near_m
+    state = np.take_along_axis(state, nearest, -1)[:, 0]
+    counts = {name: 0 for name in STATE_NAMES} | {NOBODY: 0}
+    for f in np.flatnonzero(stopped):
+        counts[STATE_NAMES[state[f]] if there[f] else NOBODY] += 1
+    longest, run = 0, 0
+    for s in stopped:
+        run = run + 1 if s else 0
+        longest = max(longest, run)
+    return {"seconds": len(stopped) / fps, "stopped_s": int(stopped.sum()) / fps,
+            "longest_stop_s": longest / fps, "nearest": {k: v / fps for k, v in counts.items()}}
+
+
 def diagnose_town(key, town, grid, n_runs: int, driver, obs_config: ObsConfig, *, config=None,
                   progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Classify every collision of `n_runs` Monte Carlo runs of each traversal of `grid`.
@@ -306,10 +351,38 @@ def diagnose_town(key, town, grid, n_runs: int, driver, obs_config: ObsConfig, *
                     for c in found]
         if progress is not None:
             progress("replays", i + 1, len(hits))
+    stalls = []
+    timed_out = np.argwhere(res.stalled)
+    for i, (t, r) in enumerate(timed_out):
+        path, day, time = grid.label(int(t)).split()
+        rec = record_run(run_key(key, int(t), int(r)), town, path, day, time, every=1,
+                         config=config, driver=driver, obs_config=obs_config, grids=False)
+        stalls.append({"traversal": grid.label(int(t)), "run": int(r),
+                       **stall_profile(rec["car_xy"], rec["car_yaw"], rec["car_speed"],
+                                       rec["ped_xy"], rec["ped_active"], rec["ped_state"],
+                                       config.fps)})
+        if progress is not None:
+            progress("time-out replays", i + 1, len(timed_out))
     return {"runs": int(res.collisions.size), "collisions": int(res.collisions.sum()),
             "runs_with_collision": len(hits), "replayed_collisions": int(replayed),
             "time_outs": int(res.stalled.sum()), "mean_duration_s": float(res.duration_s.mean()),
-            "decision_s": geo.decision_s, "records": records}
+            "decision_s": geo.decision_s, "records": records, "stalls": stalls}
+
+
+def stall_table(stalls: list[dict]) -> str:
+    """The time-outs' :func:`stall_profile` summed: one line of seconds and shares."""
+    if not stalls:
+        return "time-outs: none"
+    total = sum(x["seconds"] for x in stalls)
+    stopped = sum(x["stopped_s"] for x in stalls)
+    nearest = {k: sum(x["nearest"][k] for x in stalls) for k in stalls[0]["nearest"]}
+    longest = np.median([x["longest_stop_s"] for x in stalls])
+    shares = ", ".join(f"{k} {100 * v / stopped:.0f}%" for k, v in nearest.items()
+                       if stopped > 0)
+    return (f"time-outs: {len(stalls)} runs, the car stood still {stopped:.0f} s of their "
+            f"{total:.0f} s ({100 * stopped / total:.0f}%), longest stop per run median "
+            f"{longest:.1f} s; the nearest walker ahead within {STALL_NEAR_M:g} m while it "
+            f"stood: {shares or '-'}")
 
 
 # ---------------------------------------------------------------------------- intersections
@@ -568,6 +641,7 @@ def main(argv=None) -> int:
           f"{VehicleParams().brake_max:g} m/s^2 + {decision_s:.3f} s (its decision interval, "
           f"{hold} frame(s))")
     print(table(groups, notes))
+    print(stall_table(town_res["stalls"]))
     summary = {name: summarize(recs) for name, recs in groups.items()}
     doc = {
         "driver": args.driver, "checkpoint": args.checkpoint, "seed": args.seed,
@@ -577,7 +651,8 @@ def main(argv=None) -> int:
         "times": [TIMES[i] for i in np.unique(grid.time_idx)],
         "episodes": args.episodes, "decision_s": decision_s,
         "grid": asdict(obs_config), "classes": CLASS_NAMES,
-        "town": {k: v for k, v in town_res.items() if k != "records"},
+        "town": {k: v for k, v in town_res.items() if k not in ("records", "stalls")},
+        "time_outs": town_res["stalls"],
         "intersections": {s: {k: v for k, v in r.items() if k != "records"}
                           for s, r in inter.items()},
         "summary": summary,

@@ -111,7 +111,11 @@ def test_the_command_classifies_every_collision_of_the_sample(tmp_path, capsys):
     assert len(town) == doc["town"]["collisions"]  # the engine's count
     assert 0 <= doc["town"]["time_outs"] <= doc["town"]["runs"]
     assert 0 < doc["town"]["mean_duration_s"] < 3600 and np.isfinite(doc["town"]["mean_duration_s"])
-    assert "mean travel time" in out
+    assert "mean travel time" in out and "time-outs:" in out
+    assert len(doc["time_outs"]) == doc["town"]["time_outs"]  # each time-out replayed
+    for stall in doc["time_outs"]:
+        assert 0 <= stall["stopped_s"] <= stall["seconds"]
+        assert sum(stall["nearest"].values()) == pytest.approx(stall["stopped_s"])
     for scen in dg.SCENARIOS:
         mine = [r for r in recs if r.get("scenario") == scen]
         assert len(mine) == doc["intersections"][scen]["contacts"]  # the env's count
@@ -140,3 +144,37 @@ def test_the_guide_cruises_at_the_speed_asked():
     slower, _ = dg.make_driver("guide", guide_fast=6.5)
     assert default.params.fast == GuideParams().fast and slower.params.fast == 6.5
     assert slower.params.replace(fast=default.params.fast) == default.params
+
+
+def test_a_stall_profile_counts_the_stopped_seconds_by_the_walker_ahead():
+    """Hand-made run at 15 FPS, the car at the origin heading +x: 30 frames stopped with a
+    walker waiting at the kerb 5 m ahead (and a nearer one 2 m behind, which does not count),
+    15 frames driving, 15 frames stopped with the only walker 12 m ahead (beyond 10 m:
+    nobody), 6 frames stopped with a walker 3 m ahead on the carriageway."""
+    from crowdsim.render import KERB_WAITING, ON_CARRIAGEWAY, STATE_NAMES
+
+    n = 30 + 15 + 15 + 6
+    car_xy = np.zeros((n, 2), np.float32)
+    yaw = np.zeros(n, np.float32)
+    speed = np.zeros(n, np.float32)
+    speed[30:45] = 4.0
+    ped_xy = np.zeros((n, 2, 2), np.float32)
+    ped_xy[:, 1] = (-2.0, 0.0)  # behind the car's centre
+    ped_xy[:30, 0] = (5.0, 0.5)
+    ped_xy[30:60, 0] = (12.0, 0.0)
+    ped_xy[60:, 0] = (3.0, 0.0)
+    active = np.ones((n, 2), bool)
+    state = np.zeros((n, 2), np.int8)
+    state[:30, 0] = KERB_WAITING
+    state[60:, 0] = ON_CARRIAGEWAY
+    got = dg.stall_profile(car_xy, yaw, speed, ped_xy, active, state, fps=15)
+    assert got["seconds"] == pytest.approx(n / 15)
+    assert got["stopped_s"] == pytest.approx(51 / 15)
+    assert got["longest_stop_s"] == pytest.approx(2.0)
+    want = {name: 0.0 for name in STATE_NAMES} | {dg.NOBODY: 1.0}
+    want[STATE_NAMES[KERB_WAITING]] = 2.0
+    want[STATE_NAMES[ON_CARRIAGEWAY]] = 6 / 15
+    assert got["nearest"] == pytest.approx(want)
+    # turned to face -x, the walker "behind" is the one ahead, 2 m away, on the sidewalk
+    turned = dg.stall_profile(car_xy, yaw + np.pi, speed, ped_xy, active, state, fps=15)
+    assert turned["nearest"][STATE_NAMES[0]] == pytest.approx(51 / 15)
