@@ -63,7 +63,14 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"checkpoint: no checkpoint in {self.directory}")
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_saveable(template))
-        saved = self._manager.restore(int(step), args=ocp.args.StandardRestore(abstract))
+        try:
+            saved = self._manager.restore(int(step), args=ocp.args.StandardRestore(abstract))
+        except ValueError as e:  # orbax: another tree structure, or other shapes
+            first = " ".join(str(e).split())[:400]
+            raise ValueError(
+                f"checkpoint: step {step} in {self.directory} does not hold this trainer's "
+                f"state (written by another version of the code or another config; start a "
+                f"fresh run): {first}") from None
         return _from_saved(saved, template)
 
     def close(self) -> None:

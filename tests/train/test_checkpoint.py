@@ -28,3 +28,21 @@ def test_a_killed_saves_temporary_folder_goes_and_a_look_changes_nothing(tmp_pat
     with Checkpointer(tmp_path / "none", read_only=True) as look:
         assert look.latest_step() is None
     assert not (tmp_path / "none").exists()
+
+
+def test_a_checkpoint_of_another_state_is_one_error_naming_the_checkpoint(tmp_path):
+    """A state with a field the checkpoint lacks (a trainer that gained one), or another
+    shape: one ValueError naming the checkpoint and what differs, not orbax's alone."""
+    import pytest
+
+    folder = tmp_path / "checkpoints"
+    with Checkpointer(folder) as ckpt:
+        ckpt.save(5, {"w": jnp.arange(3.0), "b": jnp.zeros(2)})
+    with Checkpointer(folder) as ckpt:
+        with pytest.raises(ValueError, match=r"checkpoint: step 5 in .*checkpoints does not "
+                                             r"hold this trainer's state.*average"):
+            ckpt.restore({"w": jnp.zeros(3), "b": jnp.zeros(2), "average": jnp.zeros(3)})
+        with pytest.raises(ValueError, match=r"checkpoint: step 5 .*shape"):
+            ckpt.restore({"w": jnp.zeros(4), "b": jnp.zeros(2)})
+        np.testing.assert_array_equal(
+            ckpt.restore({"w": jnp.zeros(3), "b": jnp.zeros(2)})["w"], np.arange(3.0))
