@@ -307,15 +307,14 @@ def stall_profile(car_xy, car_yaw, car_speed, ped_xy, ped_active, ped_state, fps
     nearest = np.argmin(dist, axis=-1)[:, None]
     there = np.take_along_axis(dist, nearest, -1)[:, 0] <= near_m
     state = np.take_along_axis(state, nearest, -1)[:, 0]
-    counts = {name: 0 for name in STATE_NAMES} | {NOBODY: 0}
-    for f in np.flatnonzero(stopped):
-        counts[STATE_NAMES[state[f]] if there[f] else NOBODY] += 1
-    longest, run = 0, 0
-    for s in stopped:
-        run = run + 1 if s else 0
-        longest = max(longest, run)
+    label = np.where(there, state, len(STATE_NAMES))[stopped]  # NOBODY last
+    counts = np.bincount(label, minlength=len(STATE_NAMES) + 1)
+    names = list(STATE_NAMES) + [NOBODY]
+    edges = np.diff(np.concatenate([[0], stopped.astype(np.int8), [0]]))
+    longest = int(np.max(np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1), initial=0))
     return {"seconds": len(stopped) / fps, "stopped_s": int(stopped.sum()) / fps,
-            "longest_stop_s": longest / fps, "nearest": {k: v / fps for k, v in counts.items()}}
+            "longest_stop_s": longest / fps,
+            "nearest": {k: int(v) / fps for k, v in zip(names, counts)}}
 
 
 def diagnose_town(key, town, grid, n_runs: int, driver, obs_config: ObsConfig, *, config=None,
