@@ -110,6 +110,13 @@ class TrainConfig:
     # and how far ahead (s) it predicts the pedestrians' positions.
     guide_gap_m: float = 1.0
     guide_predict_s: float = 0.5
+    # Learning from a teacher (train.teacher; DQfD's large-margin loss): with teacher_weight
+    # > 0 every stored transition carries the rule-based driver's action for its state
+    # (privileged: it reads the true car and pedestrians), and the loss adds teacher_weight x
+    # the mean of max_a [Q(s, a) + teacher_margin x (a != teacher's)] - Q(s, teacher's).
+    # 0: none (the paper's Double DQN loss alone).
+    teacher_weight: float = 0.0
+    teacher_margin: float = 1.0
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). One decision
     # (one transition, one "env step" below) spans action_repeat frames of the 15 FPS
     # simulator. reward: "progress" (train.shaping.ProgressReward), "safe"
@@ -217,6 +224,8 @@ def validate(c: TrainConfig) -> None:
         ("guide_prob", finite(c.guide_prob) and 0 <= c.guide_prob <= 1, "in [0, 1]"),
         ("guide_gap_m", finite(c.guide_gap_m) and c.guide_gap_m >= 0, ">= 0"),
         ("guide_predict_s", finite(c.guide_predict_s) and c.guide_predict_s >= 0, ">= 0"),
+        ("teacher_weight", finite(c.teacher_weight) and c.teacher_weight >= 0, ">= 0"),
+        ("teacher_margin", finite(c.teacher_margin) and c.teacher_margin >= 0, ">= 0"),
         ("progress_per_m", finite(c.progress_per_m), "a finite number"),
         ("time_cost", finite(c.time_cost), "a finite number"),
         ("finish_bonus", finite(c.finish_bonus), "a finite number"),

@@ -53,6 +53,9 @@ class Transition:
     # cut at its time limit here; i32[], the trainer's iteration that stored it (adjacency)
     truncated: Any = None
     iteration: Any = None
+    # Kept only with teacher_weight > 0 (None otherwise, see teacher_fields): i32[], the
+    # teacher's action for `obs`'s state (train.teacher)
+    teacher_action: Any = None
 
 
 @struct.dataclass
@@ -153,6 +156,12 @@ def window_fields(config: TrainConfig, truncated, iteration) -> dict:
         return {}
     return {"truncated": truncated,
             "iteration": jnp.full(jnp.shape(truncated), iteration, jnp.int32)}
+
+
+def teacher_fields(config: TrainConfig, teacher_action) -> dict:
+    """The :class:`Transition` field the large-margin loss reads: ``teacher_action``
+    (i32[...]) with ``config.teacher_weight > 0``, none without a teacher."""
+    return {"teacher_action": teacher_action} if config.teacher_weight > 0 else {}
 
 
 def priced_reward(reward, collided, collision_price):
@@ -294,8 +303,12 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
     A network with a safety critic (:mod:`train.safety`) adds the critic's cross-entropy
     (unweighted) to the loss, both heads bootstrap at the action of the online network's
     constrained rule, and a transition's priority is its TD error plus the critic's error.
+    With ``config.teacher_weight > 0`` the loss adds that weight x DQfD's large-margin term
+    towards each transition's stored teacher action (:mod:`train.teacher`; priorities stay
+    the TD errors).
     """
     from train.safety import constrained_greedy, critic_loss, critic_targets, split_outputs
+    from train.teacher import large_margin_loss
 
     n = network.n_actions
     with_critic = bool(getattr(network, "critic", False))
@@ -326,6 +339,9 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
             c_loss, c_err = critic_loss(taken(out[:, n:], batch.action), c_targets,
                                         jnp.ones_like(weights))
             loss, priority = loss + c_loss, priority + jnp.abs(c_err)
+        if config.teacher_weight > 0:
+            loss = loss + config.teacher_weight * large_margin_loss(
+                out[:, :n], batch.teacher_action, config.teacher_margin, weights)
         return loss, (priority, jnp.mean(q_taken))
 
     def update(learner: Learner, rstate: ReplayState, key, beta, collision_price=0.0):
@@ -416,15 +432,21 @@ def safe_reward_of(config: TrainConfig, env_params):
     return sr.replace(collision_cost=config.collision_margin * best)
 
 
+def in_its_world(env, of_state: Callable) -> Callable:
+    """``of_state(env_state, env_params)`` for the states of `env`: in a mixed-world env
+    (:class:`train.worlds.MixedWorldEnv`) called with the world of the state's episode."""
+    if hasattr(env, "world_params"):
+        return lambda st, p: of_state(st.inner, env.world_params(st, p))
+    return of_state
+
+
 def make_guide(config: TrainConfig, env=None):
     """``guide(env_state, env_params) -> i32[]``: the creeping guide's action (:mod:`train.guide`)
     in one env state (of `env`: in a mixed-world env, in the world of the state's episode)."""
     from train.guide import GuideParams, env_guide
 
     g_params = GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s)
-    if hasattr(env, "world_params"):
-        return lambda st, p: env_guide(st.inner, env.world_params(st, p), g_params)
-    return lambda st, p: env_guide(st, p, g_params)
+    return in_its_world(env, lambda st, p: env_guide(st, p, g_params))
 
 
 def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
@@ -452,6 +474,10 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     use_guide = config.guide_prob > 0
     if use_guide:
         v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
+    if config.teacher_weight > 0:
+        from train.teacher import env_teacher
+
+        v_teacher = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
     # The collision multiplier's unit in reward units: the best return of any episode under
     # the "safe" reward, one reward unit under the others.
     multiplier_unit = 0.0
@@ -476,7 +502,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                              reward=jnp.zeros((), jnp.float32),
                              next_obs=_store(one_obs, store_dtype),
                              terminated=jnp.zeros((), bool), collided=jnp.zeros((), bool),
-                             **window_fields(config, jnp.zeros((), bool), 0))
+                             **window_fields(config, jnp.zeros((), bool), 0),
+                             **teacher_fields(config, jnp.zeros((), jnp.int32)))
         learner = Learner(params=params, target_params=params,
                           opt_state=optimizer.init(params), updates=jnp.asarray(0, jnp.int32),
                           average_params=params)
@@ -492,6 +519,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                                   env_steps)
         beta = linear_schedule(config.beta_start, config.beta_end, total_iters, state.iteration)
         guide = v_guide(state.env_state, env_params) if use_guide else None
+        teacher = v_teacher(state.env_state, env_params) if config.teacher_weight > 0 else None
         action = act(state.learner.params, state.obs, k_act, epsilon, guide)
         obs, env_state, reward, terminated, truncated, info = v_step(
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
@@ -501,7 +529,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),
                            terminated=terminated, collided=hit,
-                           **window_fields(config, truncated, state.iteration))
+                           **window_fields(config, truncated, state.iteration),
+                           **teacher_fields(config, teacher))
         rstate = replay.add(state.replay, trans)
         overflowed = jnp.sum(_overflowed(trans.obs) | _overflowed(trans.next_obs),
                              dtype=jnp.int32)

@@ -18,13 +18,14 @@ from train.run import run
 # A short run on the 3-way intersection: two chunks, a checkpoint after each, the shipped
 # recipe's action repeat and grid (the paper's 3 layers, the sub-cell offsets and the
 # velocities: 7 layers). Every exploratory action is the guide's, with a gap and a prediction
-# other than the defaults (epsilon is 1 at the start, as shipped). Its one compiled trainer is
-# shared by the tests below (the command-line test resumes towards this uninterrupted run; the
-# guide test reads its first actions; the grid test reads its exported controller).
+# other than the defaults (epsilon is 1 at the start, as shipped), and the teacher's
+# large-margin loss is on. Its one compiled trainer is shared by the tests below (the
+# command-line test resumes towards this uninterrupted run; the guide and teacher tests read
+# its first transitions; the grid test reads its exported controller).
 RUN_CFG = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=32,
                       buffer_size=64, learning_starts=16, batch_size=8, checkpoint_every_chunks=1,
                       obs_subcell=True, obs_velocity=True, guide_prob=1.0, guide_gap_m=2.5,
-                      guide_predict_s=0.75)
+                      guide_predict_s=0.75, teacher_weight=0.5)
 
 
 @pytest.fixture(scope="module")
@@ -175,9 +176,10 @@ def test_the_command_line_resumes_a_cut_run_with_its_saved_config(full_run, tmp_
     chex.assert_trees_all_equal(ctrl.params, jax.tree.map(lambda x: x[0], full.learner.params))
 
 
-def test_the_trainer_explores_with_the_guide_of_its_config(full_run):
+def test_the_trainer_explores_with_the_guide_and_labels_with_the_teacher(full_run):
     """Epsilon 1 at the first iteration and guide_prob 1: every action of the first iteration
-    is the guide's (with the config's gap and prediction) in the initial state."""
+    is the guide's (with the config's gap and prediction) in the initial state, and the
+    teacher's label stored with it is the rule driver's action in that state."""
     from train.dqn import make_env
     from train.guide import GuideParams, env_guide
     from train.run import _compiled
@@ -192,6 +194,13 @@ def test_the_trainer_explores_with_the_guide_of_its_config(full_run):
     expect = np.asarray(guide(first.env_state))  # [seeds, envs]
     played = np.asarray(state.replay.storage.action[:, :RUN_CFG.num_envs])  # first iteration
     np.testing.assert_array_equal(played, expect)
+    # Each stored transition carries the teacher's (the rule driver's) action for its state.
+    from train.teacher import env_teacher
+
+    teacher = jax.jit(jax.vmap(jax.vmap(lambda s: env_teacher(s, params))))
+    np.testing.assert_array_equal(
+        np.asarray(state.replay.storage.teacher_action[:, :RUN_CFG.num_envs]),
+        np.asarray(teacher(first.env_state)))
 
 
 def _random_light_params(obs):

@@ -1,0 +1,91 @@
+"""The teacher's labels (the rule driver on the true state) and DQfD's large-margin loss."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from crowdsim.driver import (
+    ACCELERATE_2,
+    FULL_BRAKE,
+    DriverInput,
+    RuleDriverParams,
+    rule_based_action,
+)
+from tests.train.test_guide import _state_with_ped
+from train.teacher import env_teacher, large_margin_loss
+
+
+def test_large_margin_loss_by_hand():
+    q = jnp.array([[1.0, 2.0, 0.5, 0.0],  # teacher 0: max(1, 3, 1.5, 1) - 1 = 2
+                   [1.0, 2.0, 0.5, 0.0],  # teacher 1: max(2, 2, 1.5, 1) - 2 = 0
+                   [0.0, 0.0, 0.0, 0.3]])  # teacher 3, ahead by less than 1: 1 - 0.3 = 0.7
+    a = jnp.array([0, 1, 3])
+    w = jnp.array([0.5, 1.0, 2.0])
+    np.testing.assert_allclose(float(large_margin_loss(q, a, 1.0, w)),
+                               (0.5 * 2.0 + 0.0 + 2.0 * 0.7) / 3, rtol=1e-6)
+    # No margin: zero wherever the teacher's action is (one of) the greedy ones.
+    np.testing.assert_allclose(float(large_margin_loss(q, a, 0.0, jnp.ones(3))),
+                               (1.0 + 0.0 + 0.0) / 3, rtol=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(q=st.lists(st.lists(st.floats(-50, 50, width=32), min_size=4, max_size=4),
+                  min_size=1, max_size=6),
+       data=st.data(), margin=st.floats(0.0, 5.0, width=32))
+def test_large_margin_loss_matches_numpy(q, data, margin):
+    q = np.asarray(q, np.float32)
+    a = np.asarray(data.draw(st.lists(st.integers(0, 3), min_size=len(q), max_size=len(q))))
+    w = np.asarray(data.draw(st.lists(st.floats(0.0, 2.0, width=32), min_size=len(q),
+                                      max_size=len(q))), np.float32)
+    per = np.empty(len(q))
+    for b in range(len(q)):
+        rivals = [q[b, k] + margin for k in range(4) if k != a[b]]
+        per[b] = max(q[b, a[b]], *rivals) - q[b, a[b]]
+    got = float(large_margin_loss(jnp.asarray(q), jnp.asarray(a), margin, jnp.asarray(w)))
+    np.testing.assert_allclose(got, np.mean(w * per), rtol=1e-5, atol=1e-4)
+    assert (per >= 0).all()  # zero exactly where the teacher's action leads by the margin
+    lead = np.array([q[b, a[b]] - max(q[b, k] for k in range(4) if k != a[b])
+                     for b in range(len(q))])
+    np.testing.assert_array_equal(per == 0, lead >= margin)
+
+
+teacher_jit = jax.jit(env_teacher)
+
+
+def test_the_teacher_brakes_for_a_walker_ahead_and_drives_on_else():
+    # In the corridor 4 m ahead at 3 m/s: within the rule's 2 s time to collision, brake.
+    st_ahead, params = _state_with_ped((4.0, 0.0), 3.0)
+    assert int(teacher_jit(st_ahead, params)) == FULL_BRAKE
+    # Nobody in the way, well below the cruise speed: accelerate.
+    st_clear, params = _state_with_ped((0.0, 40.0), 2.0)
+    assert int(teacher_jit(st_clear, params)) == ACCELERATE_2
+
+
+def test_mixed_world_labels_are_the_rule_driver_in_each_envs_own_world():
+    """The trainer's teacher on a batch of mixed-world states equals the rule driver applied
+    env by env, with the route and vehicle of the world that env's episode is in."""
+    import crowdsim
+    from crowdsim.observation import ObsConfig
+    from train.config import TrainConfig
+    from train.dqn import in_its_world, make_env
+
+    base, base_params = crowdsim.make("intersection-3way",
+                                      obs=ObsConfig(subcell=True, velocity=True))
+    cfg = TrainConfig(reward="safe", town_fraction=0.5, town_pool=3, town_stretch_m=60.0)
+    env, pool = make_env(cfg, base, base_params)
+    _, states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.key(5), 8),
+                                                       pool)
+    labels = np.asarray(jax.jit(jax.vmap(in_its_world(env, env_teacher), (0, None)))(states,
+                                                                                      pool))
+    worlds = np.asarray(states.world)
+    assert len(set(worlds.tolist()) - {0}) >= 1  # some of the envs are in the town
+    vehicle = base_params.sim.vehicle  # static, the same in every world
+    one_rule = jax.jit(lambda car, peds, route: rule_based_action(
+        DriverInput(car=car, route=route, peds=peds), RuleDriverParams(), vehicle))
+    for i in range(len(worlds)):
+        one = jax.tree.map(lambda x, i=i: x[i], states.inner.inner)
+        world = pool.world(jnp.int32(worlds[i]))
+        assert world.sim.vehicle == vehicle
+        assert int(one_rule(one.car, one.peds, world.route)) == labels[i]

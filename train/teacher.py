@@ -1,0 +1,42 @@
+"""A teacher's labels and the large-margin loss that pulls the network towards them (DQfD).
+
+Deep Q-learning from Demonstrations (Hester et al. 2018) adds to the TD loss a supervised
+large-margin term: for a transition whose state the teacher labelled with action a_E,
+
+    J_E(Q) = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E),   l(a_E, a) = margin if a != a_E else 0,
+
+which is 0 exactly when the teacher's action beats every other by at least the margin, and
+otherwise pulls it up and the best rival down. Here the teacher is the rule-based
+time-to-collision driver of the Monte Carlo runs (:func:`crowdsim.driver.rule_based_action`),
+which reads the true state (privileged); every stored transition carries its action for the
+state the decision was taken in (``TrainConfig.teacher_weight > 0``), so the labels cover the
+learner's own states as in DAgger (Ross et al. 2011), not only a demonstrator's. The trained
+network still sees the grid and its speed only, and it alone drives.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from crowdsim.driver import DriverInput, RuleDriverParams, rule_based_action
+
+
+def env_teacher(env_state, env_params, rule: RuleDriverParams | None = None) -> jax.Array:
+    """i32[]: the rule driver's action in one intersection or town env state (plain, or
+    wrapped by :class:`train.shaping.TrainingEnv`), with the env's route and vehicle."""
+    inner = getattr(env_state, "inner", env_state)
+    view = DriverInput(car=inner.car, route=env_params.route, peds=inner.peds)
+    return rule_based_action(view, rule or RuleDriverParams(), env_params.sim.vehicle)
+
+
+def large_margin_loss(q, teacher_action, margin, weights) -> jax.Array:
+    """f32[]: the weighted mean over the batch of DQfD's J_E (module docstring).
+
+    q: f32[B, A] Q-values; teacher_action: i32[B]; margin: float (Q units, >= 0);
+    weights: f32[B] (the replay's importance weights, or ones).
+    """
+    n = q.shape[-1]
+    penalty = margin * (1.0 - jax.nn.one_hot(teacher_action, n, dtype=q.dtype))
+    q_teacher = jnp.take_along_axis(q, teacher_action[:, None], axis=-1)[:, 0]
+    return jnp.mean(weights * (jnp.max(q + penalty, axis=-1) - q_teacher))
