@@ -54,7 +54,7 @@ class Transition:
     truncated: Any = None
     iteration: Any = None
     # Kept only with teacher_weight > 0 (None otherwise, see teacher_fields): i32[], the
-    # teacher's action for `obs`'s state (train.teacher)
+    # teacher's action for `obs`'s state (train.teacher), -1 where it gives none
     teacher_action: Any = None
 
 
@@ -525,6 +525,9 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
         )
         hit = terminated & info.get("collision", jnp.zeros_like(terminated))
+        if config.teacher_weight > 0 and config.teacher_worlds == "town":
+            # info["town"]: the step's episode was a town traversal; -1 is "no label"
+            teacher = jnp.where(info["town"], teacher, -1)
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),

@@ -8,7 +8,8 @@ large-margin term: for a transition whose state the teacher labelled with action
 which is 0 exactly when the teacher's action beats every other by at least the margin, and
 otherwise pulls it up and the best rival down. Here the teacher is the rule-based
 time-to-collision driver of the Monte Carlo runs (:func:`crowdsim.driver.rule_based_action`),
-which reads the true state (privileged); every stored transition carries its action for the
+which reads the true state (privileged); every stored transition of the labelled worlds
+(``TrainConfig.teacher_worlds``: the town traversals, or all) carries its action for the
 state the decision was taken in (``TrainConfig.teacher_weight > 0``), so the labels cover the
 learner's own states as in DAgger (Ross et al. 2011), not only a demonstrator's. The trained
 network still sees the grid and its speed only, and it alone drives.
@@ -31,12 +32,16 @@ def env_teacher(env_state, env_params, rule: RuleDriverParams | None = None) -> 
 
 
 def large_margin_loss(q, teacher_action, margin, weights) -> jax.Array:
-    """f32[]: the weighted mean over the batch of DQfD's J_E (module docstring).
+    """f32[]: the weighted mean over the batch of DQfD's J_E (module docstring), a
+    transition without a label (teacher_action -1) counting 0.
 
-    q: f32[B, A] Q-values; teacher_action: i32[B]; margin: float (Q units, >= 0);
-    weights: f32[B] (the replay's importance weights, or ones).
+    q: f32[B, A] Q-values; teacher_action: i32[B] (-1: no label); margin: float (Q units,
+    >= 0); weights: f32[B] (the replay's importance weights, or ones).
     """
     n = q.shape[-1]
-    penalty = margin * (1.0 - jax.nn.one_hot(teacher_action, n, dtype=q.dtype))
-    q_teacher = jnp.take_along_axis(q, teacher_action[:, None], axis=-1)[:, 0]
-    return jnp.mean(weights * (jnp.max(q + penalty, axis=-1) - q_teacher))
+    labelled = teacher_action >= 0
+    a = jnp.maximum(teacher_action, 0)
+    penalty = margin * (1.0 - jax.nn.one_hot(a, n, dtype=q.dtype))
+    q_teacher = jnp.take_along_axis(q, a[:, None], axis=-1)[:, 0]
+    per = jnp.where(labelled, jnp.max(q + penalty, axis=-1) - q_teacher, 0.0)
+    return jnp.mean(weights * per)

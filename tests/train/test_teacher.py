@@ -25,6 +25,9 @@ def test_large_margin_loss_by_hand():
     w = jnp.array([0.5, 1.0, 2.0])
     np.testing.assert_allclose(float(large_margin_loss(q, a, 1.0, w)),
                                (0.5 * 2.0 + 0.0 + 2.0 * 0.7) / 3, rtol=1e-6)
+    # A transition without a label (-1) counts 0, in the mean over the whole batch.
+    np.testing.assert_allclose(float(large_margin_loss(q, jnp.array([0, -1, -1]), 1.0, w)),
+                               0.5 * 2.0 / 3, rtol=1e-6)
     # No margin: zero wherever the teacher's action is (one of) the greedy ones.
     np.testing.assert_allclose(float(large_margin_loss(q, a, 0.0, jnp.ones(3))),
                                (1.0 + 0.0 + 0.0) / 3, rtol=1e-6)

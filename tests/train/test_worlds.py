@@ -119,16 +119,28 @@ def test_world_pool_refuses_a_zero_fraction():
 
 def test_a_training_chunk_on_the_mixed_pool_runs():
     """A short chunk of the trainer on the 3-way intersection and town stretches: finite
-    losses, and town episodes counted."""
+    losses, and town episodes counted. The teacher labels the town's transitions only: the
+    first iteration's stored labels are the rule driver's in the envs that started in the
+    town, -1 in the others."""
     from train.config import TrainConfig
-    from train.dqn import make_train
+    from train.dqn import in_its_world, make_env, make_train
+    from train.teacher import env_teacher
 
     cfg = TrainConfig(num_envs=4, total_steps=400, chunk_steps=400, buffer_size=400,
                       learning_starts=64, batch_size=8, num_seeds=1, reward="safe",
                       town_fraction=0.5, town_pool=2, town_stretch_m=30.0,
-                      checkpoint_every_chunks=0)
+                      checkpoint_every_chunks=0, teacher_weight=1.0, teacher_worlds="town")
     tr = make_train(cfg)
-    state, m = jax.jit(tr.run_chunk)(jax.jit(tr.init)(jax.random.key(0)))
+    first = jax.jit(tr.init)(jax.random.key(0))
+    state, m = jax.jit(tr.run_chunk)(first)
     assert int(m.n_updates) > 0 and np.isfinite(float(m.loss_sum))
     assert int(m.town_episodes) >= 1 and int(m.town_episodes) <= int(m.episodes)
     assert 0 in set(np.asarray(state.env_state.world).tolist())  # an env in the 3-way
+
+    env, pool = make_env(cfg)
+    in_town = np.asarray(pool.is_town)[np.asarray(first.env_state.world)]
+    assert in_town.any() and not in_town.all()
+    rule = np.asarray(jax.jit(jax.vmap(in_its_world(env, env_teacher), (0, None)))(
+        first.env_state, pool))
+    stored = np.asarray(state.replay.storage.teacher_action[:cfg.num_envs])
+    np.testing.assert_array_equal(stored, np.where(in_town, rule, -1))
