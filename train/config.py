@@ -111,15 +111,16 @@ class TrainConfig:
     guide_gap_m: float = 1.0
     guide_predict_s: float = 0.5
     # Learning from a teacher (train.teacher; DQfD's large-margin loss): with teacher_weight
-    # > 0 every stored transition carries the rule-based driver's action for its state
-    # (privileged: it reads the true car and pedestrians), and the loss adds teacher_weight x
-    # the mean of max_a [Q(s, a) + teacher_margin x (a != teacher's)] - Q(s, teacher's).
-    # 0: none (the paper's Double DQN loss alone). teacher_worlds: "town" labels the town
-    # traversals' transitions only (where the rule driver is the Monte Carlo runs' own driver;
-    # at the intersections it collides in about a tenth of the episodes), "all" every one.
+    # > 0 every stored transition carries a privileged driver's action for its state (it
+    # reads the true car and pedestrians), and the loss adds teacher_weight x the mean of
+    # max_a [Q(s, a) + teacher_margin x (a != teacher's)] - Q(s, teacher's); 0: none (the
+    # paper's Double DQN loss alone). The teacher in the town is the rule-based driver of the
+    # Monte Carlo runs; at the intersections teacher_at_intersections: "guide" (the creeping
+    # guide, train.guide), "rule" (the rule driver, which collides in about a tenth of the
+    # 3-way episodes) or "none" (no label there).
     teacher_weight: float = 0.0
     teacher_margin: float = 1.0
-    teacher_worlds: str = "town"
+    teacher_at_intersections: str = "guide"
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). One decision
     # (one transition, one "env step" below) spans action_repeat frames of the 15 FPS
     # simulator. reward: "progress" (train.shaping.ProgressReward), "safe"
@@ -191,7 +192,8 @@ def validate(c: TrainConfig) -> None:
         ("obs_dtype", c.obs_dtype in ("float16", "float32"), "'float16' or 'float32'"),
         ("replay_obs", c.replay_obs in ("grid", "compact"), "'grid' or 'compact'"),
         ("reward", c.reward in ("progress", "safe", "env"), "'progress', 'safe' or 'env'"),
-        ("teacher_worlds", c.teacher_worlds in ("town", "all"), "'town' or 'all'"),
+        ("teacher_at_intersections", c.teacher_at_intersections in ("guide", "rule", "none"),
+         "'guide', 'rule' or 'none'"),
         ("obs_subcell", isinstance(c.obs_subcell, bool), "True or False"),
         ("obs_velocity", isinstance(c.obs_velocity, bool), "True or False"),
         ("obs_path", isinstance(c.obs_path, bool), "True or False"),
@@ -263,8 +265,9 @@ def validate(c: TrainConfig) -> None:
          f"a multiple of num_envs = {c.num_envs} with n_step > 1"),
         ("n_step", c.n_step == 1 or c.network != "small_safe",
          "1 with the safety critic (its target is one-step)"),
-        ("teacher_worlds", c.teacher_weight == 0 or c.teacher_worlds == "all"
-         or c.town_fraction > 0, "'all' without town episodes (town_fraction 0)"),
+        ("teacher_at_intersections", c.teacher_weight == 0
+         or c.teacher_at_intersections != "none" or c.town_fraction > 0,
+         "'guide' or 'rule' without town episodes (town_fraction 0)"),
     ]
     for name, ok, what in relations:
         if not ok:

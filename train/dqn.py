@@ -472,12 +472,13 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     use_guide = config.guide_prob > 0
-    if use_guide:
+    use_teacher = config.teacher_weight > 0
+    if use_guide or (use_teacher and config.teacher_at_intersections == "guide"):
         v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
-    if config.teacher_weight > 0:
-        from train.teacher import env_teacher
+    if use_teacher:
+        from train.teacher import env_teacher, teacher_labels
 
-        v_teacher = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
+        v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
     # The collision multiplier's unit in reward units: the best return of any episode under
     # the "safe" reward, one reward unit under the others.
     multiplier_unit = 0.0
@@ -519,15 +520,18 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
                                   env_steps)
         beta = linear_schedule(config.beta_start, config.beta_end, total_iters, state.iteration)
         guide = v_guide(state.env_state, env_params) if use_guide else None
-        teacher = v_teacher(state.env_state, env_params) if config.teacher_weight > 0 else None
         action = act(state.learner.params, state.obs, k_act, epsilon, guide)
         obs, env_state, reward, terminated, truncated, info = v_step(
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
         )
         hit = terminated & info.get("collision", jnp.zeros_like(terminated))
-        if config.teacher_weight > 0 and config.teacher_worlds == "town":
-            # info["town"]: the step's episode was a town traversal; -1 is "no label"
-            teacher = jnp.where(info["town"], teacher, -1)
+        teacher = None
+        if use_teacher:  # info["town"]: the step's episode was a town traversal
+            guided = config.teacher_at_intersections == "guide"
+            teacher = teacher_labels(
+                info.get("town", jnp.zeros(n_envs, bool)), v_rule(state.env_state, env_params),
+                (guide if use_guide else v_guide(state.env_state, env_params)) if guided
+                else None, config.teacher_at_intersections)
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),

@@ -6,13 +6,14 @@ large-margin term: for a transition whose state the teacher labelled with action
     J_E(Q) = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E),   l(a_E, a) = margin if a != a_E else 0,
 
 which is 0 exactly when the teacher's action beats every other by at least the margin, and
-otherwise pulls it up and the best rival down. Here the teacher is the rule-based
-time-to-collision driver of the Monte Carlo runs (:func:`crowdsim.driver.rule_based_action`),
-which reads the true state (privileged); every stored transition of the labelled worlds
-(``TrainConfig.teacher_worlds``: the town traversals, or all) carries its action for the
-state the decision was taken in (``TrainConfig.teacher_weight > 0``), so the labels cover the
-learner's own states as in DAgger (Ross et al. 2011), not only a demonstrator's. The trained
-network still sees the grid and its speed only, and it alone drives.
+otherwise pulls it up and the best rival down. The teacher is a privileged driver (it reads
+the true state): in the town the rule-based time-to-collision driver of the Monte Carlo runs
+(:func:`crowdsim.driver.rule_based_action`); at the intersections
+``TrainConfig.teacher_at_intersections``: the creeping guide (:mod:`train.guide`), the rule
+driver too, or none (label -1). With ``TrainConfig.teacher_weight > 0`` every stored
+transition carries its label for the state the decision was taken in, so the labels cover
+the learner's own states as in DAgger (Ross et al. 2011), not only a demonstrator's. The
+trained network still sees the grid and its speed only, and it alone drives.
 """
 
 from __future__ import annotations
@@ -29,6 +30,14 @@ def env_teacher(env_state, env_params, rule: RuleDriverParams | None = None) -> 
     inner = getattr(env_state, "inner", env_state)
     view = DriverInput(car=inner.car, route=env_params.route, peds=inner.peds)
     return rule_based_action(view, rule or RuleDriverParams(), env_params.sim.vehicle)
+
+
+def teacher_labels(in_town, rule, guide, at_intersections: str) -> jax.Array:
+    """i32[B]: each env's label: `rule` (i32[B], the rule driver's actions) where `in_town`
+    (bool[B]); elsewhere by `at_intersections`: "rule", "guide" (`guide` i32[B], the creeping
+    guide's actions) or "none" (-1, no label)."""
+    other = {"rule": rule, "guide": guide, "none": jnp.full_like(rule, -1)}[at_intersections]
+    return jnp.where(in_town, rule, other)
 
 
 def large_margin_loss(q, teacher_action, margin, weights) -> jax.Array:

@@ -198,16 +198,16 @@ def test_tiny_config_learns_the_toy_task(tiny):
                                           ("target_tau", -0.1), ("target_tau", 1.5),
                                           ("teacher_weight", -1.0),
                                           ("teacher_margin", float("nan")),
-                                          ("teacher_worlds", "sea")])
+                                          ("teacher_at_intersections", "sea")])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})
 
 
-def test_a_town_teacher_needs_town_episodes():
-    with pytest.raises(ValueError, match="teacher_worlds"):
-        TrainConfig(**{**TINY, "teacher_weight": 1.0, "town_fraction": 0.0})
-    TrainConfig(**{**TINY, "teacher_weight": 1.0, "teacher_worlds": "all"})
+def test_a_teacher_of_the_town_alone_needs_town_episodes():
+    with pytest.raises(ValueError, match="teacher_at_intersections"):
+        TrainConfig(**{**TINY, "teacher_weight": 1.0, "teacher_at_intersections": "none"})
+    TrainConfig(**{**TINY, "teacher_weight": 1.0})  # the guide labels the intersection
 
 
 def test_greedy_actions_are_the_argmax_of_q():

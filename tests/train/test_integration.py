@@ -26,7 +26,7 @@ RUN_CFG = TrainConfig(network="light", num_envs=2, total_steps=64, chunk_steps=3
                       buffer_size=64, learning_starts=16, batch_size=8, checkpoint_every_chunks=1,
                       obs_subcell=True, obs_velocity=True, guide_prob=1.0, guide_gap_m=2.5,
                       guide_predict_s=0.75, teacher_weight=0.5,
-                      teacher_worlds="all")
+                      teacher_at_intersections="rule")
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from crowdsim.driver import (
     rule_based_action,
 )
 from tests.train.test_guide import _state_with_ped
-from train.teacher import env_teacher, large_margin_loss
+from train.teacher import env_teacher, large_margin_loss, teacher_labels
 
 
 def test_large_margin_loss_by_hand():
@@ -52,6 +52,14 @@ def test_large_margin_loss_matches_numpy(q, data, margin):
     lead = np.array([q[b, a[b]] - max(q[b, k] for k in range(4) if k != a[b])
                      for b in range(len(q))])
     np.testing.assert_array_equal(per == 0, lead >= margin)
+
+
+def test_teacher_labels_by_world():
+    in_town = jnp.array([True, False, True, False])
+    rule, guide = jnp.array([0, 1, 2, 3]), jnp.array([3, 3, 3, 0])
+    assert teacher_labels(in_town, rule, guide, "guide").tolist() == [0, 3, 2, 0]
+    assert teacher_labels(in_town, rule, guide, "rule").tolist() == [0, 1, 2, 3]
+    assert teacher_labels(in_town, rule, None, "none").tolist() == [0, -1, 2, -1]
 
 
 teacher_jit = jax.jit(env_teacher)

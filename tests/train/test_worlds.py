@@ -119,9 +119,9 @@ def test_world_pool_refuses_a_zero_fraction():
 
 def test_a_training_chunk_on_the_mixed_pool_runs():
     """A short chunk of the trainer on the 3-way intersection and town stretches: finite
-    losses, and town episodes counted. The teacher labels the town's transitions only: the
-    first iteration's stored labels are the rule driver's in the envs that started in the
-    town, -1 in the others."""
+    losses, and town episodes counted. With no teacher at the intersections the first
+    iteration's stored labels are the rule driver's in the envs that started in the town, -1
+    in the others."""
     from train.config import TrainConfig
     from train.dqn import in_its_world, make_env, make_train
     from train.teacher import env_teacher
@@ -129,7 +129,8 @@ def test_a_training_chunk_on_the_mixed_pool_runs():
     cfg = TrainConfig(num_envs=4, total_steps=400, chunk_steps=400, buffer_size=400,
                       learning_starts=64, batch_size=8, num_seeds=1, reward="safe",
                       town_fraction=0.5, town_pool=2, town_stretch_m=30.0,
-                      checkpoint_every_chunks=0, teacher_weight=1.0, teacher_worlds="town")
+                      checkpoint_every_chunks=0, teacher_weight=1.0,
+                      teacher_at_intersections="none")
     tr = make_train(cfg)
     first = jax.jit(tr.init)(jax.random.key(0))
     state, m = jax.jit(tr.run_chunk)(first)
