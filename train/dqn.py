@@ -473,7 +473,9 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     use_guide = config.guide_prob > 0
     use_teacher = config.teacher_weight > 0
-    if use_guide or (use_teacher and config.teacher_at_intersections == "guide"):
+    # the guide's actions: for exploration, and as the teacher's labels at the intersections
+    needs_guide = use_guide or (use_teacher and config.teacher_at_intersections == "guide")
+    if needs_guide:
         v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
     if use_teacher:
         from train.teacher import env_teacher, teacher_labels
@@ -519,19 +521,18 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         epsilon = linear_schedule(config.eps_start, config.eps_end, config.eps_decay_steps,
                                   env_steps)
         beta = linear_schedule(config.beta_start, config.beta_end, total_iters, state.iteration)
-        guide = v_guide(state.env_state, env_params) if use_guide else None
-        action = act(state.learner.params, state.obs, k_act, epsilon, guide)
+        guide = v_guide(state.env_state, env_params) if needs_guide else None
+        action = act(state.learner.params, state.obs, k_act, epsilon,
+                     guide if use_guide else None)
         obs, env_state, reward, terminated, truncated, info = v_step(
             jax.random.split(k_step, n_envs), state.env_state, action, env_params
         )
         hit = terminated & info.get("collision", jnp.zeros_like(terminated))
         teacher = None
         if use_teacher:  # info["town"]: the step's episode was a town traversal
-            guided = config.teacher_at_intersections == "guide"
-            teacher = teacher_labels(
-                info.get("town", jnp.zeros(n_envs, bool)), v_rule(state.env_state, env_params),
-                (guide if use_guide else v_guide(state.env_state, env_params)) if guided
-                else None, config.teacher_at_intersections)
+            teacher = teacher_labels(info.get("town", jnp.zeros(n_envs, bool)),
+                                     v_rule(state.env_state, env_params), guide,
+                                     config.teacher_at_intersections)
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),
