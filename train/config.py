@@ -114,12 +114,14 @@ class TrainConfig:
     # > 0 every stored transition carries a privileged driver's action for its state (it
     # reads the true car and pedestrians), and the loss adds teacher_weight x the mean of
     # max_a [Q(s, a) + teacher_margin x (a != teacher's)] - Q(s, teacher's); 0: none (the
-    # paper's Double DQN loss alone). The teacher in the town is the rule-based driver of the
-    # Monte Carlo runs; at the intersections teacher_at_intersections: "guide" (the creeping
-    # guide, train.guide), "rule" (the rule driver, which collides in about a tenth of the
-    # 3-way episodes) or "none" (no label there).
+    # paper's Double DQN loss alone). The teacher in the town, teacher_in_town: "rule" (the
+    # rule-based driver of the Monte Carlo runs) or "cautious" (in every state the lower
+    # throttle of the rule driver and the creeping guide, train.guide); at the intersections
+    # teacher_at_intersections: "guide", "rule" (which collides in about a tenth of the 3-way
+    # episodes), "cautious" or "none" (no label there).
     teacher_weight: float = 0.0
     teacher_margin: float = 1.0
+    teacher_in_town: str = "rule"
     teacher_at_intersections: str = "guide"
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). One decision
     # (one transition, one "env step" below) spans action_repeat frames of the 15 FPS
@@ -192,8 +194,10 @@ def validate(c: TrainConfig) -> None:
         ("obs_dtype", c.obs_dtype in ("float16", "float32"), "'float16' or 'float32'"),
         ("replay_obs", c.replay_obs in ("grid", "compact"), "'grid' or 'compact'"),
         ("reward", c.reward in ("progress", "safe", "env"), "'progress', 'safe' or 'env'"),
-        ("teacher_at_intersections", c.teacher_at_intersections in ("guide", "rule", "none"),
-         "'guide', 'rule' or 'none'"),
+        ("teacher_in_town", c.teacher_in_town in ("rule", "cautious"), "'rule' or 'cautious'"),
+        ("teacher_at_intersections",
+         c.teacher_at_intersections in ("guide", "rule", "cautious", "none"),
+         "'guide', 'rule', 'cautious' or 'none'"),
         ("obs_subcell", isinstance(c.obs_subcell, bool), "True or False"),
         ("obs_velocity", isinstance(c.obs_velocity, bool), "True or False"),
         ("obs_path", isinstance(c.obs_path, bool), "True or False"),
@@ -267,7 +271,7 @@ def validate(c: TrainConfig) -> None:
          "1 with the safety critic (its target is one-step)"),
         ("teacher_at_intersections", c.teacher_weight == 0
          or c.teacher_at_intersections != "none" or c.town_fraction > 0,
-         "'guide' or 'rule' without town episodes (town_fraction 0)"),
+         "'guide', 'rule' or 'cautious' without town episodes (town_fraction 0)"),
     ]
     for name, ok, what in relations:
         if not ok:

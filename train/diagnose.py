@@ -53,13 +53,14 @@ Drivers: ``dqn`` (the shipped controller or ``--checkpoint``), ``rule`` (crowdsi
 time-to-collision driver) and ``guide`` (:func:`train.guide.guide_action`, privileged: it reads
 the true state; held for the controller's training interval, ``action_repeat``, and with the
 training config's ``guide_gap_m`` / ``guide_predict_s``, as in training; ``--guide-fast`` sets
-its cruise speed). The grid of "in the grid" is always the controller's (``--checkpoint``,
+its cruise speed) and ``cautious`` (the lower throttle of the rule driver and the guide in every
+state, held as the guide's: the cautious teacher of :mod:`train.teacher`). The grid of "in the grid" is always the controller's (``--checkpoint``,
 default the shipped one).
 
 Command line (prints the table, writes ``DIR/diagnosis.json`` with one record per collision;
 default ``DIR``: ``results/diagnose/DRIVER``)::
 
-    python -m train.diagnose [--driver dqn|rule|guide] [--checkpoint FILE] [--seed S]
+    python -m train.diagnose [--driver dqn|rule|guide|cautious] [--checkpoint FILE] [--seed S]
                              [--runs R] [--paths A B C] [--days ...] [--times ...]
                              [--episodes N] [--guide-fast M/S] [--out DIR]
 """
@@ -85,7 +86,7 @@ from crowdsim.observation import ObsConfig
 from crowdsim.vehicle import VehicleParams
 
 VALIDATION_SEED = 20261221  # never the experiment's seed 0
-DRIVERS = ("dqn", "rule", "guide")
+DRIVERS = ("dqn", "rule", "guide", "cautious")
 SCENARIOS = ("intersection-3way", "intersection-4way")
 AVOIDABLE, SPEED, OTHER = "a", "b", "c"
 CLASS_NAMES = {AVOIDABLE: "avoidable (policy)", SPEED: "speed choice", OTHER: "other"}
@@ -245,6 +246,19 @@ class GuideDriver:
         return guide_action(view.car, view.peds, view.route, self.vehicle, self.params)
 
 
+@dataclass(frozen=True)
+class CautiousDriver(GuideDriver):
+    """The more cautious (lower-throttle) action of the rule driver and the creeping guide in
+    every state (privileged), deciding every `frames_per_decision` frames: the teacher
+    ``TrainConfig.teacher_in_town = "cautious"`` labels with (:mod:`train.teacher`)."""
+
+    def __call__(self, view: DriverInput) -> jax.Array:
+        from crowdsim.driver import RuleDriverParams, rule_based_action
+
+        rule = rule_based_action(view, RuleDriverParams(), self.vehicle)
+        return jnp.minimum(rule, super().__call__(view))
+
+
 def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None,
                 guide_fast: float | None = None):
     """(driver, grid ObsConfig) for `name` in :data:`DRIVERS`: the driver, and the grid of the
@@ -271,7 +285,8 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
     g = GuideParams(gap_m=cfg.guide_gap_m, predict_s=cfg.guide_predict_s)
     if guide_fast is not None:
         g = g.replace(fast=float(guide_fast))
-    return GuideDriver(vehicle, g, frames_per_decision=ctrl.action_repeat), ctrl.grid_config
+    kind = CautiousDriver if name == "cautious" else GuideDriver
+    return kind(vehicle, g, frames_per_decision=ctrl.action_repeat), ctrl.grid_config
 
 
 def frames_per_decision(driver) -> int:

@@ -473,14 +473,17 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     use_guide = config.guide_prob > 0
     use_teacher = config.teacher_weight > 0
-    # the guide's actions: for exploration, and as the teacher's labels at the intersections
-    needs_guide = use_guide or (use_teacher and config.teacher_at_intersections == "guide")
-    if needs_guide:
-        v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
+    # the guide's actions: for exploration, and for the teacher's labels where it reads them
+    needs_guide = use_guide
     if use_teacher:
         from train.teacher import env_teacher, teacher_labels
+        from train.teacher import needs_guide as teacher_needs_guide
 
         v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
+        needs_guide = needs_guide or teacher_needs_guide(config.teacher_in_town,
+                                                         config.teacher_at_intersections)
+    if needs_guide:
+        v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
     # The collision multiplier's unit in reward units: the best return of any episode under
     # the "safe" reward, one reward unit under the others.
     multiplier_unit = 0.0
@@ -532,7 +535,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         if use_teacher:  # info["town"]: the step's episode was a town traversal
             teacher = teacher_labels(info.get("town", jnp.zeros(n_envs, bool)),
                                      v_rule(state.env_state, env_params), guide,
-                                     config.teacher_at_intersections)
+                                     config.teacher_in_town, config.teacher_at_intersections)
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),

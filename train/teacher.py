@@ -7,10 +7,11 @@ large-margin term: for a transition whose state the teacher labelled with action
 
 which is 0 exactly when the teacher's action beats every other by at least the margin, and
 otherwise pulls it up and the best rival down. The teacher is a privileged driver (it reads
-the true state): in the town the rule-based time-to-collision driver of the Monte Carlo runs
-(:func:`crowdsim.driver.rule_based_action`); at the intersections
-``TrainConfig.teacher_at_intersections``: the creeping guide (:mod:`train.guide`), the rule
-driver too, or none (label -1). With ``TrainConfig.teacher_weight > 0`` every stored
+the true state), chosen per world by ``TrainConfig.teacher_in_town`` and
+``TrainConfig.teacher_at_intersections`` from: the rule-based time-to-collision driver of the
+Monte Carlo runs (:func:`crowdsim.driver.rule_based_action`, "rule"), the creeping guide
+(:mod:`train.guide`, "guide"), the cautious teacher ("cautious": in every state the lower
+throttle of those two, so it brakes whenever either would) or none (label -1). With ``TrainConfig.teacher_weight > 0`` every stored
 transition carries its label for the state the decision was taken in, so the labels cover
 the learner's own states as in DAgger (Ross et al. 2011), not only a demonstrator's. The
 trained network still sees the grid and its speed only, and it alone drives.
@@ -32,12 +33,26 @@ def env_teacher(env_state, env_params, rule: RuleDriverParams | None = None) -> 
     return rule_based_action(view, rule or RuleDriverParams(), env_params.sim.vehicle)
 
 
-def teacher_labels(in_town, rule, guide, at_intersections: str) -> jax.Array:
-    """i32[B]: each env's label: `rule` (i32[B], the rule driver's actions) where `in_town`
-    (bool[B]); elsewhere by `at_intersections`: "rule", "guide" (`guide` i32[B], the creeping
-    guide's actions) or "none" (-1, no label)."""
-    other = {"rule": rule, "guide": guide, "none": jnp.full_like(rule, -1)}[at_intersections]
-    return jnp.where(in_town, rule, other)
+def teacher_labels(in_town, rule, guide, in_town_teacher: str, at_intersections: str):
+    """i32[B]: each env's label: where `in_town` (bool[B]) by `in_town_teacher`, elsewhere by
+    `at_intersections`, each one of "rule" (`rule`, i32[B], the rule driver's actions),
+    "guide" (`guide`, i32[B], the creeping guide's), "cautious" (the lower of the two: actions
+    are ordered by throttle, 0 full brake) or "none" (-1, no label)."""
+    def teacher(name):
+        if name == "rule":
+            return rule
+        if name == "guide":
+            return guide
+        if name == "cautious":
+            return jnp.minimum(rule, guide)
+        return jnp.full_like(rule, -1)
+
+    return jnp.where(in_town, teacher(in_town_teacher), teacher(at_intersections))
+
+
+def needs_guide(in_town_teacher: str, at_intersections: str) -> bool:
+    """Whether :func:`teacher_labels` reads the creeping guide's actions."""
+    return bool({in_town_teacher, at_intersections} & {"guide", "cautious"})
 
 
 def large_margin_loss(q, teacher_action, margin, weights) -> jax.Array:

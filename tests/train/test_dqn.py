@@ -198,7 +198,8 @@ def test_tiny_config_learns_the_toy_task(tiny):
                                           ("target_tau", -0.1), ("target_tau", 1.5),
                                           ("teacher_weight", -1.0),
                                           ("teacher_margin", float("nan")),
-                                          ("teacher_at_intersections", "sea")])
+                                          ("teacher_at_intersections", "sea"),
+                                          ("teacher_in_town", "guide")])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{**TINY, field: value})

@@ -14,7 +14,7 @@ from crowdsim.driver import (
     rule_based_action,
 )
 from tests.train.test_guide import _state_with_ped
-from train.teacher import env_teacher, large_margin_loss, teacher_labels
+from train.teacher import env_teacher, large_margin_loss, needs_guide, teacher_labels
 
 
 def test_large_margin_loss_by_hand():
@@ -57,9 +57,15 @@ def test_large_margin_loss_matches_numpy(q, data, margin):
 def test_teacher_labels_by_world():
     in_town = jnp.array([True, False, True, False])
     rule, guide = jnp.array([0, 1, 2, 3]), jnp.array([3, 3, 3, 0])
-    assert teacher_labels(in_town, rule, guide, "guide").tolist() == [0, 3, 2, 0]
-    assert teacher_labels(in_town, rule, guide, "rule").tolist() == [0, 1, 2, 3]
-    assert teacher_labels(in_town, rule, None, "none").tolist() == [0, -1, 2, -1]
+    assert teacher_labels(in_town, rule, guide, "rule", "guide").tolist() == [0, 3, 2, 0]
+    assert teacher_labels(in_town, rule, guide, "rule", "rule").tolist() == [0, 1, 2, 3]
+    assert teacher_labels(in_town, rule, None, "rule", "none").tolist() == [0, -1, 2, -1]
+    # the cautious teacher: the lower throttle of the two, by hand
+    assert teacher_labels(in_town, rule, guide, "cautious", "cautious").tolist() == [0, 1, 2, 0]
+    assert teacher_labels(in_town, rule, guide, "cautious", "none").tolist() == [0, -1, 2, -1]
+    assert teacher_labels(in_town, rule, guide, "rule", "cautious").tolist() == [0, 1, 2, 0]
+    assert not needs_guide("rule", "rule") and not needs_guide("rule", "none")
+    assert needs_guide("rule", "guide") and needs_guide("cautious", "none")
 
 
 teacher_jit = jax.jit(env_teacher)
@@ -100,3 +106,21 @@ def test_mixed_world_labels_are_the_rule_driver_in_each_envs_own_world():
         world = pool.world(jnp.int32(worlds[i]))
         assert world.sim.vehicle == vehicle
         assert int(one_rule(one.car, one.peds, world.route)) == labels[i]
+
+
+def test_the_cautious_teacher_takes_the_lower_throttle_of_rule_driver_and_guide():
+    """A walker 3 m to the side, 2 m ahead, the car at 6 m/s: outside both drivers' corridors,
+    so the rule driver speeds up to its 8 m/s cruise while the guide, with somebody within its
+    6 m, creeps at 4 m/s (decelerates); the cautious teacher decelerates. A walker 4 m ahead at
+    3 m/s: all three brake."""
+    from tests.train.test_guide import guide_jit
+    from train.diagnose import make_driver
+
+    cautious, _ = make_driver("cautious")
+    for offset, speed, rule_a, guide_a in (((2.0, 3.0), 6.0, ACCELERATE_2, 1),
+                                           ((4.0, 0.0), 3.0, FULL_BRAKE, FULL_BRAKE)):
+        st_, params = _state_with_ped(offset, speed)
+        assert int(teacher_jit(st_, params)) == rule_a
+        assert int(guide_jit(st_, params, cautious.params)) == guide_a
+        view = DriverInput(car=st_.car, route=params.route, peds=st_.peds)
+        assert int(jax.jit(cautious.__call__)(view)) == min(rule_a, guide_a)

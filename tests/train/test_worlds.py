@@ -119,18 +119,19 @@ def test_world_pool_refuses_a_zero_fraction():
 
 def test_a_training_chunk_on_the_mixed_pool_runs():
     """A short chunk of the trainer on the 3-way intersection and town stretches: finite
-    losses, and town episodes counted. With no teacher at the intersections the first
-    iteration's stored labels are the rule driver's in the envs that started in the town, -1
-    in the others."""
+    losses, and town episodes counted. With the cautious teacher in the town and none at the
+    intersections the first iteration's stored labels are, in the envs that started in the
+    town, the lower throttle of the rule driver and the guide on that env's state, -1 in the
+    others."""
     from train.config import TrainConfig
-    from train.dqn import in_its_world, make_env, make_train
+    from train.dqn import in_its_world, make_env, make_guide, make_train
     from train.teacher import env_teacher
 
     cfg = TrainConfig(num_envs=4, total_steps=400, chunk_steps=400, buffer_size=400,
                       learning_starts=64, batch_size=8, num_seeds=1, reward="safe",
                       town_fraction=0.5, town_pool=2, town_stretch_m=30.0,
                       checkpoint_every_chunks=0, teacher_weight=1.0,
-                      teacher_at_intersections="none")
+                      teacher_in_town="cautious", teacher_at_intersections="none")
     tr = make_train(cfg)
     first = jax.jit(tr.init)(jax.random.key(0))
     state, m = jax.jit(tr.run_chunk)(first)
@@ -143,5 +144,6 @@ def test_a_training_chunk_on_the_mixed_pool_runs():
     assert in_town.any() and not in_town.all()
     rule = np.asarray(jax.jit(jax.vmap(in_its_world(env, env_teacher), (0, None)))(
         first.env_state, pool))
+    guide = np.asarray(jax.jit(jax.vmap(make_guide(cfg, env), (0, None)))(first.env_state, pool))
     stored = np.asarray(state.replay.storage.teacher_action[:cfg.num_envs])
-    np.testing.assert_array_equal(stored, np.where(in_town, rule, -1))
+    np.testing.assert_array_equal(stored, np.where(in_town, np.minimum(rule, guide), -1))
