@@ -54,8 +54,8 @@ time-to-collision driver) and ``guide`` (:func:`train.guide.guide_action`, privi
 the true state; held for the controller's training interval, ``action_repeat``, and with the
 training config's ``guide_gap_m`` / ``guide_predict_s``, as in training; ``--guide-fast`` sets
 its cruise speed) and ``cautious`` (the lower throttle of the rule driver and the guide in every
-state, held as the guide's: the cautious teacher of :mod:`train.teacher`). The grid of "in the grid" is always the controller's (``--checkpoint``,
-default the shipped one).
+state, held as the guide's: the cautious teacher of :mod:`train.teacher`). The grid of "in the
+grid" is always the controller's (``--checkpoint``, default the shipped one).
 
 Command line (prints the table, writes ``DIR/diagnosis.json`` with one record per collision;
 default ``DIR``: ``results/diagnose/DRIVER``)::

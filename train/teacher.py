@@ -6,15 +6,16 @@ large-margin term: for a transition whose state the teacher labelled with action
     J_E(Q) = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E),   l(a_E, a) = margin if a != a_E else 0,
 
 which is 0 exactly when the teacher's action beats every other by at least the margin, and
-otherwise pulls it up and the best rival down. The teacher is a privileged driver (it reads
-the true state), chosen per world by ``TrainConfig.teacher_in_town`` and
+otherwise pulls it up and the best rival down. The teacher is a privileged driver (it reads the
+true state), chosen per world by ``TrainConfig.teacher_in_town`` and
 ``TrainConfig.teacher_at_intersections`` from: the rule-based time-to-collision driver of the
 Monte Carlo runs (:func:`crowdsim.driver.rule_based_action`, "rule"), the creeping guide
 (:mod:`train.guide`, "guide"), the cautious teacher ("cautious": in every state the lower
-throttle of those two, so it brakes whenever either would) or none (label -1). With ``TrainConfig.teacher_weight > 0`` every stored
-transition carries its label for the state the decision was taken in, so the labels cover
-the learner's own states as in DAgger (Ross et al. 2011), not only a demonstrator's. The
-trained network still sees the grid and its speed only, and it alone drives.
+throttle of those two, so it brakes whenever either would) or none (label -1). With
+``TrainConfig.teacher_weight > 0`` every stored transition carries its label for the state the
+decision was taken in, so the labels cover the learner's own states as in DAgger (Ross et al.
+2011), not only a demonstrator's. The trained network still sees the grid and its speed only,
+and it alone drives.
 """
 
 from __future__ import annotations
