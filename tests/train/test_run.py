@@ -132,22 +132,32 @@ def test_the_stage3_recipe_starts_from_the_stage2_network():
     assert stage2.grid_config == stage1.grid_config
 
 
-def test_the_shipped_controller_is_the_batch128_stage3_recipe():
+def test_the_shipped_controller_is_the_teacher_recipe():
     """train/configs/town_stage3_batch128.json is the stage-3 recipe with batch 128 and nothing
-    else changed, and the shipped controller's description holds exactly its config."""
+    else changed; train/configs/town_stage3_teacher.json is that with the cautious teacher in
+    the town and the guide at the intersections at weight 3, and nothing else changed; the
+    shipped controller's description holds exactly its config, and the batch-128 snapshot's
+    exactly the batch-128 recipe's."""
     from pathlib import Path
 
     from train.controller import load_controller
 
     root = Path(__file__).resolve().parents[2]
-    recipe = load_config(root / "train" / "configs" / "town_stage3_batch128.json")
-    stage3 = load_config(root / "train" / "configs" / "town_stage3.json")
-    assert recipe == dataclasses.replace(stage3, batch_size=128)
-    shipped = load_controller(root / "train" / "data" / "controller.msgpack")
-    # Fields added since it was trained take their defaults (each off by default).
-    assert TrainConfig(**shipped.meta["config"]) == recipe
-    assert set(shipped.meta["config"]) <= set(recipe.to_dict())
-    assert shipped.network_name == recipe.network == "small"
+    configs = root / "train" / "configs"
+    batch128 = load_config(configs / "town_stage3_batch128.json")
+    stage3 = load_config(configs / "town_stage3.json")
+    assert batch128 == dataclasses.replace(stage3, batch_size=128)
+    recipe = load_config(configs / "town_stage3_teacher.json")
+    assert recipe == dataclasses.replace(batch128, teacher_weight=3.0, teacher_in_town="cautious",
+                                         teacher_at_intersections="guide")
+    data = root / "train" / "data"
+    for path, config in (("controller.msgpack", recipe),
+                         ("batch128_controller.msgpack", batch128)):
+        ctrl = load_controller(data / path)
+        # Fields added since it was trained take their defaults (each off by default).
+        assert TrainConfig(**ctrl.meta["config"]) == config, path
+        assert set(ctrl.meta["config"]) <= set(config.to_dict())
+        assert ctrl.network_name == config.network == "small"
 
 
 def test_the_town_recipe_starts_from_the_stage1_network():
