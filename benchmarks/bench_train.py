@@ -18,7 +18,7 @@ Not a test.
     keeps what the pedestrians write, the grid is rebuilt in the update), beside the grid
     mode, and the replay's bytes per transition of both (and the capacity that fits 2 GiB).
 ``--config RECIPE.json`` times a recipe (the shipped controller's:
-``train/configs/town_stage3_batch128.json``) from random weights: (a) and the plain loops with
+``train/configs/town_stage3_teacher.json``) from random weights: (a) and the plain loops with
 its grids in the replay, (e) with the compact replay it trains with.
 (f) Roofline: the FLOPs of one update (XLA's cost analysis of the compiled update), the
     update alone timed in a loop, and the rate of a 1024 x 1024 float32 matmul measured in
@@ -57,10 +57,12 @@ from train.config import TrainConfig, load_config  # noqa: E402
 from train.dqn import (  # noqa: E402
     Transition,
     _store,
+    in_its_world,
     linear_schedule,
     make_env,
     make_guide,
     make_train,
+    teacher_fields,
     window_fields,
 )
 from train.replay import PrioritizedReplay, item_bytes, max_capacity  # noqa: E402
@@ -133,12 +135,34 @@ def cpu_model() -> str:
 
 
 def _guide_of(cfg: TrainConfig, env):
-    """The jitted batched exploration guide the trainer consults at every step (None when
-    ``guide_prob`` is 0) on `env` (the plain loops' env: a mixed-world one for a town
-    recipe), so that the plain loops do the same work."""
-    if cfg.guide_prob == 0:
+    """The jitted batched creeping guide the trainer consults at every step, for exploration
+    and for the teacher's labels where they read it (None when neither does), on `env` (the
+    plain loops' env: a mixed-world one for a town recipe), so that the plain loops do the
+    same work."""
+    from train.teacher import needs_guide
+
+    if cfg.guide_prob == 0 and not (cfg.teacher_weight > 0 and needs_guide(
+            cfg.teacher_in_town, cfg.teacher_at_intersections)):
         return lambda states, params: None
     return jax.jit(jax.vmap(make_guide(cfg, env), in_axes=(0, None)))
+
+
+def _teacher_of(cfg: TrainConfig, env):
+    """The jitted batched teacher labels the trainer stores with every transition
+    (:func:`train.teacher.teacher_labels` of the states acted in, given the guide's actions
+    and whether each env's episode is a town traversal); None without a teacher."""
+    if cfg.teacher_weight == 0:
+        return lambda states, params, guide, town: None
+    from train.teacher import env_teacher, teacher_labels
+
+    v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
+    return jax.jit(lambda states, params, guide, town: teacher_labels(
+        town, v_rule(states, params), guide, cfg.teacher_in_town, cfg.teacher_at_intersections))
+
+
+def _exploring(cfg: TrainConfig, guide):
+    """The guide's actions as the trainer's exploration takes them: none without the guide."""
+    return guide if cfg.guide_prob > 0 else None
 
 
 def _plain_parts(cfg: TrainConfig):
@@ -148,11 +172,12 @@ def _plain_parts(cfg: TrainConfig):
     dtype = jnp.dtype(cfg.obs_dtype)
 
     @jax.jit
-    def make_transition(obs, action, reward, info, terminated, truncated, iteration):
+    def make_transition(obs, action, reward, info, terminated, truncated, iteration, teacher):
         return Transition(obs=_store(obs, dtype), action=action, reward=reward,
                           next_obs=_store(info["final_observation"], dtype),
                           terminated=terminated, collided=terminated & info["collision"],
-                          **window_fields(cfg, truncated, iteration))
+                          **window_fields(cfg, truncated, iteration),
+                          **teacher_fields(cfg, teacher))
 
     return (env, params, tr, state, make_transition,
             jax.jit(tr.replay.add, donate_argnums=0), jax.jit(tr.update, donate_argnums=(0, 1)))
@@ -162,7 +187,7 @@ def bench_plain_single(cfg: TrainConfig, n_steps: int) -> dict:
     """(b): one env, a Python loop over its steps, an update every num_envs steps."""
     env, params, tr, state, make_transition, add, update = _plain_parts(cfg)
     act = jax.jit(tr.act)
-    guide = _guide_of(cfg, env)
+    guide, teacher = _guide_of(cfg, env), _teacher_of(cfg, env)
     step = jax.jit(env.step)
     obs, env_state = jax.jit(env.reset)(jax.random.key(2), params)
     learner, replay = state.learner, state.replay
@@ -178,12 +203,15 @@ def bench_plain_single(cfg: TrainConfig, n_steps: int) -> dict:
         for t in range(t0_step, t0_step + n):
             key, k_act, k_step, k_upd = jax.random.split(key, 4)
             eps = linear_schedule(cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps, t)
-            action = act(learner.params, batch1(obs), k_act, eps,
-                         guide(batch1(env_state), params))[0]
+            state1 = batch1(env_state)
+            g = guide(state1, params)
+            action = act(learner.params, batch1(obs), k_act, eps, _exploring(cfg, g))[0]
             obs_next, env_state, reward, term, trunc, info = step(k_step, env_state, action,
                                                                   params)
-            replay = add(replay, batch1(make_transition(obs, action, reward, info, term,
-                                                        trunc, t)))
+            label = teacher(state1, params, g, batch1(info.get("town", jnp.zeros((), bool))))
+            replay = add(replay, batch1(make_transition(
+                obs, action, reward, info, term, trunc, t,
+                None if label is None else label[0])))
             obs = obs_next
             if (t + 1) % every == 0 and int(replay.size) >= cfg.learning_starts:
                 for k in jax.random.split(k_upd, per_call):
@@ -208,7 +236,7 @@ def bench_plain_vectorised(cfg: TrainConfig, iterations: int) -> dict:
     """(c): a Python loop over iterations, each one vmapped step of num_envs envs."""
     env, params, tr, state, make_transition, add, update = _plain_parts(cfg)
     act = jax.jit(tr.act)
-    guide = _guide_of(cfg, env)
+    guide, teacher = _guide_of(cfg, env), _teacher_of(cfg, env)
     v_step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
     learner, replay, obs, env_state = state.learner, state.replay, state.obs, state.env_state
     key = jax.random.key(1)
@@ -218,11 +246,15 @@ def bench_plain_vectorised(cfg: TrainConfig, iterations: int) -> dict:
             key, k_act, k_step, k_upd = jax.random.split(key, 4)
             eps = linear_schedule(cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps,
                                   it * cfg.num_envs)
-            action = act(learner.params, obs, k_act, eps, guide(env_state, params))
-            obs_next, env_state, reward, term, trunc, info = v_step(
+            g = guide(env_state, params)
+            action = act(learner.params, obs, k_act, eps, _exploring(cfg, g))
+            obs_next, next_state, reward, term, trunc, info = v_step(
                 jax.random.split(k_step, cfg.num_envs), env_state, action, params)
+            label = teacher(env_state, params, g,
+                            info.get("town", jnp.zeros(cfg.num_envs, bool)))
+            env_state = next_state
             replay = add(replay, make_transition(obs, action, reward, info, term, trunc,
-                                                 it))
+                                                 it, label))
             obs = obs_next
             if int(replay.size) >= cfg.learning_starts:
                 for k in jax.random.split(k_upd, cfg.updates_per_iteration):
