@@ -179,10 +179,10 @@ def test_every_world_runs_one_walker_model():
 
 # Per decision interval, a traversal of the engine fixture's grid and a run of it that the
 # shipped learned controller drives into a pedestrian within its first N_SECONDS (found with
-# train.diagnose.diagnose_town on runs 0-95 of every traversal of that grid, key(11): deciding
-# every frame, A Sat 17:00 run 69 at 93.3 s; every 3 frames, A Sat 13:00 run 28 at 14.3 s).
-# Run 0 of the same traversal is compared too.
-LEARNED_RUNS = {1: (("A", "Sat", "17:00"), (69, 0)), 3: (("A", "Sat", "13:00"), (28, 0))}
+# train.diagnose.diagnose_town on runs 0-191 of every traversal of that grid, key(11): deciding
+# every frame, A Sat 13:00 run 37 at 81.5 s, the only contact before 100 s; every 3 frames,
+# A Mon 17:00 run 105 at 74.4 s). Run 0 of the same traversal is compared too.
+LEARNED_RUNS = {1: (("A", "Sat", "13:00"), (37, 0)), 3: (("A", "Mon", "17:00"), (105, 0))}
 N_SECONDS = 100
 
 
