@@ -57,10 +57,11 @@ from train.config import TrainConfig, load_config  # noqa: E402
 from train.dqn import (  # noqa: E402
     Transition,
     _store,
-    in_its_world,
+    guide_needed,
     linear_schedule,
     make_env,
     make_guide,
+    make_labeller,
     make_train,
     teacher_fields,
     window_fields,
@@ -139,25 +140,18 @@ def _guide_of(cfg: TrainConfig, env):
     and for the teacher's labels where they read it (None when neither does), on `env` (the
     plain loops' env: a mixed-world one for a town recipe), so that the plain loops do the
     same work."""
-    from train.teacher import needs_guide
-
-    if cfg.guide_prob == 0 and not (cfg.teacher_weight > 0 and needs_guide(
-            cfg.teacher_in_town, cfg.teacher_at_intersections)):
+    if not guide_needed(cfg):
         return lambda states, params: None
     return jax.jit(jax.vmap(make_guide(cfg, env), in_axes=(0, None)))
 
 
 def _teacher_of(cfg: TrainConfig, env):
     """The jitted batched teacher labels the trainer stores with every transition
-    (:func:`train.teacher.teacher_labels` of the states acted in, given the guide's actions
-    and whether each env's episode is a town traversal); None without a teacher."""
-    if cfg.teacher_weight == 0:
+    (:func:`train.dqn.make_labeller`); None without a teacher."""
+    labeller = make_labeller(cfg, env)
+    if labeller is None:
         return lambda states, params, guide, town: None
-    from train.teacher import env_teacher, teacher_labels
-
-    v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
-    return jax.jit(lambda states, params, guide, town: teacher_labels(
-        town, v_rule(states, params), guide, cfg.teacher_in_town, cfg.teacher_at_intersections))
+    return jax.jit(labeller)
 
 
 def _exploring(cfg: TrainConfig, guide):

@@ -449,6 +449,33 @@ def make_guide(config: TrainConfig, env=None):
     return in_its_world(env, lambda st, p: env_guide(st, p, g_params))
 
 
+def guide_needed(config: TrainConfig) -> bool:
+    """Whether a training iteration computes the creeping guide's actions: for exploration
+    (``guide_prob > 0``) or for the teacher's labels where they read them."""
+    from train.teacher import needs_guide
+
+    return config.guide_prob > 0 or (config.teacher_weight > 0 and needs_guide(
+        config.teacher_in_town, config.teacher_at_intersections))
+
+
+def make_labeller(config: TrainConfig, env=None) -> Callable | None:
+    """``labels(env_states, env_params, guide, town) -> i32[B]``: the teacher's label of each
+    of a batch of states of `env` (:func:`train.teacher.teacher_labels`; `guide` i32[B], the
+    creeping guide's actions on them, or None where no teacher reads it; `town` bool[B], the
+    env's episode is a town traversal); None without a teacher (``teacher_weight`` 0)."""
+    if config.teacher_weight == 0:
+        return None
+    from train.teacher import env_teacher, teacher_labels
+
+    v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
+
+    def labels(env_states, env_params, guide, town):
+        return teacher_labels(town, v_rule(env_states, env_params), guide,
+                              config.teacher_in_town, config.teacher_at_intersections)
+
+    return labels
+
+
 def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     """The jitted-able trainer of `config` on `env` (default: ``crowdsim.make(config.scenario)``).
 
@@ -472,16 +499,9 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     use_guide = config.guide_prob > 0
-    use_teacher = config.teacher_weight > 0
-    # the guide's actions: for exploration, and for the teacher's labels where it reads them
-    needs_guide = use_guide
-    if use_teacher:
-        from train.teacher import env_teacher, teacher_labels
-        from train.teacher import needs_guide as teacher_needs_guide
-
-        v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
-        needs_guide = needs_guide or teacher_needs_guide(config.teacher_in_town,
-                                                         config.teacher_at_intersections)
+    labeller = make_labeller(config, env)
+    # the guide's actions: for exploration, and for the teacher's labels where they read them
+    needs_guide = guide_needed(config)
     if needs_guide:
         v_guide = jax.vmap(make_guide(config, env), in_axes=(0, None))
     # The collision multiplier's unit in reward units: the best return of any episode under
@@ -532,10 +552,9 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         )
         hit = terminated & info.get("collision", jnp.zeros_like(terminated))
         teacher = None
-        if use_teacher:  # info["town"]: the step's episode was a town traversal
-            teacher = teacher_labels(info.get("town", jnp.zeros(n_envs, bool)),
-                                     v_rule(state.env_state, env_params), guide,
-                                     config.teacher_in_town, config.teacher_at_intersections)
+        if labeller is not None:  # info["town"]: the step's episode was a town traversal
+            teacher = labeller(state.env_state, env_params, guide,
+                               info.get("town", jnp.zeros(n_envs, bool)))
         trans = Transition(obs=_store(state.obs, store_dtype), action=action,
                            reward=reward.astype(jnp.float32),
                            next_obs=_store(info["final_observation"], store_dtype),
