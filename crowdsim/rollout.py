@@ -535,15 +535,35 @@ def rebuild_driver(structure, leaves) -> Driver:
 
 
 @functools.lru_cache(maxsize=32)
-def _compiled_advance(structure, config):
+def _compiled_advance(structure, config, mesh=None):
     """jit: advance a batch of lanes until at most `keep_running` (i32[]) are still live, with
-    the driver of :func:`driver_parts`' `structure` and the leaves given to each call."""
-    return jax.jit(
-        lambda lanes, world, leaves, keep_running: _advance(
-            lanes, world, driver=rebuild_driver(structure, leaves), config=config,
-            keep_running=keep_running,
-        )
-    )
+    the driver of :func:`driver_parts`' `structure` and the leaves given to each call.
+
+    With a `mesh` (the run axis over several devices) each device advances its own share of
+    the lanes in its own loops, until at most ``keep_running // devices`` of them are live:
+    no device waits for another inside the program. (Partitioned as one program, every
+    iteration of a loop whose trip count the lanes decide, the seconds and a decision's pages
+    of pedestrians, would end in a reduction across the devices, and each device would run
+    as many iterations as the slowest.) A lane's run does not depend on how many iterations
+    its batch makes: a lane that is not live is left as it is.
+    """
+
+    def advance(lanes, world, leaves, keep_running):
+        return _advance(lanes, world, driver=rebuild_driver(structure, leaves), config=config,
+                        keep_running=keep_running)
+
+    if mesh is None:
+        return jax.jit(advance)
+    from jax.sharding import PartitionSpec
+
+    n_devices = mesh.size
+
+    def per_device(lanes, world, leaves, keep_running):
+        return advance(lanes, world, leaves, keep_running // n_devices)
+
+    runs, shared = PartitionSpec("runs"), PartitionSpec()
+    return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=(runs, shared, shared, shared),
+                                 out_specs=runs, check_vma=False))
 
 
 def _retired_lanes(n_lanes: int, n_seconds: int, n_slots: int, world: World) -> _Lane:
@@ -750,7 +770,7 @@ def simulate_traversals(
     refill_at = max(quantum, size // 16)
     keep_running = max(SLOT_QUANTUM, size // 16)
     structure, driver_leaves = driver_parts(driver)
-    compiled = _compiled_advance(structure, config)
+    compiled = _compiled_advance(structure, config, None if shard is None else shard.mesh)
 
     def advance(lanes, world, keep_running):
         return compiled(lanes, world, driver_leaves, keep_running)

@@ -72,7 +72,9 @@ def test_two_controllers_drive_with_their_own_weights_through_one_compiled_engin
     shipped, stage1 = make_dqn_driver(), make_dqn_driver(DATA_DIR / "stage1_controller.msgpack")
     rollout._compiled_advance.cache_clear()
     alone = _simulate(town, stage1)
-    compiled = rollout._compiled_advance(rollout.driver_parts(shipped)[0], crowdsim.SimConfig())
+    shard = rollout._run_sharding()  # the engine's mesh, as simulate_traversals finds it
+    compiled = rollout._compiled_advance(rollout.driver_parts(shipped)[0], crowdsim.SimConfig(),
+                                         None if shard is None else shard.mesh)
     first = _simulate(town, shipped)
     programs = compiled._cache_size()
     assert programs >= 1
