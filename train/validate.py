@@ -20,6 +20,13 @@ Command line::
 
 Each CONTROLLER is a ``controller.msgpack``-style file (its ``.json`` beside it) or a folder
 holding ``controller.msgpack``; ``--out`` writes every controller's figures as JSON.
+
+With ``--incumbent CONTROLLER`` (the controller in use, validated on the same seed) it also
+chooses, by a rule fixed before the figures are seen (:func:`choose`): among the candidates
+that collide in fewer town runs and 3-way episodes than the incumbent, the best score, where
+score = 3-way success - 3 x (1 - 3-way collision-free) - 3 x the share of town runs with a
+collision (``train.select``'s score with its town runs); no candidate when none collides
+less. A higher score bought with more collisions is never a choice.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from pathlib import Path
 
 CONFIRMATION_SEED = 20_261_223
 EXPERIMENT_SEED = 0  # python -m eval's default seed: its runs are not for choosing
+COLLISION_WEIGHT = 3.0  # of the score: train.select's default
 
 
 def check_seed(seed) -> int:
@@ -88,6 +96,42 @@ def validate(paths, seed: int = CONFIRMATION_SEED, town_runs: int = 10,
     return rows
 
 
+def collided(row: dict) -> int:
+    """Town runs and 3-way episodes of a :func:`validate` row that had a collision."""
+    three = row["three_way"]
+    return row["town_collision_runs"] + round(three["episodes"] * (1.0 - three["collision_free"]))
+
+
+def score(row: dict, collision_weight: float = COLLISION_WEIGHT) -> float:
+    """3-way success - w (1 - 3-way collision-free) - w x the share of town runs with a
+    collision, of a :func:`validate` row (fractions): higher is better."""
+    three = row["three_way"]
+    return (three["success"] - collision_weight * (1.0 - three["collision_free"])
+            - collision_weight * (1.0 - row["town_collision_free"]))
+
+
+def choose(rows: list[dict], incumbent: dict | None = None,
+           collision_weight: float = COLLISION_WEIGHT) -> dict | None:
+    """The candidate row to ship: the best :func:`score` among the `rows` that collide in
+    fewer town runs and 3-way episodes (:func:`collided`) than the `incumbent` row (among all
+    of them without one); None when none collides less. Ties go to the earlier row."""
+    eligible = [r for r in rows if incumbent is None or collided(r) < collided(incumbent)]
+    if not eligible:
+        return None
+    return max(eligible, key=lambda r: score(r, collision_weight))
+
+
+def choice_line(choice: dict | None, incumbent: dict) -> str:
+    """The printed verdict of :func:`choose` against `incumbent`."""
+    if choice is None:
+        return (f"choice: none; no candidate collides in fewer than the incumbent's "
+                f"{collided(incumbent)} town runs and 3-way episodes (score "
+                f"{score(incumbent):.3f}): keep {incumbent['controller']}")
+    return (f"choice: {choice['controller']} (score {score(choice):.3f}, {collided(choice)} "
+            f"town runs and 3-way episodes with a collision, against the incumbent's "
+            f"{collided(incumbent)} and score {score(incumbent):.3f})")
+
+
 def line(row: dict) -> str:
     """One printed line of a :func:`validate` row."""
     w = row["three_way"]
@@ -111,6 +155,9 @@ def main(argv=None) -> int:
                     help="runs of each of the 147 town traversals (default 10: 1,470 runs)")
     ap.add_argument("--episodes", type=int, default=1000, help="3-way episodes")
     ap.add_argument("--out", help="also write the figures to this JSON file")
+    ap.add_argument("--incumbent", metavar="CONTROLLER",
+                    help="the controller in use: validate it too and choose among the others "
+                         "by the rule above")
     args = ap.parse_args(argv)
     from crowdsim.atomic import exit_on_sigterm, write_text
     from crowdsim.paths import output_file
@@ -119,16 +166,26 @@ def main(argv=None) -> int:
     exit_on_sigterm()
     try:
         out = None if args.out is None else output_file("--out", args.out)
-        check_inputs(args.controllers, args.seed, args.town_runs, args.episodes)
+        paths = args.controllers + ([] if args.incumbent is None else [args.incumbent])
+        check_inputs(paths, args.seed, args.town_runs, args.episodes)
+        if args.incumbent is not None and args.incumbent in args.controllers:
+            raise ValueError(f"--incumbent: {args.incumbent!r} is also a candidate")
         use_all_cpu_cores()  # before JAX starts its backend: the town runs split over the cores
-        rows = validate(args.controllers, args.seed, args.town_runs, args.episodes)
+        rows = validate(paths, args.seed, args.town_runs, args.episodes)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for row in rows:
         print(line(row))
+    result: object = rows
+    if args.incumbent is not None:
+        candidates, incumbent = rows[:-1], rows[-1]
+        choice = choose(candidates, incumbent)
+        print(choice_line(choice, incumbent))
+        result = {"candidates": candidates, "incumbent": incumbent,
+                  "choice": None if choice is None else choice["controller"]}
     if out is not None:
-        write_text(Path(out), json.dumps(rows, indent=2) + "\n")
+        write_text(Path(out), json.dumps(result, indent=2) + "\n")
     return 0
 
 

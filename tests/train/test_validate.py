@@ -63,3 +63,71 @@ def test_the_shipped_controller_on_one_run_per_traversal(tmp_path, capsys, keep_
         assert three[f"{rate}_low"] <= three[rate] <= three[f"{rate}_high"]
     assert printed[0] == val.line(row)
     assert f"town {row['town_collision_runs']} of 147 runs" in printed[0]
+
+
+def _row(name, town_hit, three_cf, success, town_runs=1470, episodes=1000):
+    """A validate() row with the fields the choice reads."""
+    return {"controller": name, "town_runs": town_runs, "town_collision_runs": town_hit,
+            "town_collision_free": (town_runs - town_hit) / town_runs,
+            "three_way": {"episodes": episodes, "collision_free": three_cf, "success": success}}
+
+
+# The confirmation of docs/experiments.md on seed 20261223 (3-way CF and success as printed)
+FAST = _row("seed 1 at 40,000", 24, 0.975, 0.864)
+SAFE = _row("seed 2 at 200,000", 8, 0.981, 0.746)
+OLD = _row("batch-128", 23, 0.992, 0.699)
+
+
+def test_the_score_and_the_collided_count_by_hand():
+    # 0.746 - 3 x 0.019 - 3 x 8 / 1470 = 0.746 - 0.057 - 0.016327
+    assert val.score(SAFE) == pytest.approx(0.672673, abs=1e-6)
+    assert val.collided(SAFE) == 8 + 19 and val.collided(FAST) == 24 + 25
+    assert val.collided(OLD) == 23 + 8
+
+
+def test_a_higher_score_bought_with_collisions_is_not_the_choice():
+    assert val.score(FAST) > val.score(SAFE) > val.score(OLD)
+    assert val.choose([FAST, SAFE], OLD) is SAFE
+    assert val.choose([FAST, SAFE]) is FAST  # without an incumbent: the best score
+    assert val.choose([FAST], OLD) is None  # collides more than the incumbent
+    assert val.choose([_row("as many", 23, 0.992, 0.9)], OLD) is None  # not fewer
+    tie = _row("same", 8, 0.981, 0.746)
+    assert val.choose([SAFE, tie], OLD) is SAFE
+
+
+def test_the_command_line_chooses_against_the_incumbent(tmp_path, capsys, monkeypatch,
+                                                          keep_xla_flags):
+    """--incumbent: its row is validated last, the choice printed and written (the figures
+    come from a stand-in for validate(); the rule is what is tested)."""
+    rows = {"a.msgpack": FAST, "b.msgpack": SAFE, "inc.msgpack": OLD}
+    seen = {}
+
+    def fake_validate(paths, seed, town_runs, episodes):
+        seen["paths"] = list(paths)
+        return [{**rows[p], "controller": p, "seed": seed, "town_collisions": 0,
+                 "town_timeouts": 0, "town_mean_duration_s": 170.0,
+                 "town_collision_free_low": 0.0, "town_collision_free_high": 100.0,
+                 "three_way": {**rows[p]["three_way"], "collision_free_low": 0.0,
+                               "collision_free_high": 1.0, "success_low": 0.0,
+                               "success_high": 1.0, "timeout": 0.0}} for p in paths]
+
+    monkeypatch.setattr(val, "check_inputs", lambda *a: None)
+    monkeypatch.setattr(val, "validate", fake_validate)
+    out = tmp_path / "choice.json"
+    assert val.main(["a.msgpack", "b.msgpack", "--incumbent", "inc.msgpack",
+                     "--out", str(out)]) == 0
+    assert seen["paths"] == ["a.msgpack", "b.msgpack", "inc.msgpack"]
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert len(printed) == 4 and printed[-1].startswith("choice: b.msgpack (score 0.673")
+    written = json.loads(out.read_text())
+    assert written["choice"] == "b.msgpack"
+    assert [r["controller"] for r in written["candidates"]] == ["a.msgpack", "b.msgpack"]
+    assert val.main(["a.msgpack", "--incumbent", "inc.msgpack"]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("choice: none")
+
+
+def test_the_incumbent_as_a_candidate_is_one_error_naming_it(capsys, monkeypatch,
+                                                               keep_xla_flags):
+    monkeypatch.setattr(val, "check_inputs", lambda *a: None)
+    assert val.main(["a.msgpack", "--incumbent", "a.msgpack"]) == 2
+    assert "--incumbent" in capsys.readouterr().err
