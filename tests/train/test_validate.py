@@ -131,3 +131,19 @@ def test_the_incumbent_as_a_candidate_is_one_error_naming_it(capsys, monkeypatch
     monkeypatch.setattr(val, "check_inputs", lambda *a: None)
     assert val.main(["a.msgpack", "--incumbent", "a.msgpack"]) == 2
     assert "--incumbent" in capsys.readouterr().err
+
+
+def test_the_rule_on_the_shipped_confirmation_picks_the_shipped_snapshot():
+    """train/data/confirmation.json, seed 20261224: the candidates and the old controller as
+    validated; the rule picks the snapshot that was copied to controller.msgpack."""
+    from train.controller import DATA_DIR
+
+    rows = json.loads((DATA_DIR / "confirmation.json").read_text())
+    day = [r for r in rows if r["seed"] == 20261224]
+    incumbent = next(r for r in day if r["controller"].endswith("batch128_controller.msgpack"))
+    candidates = [r for r in day if r is not incumbent]
+    choice = val.choose(candidates, incumbent)
+    assert choice["controller"] == "RUN3/snapshots/iter00025000_seed2.msgpack"
+    assert max(candidates, key=val.score) is not choice  # the higher score collides more
+    shipped = json.loads((DATA_DIR / "controller.json").read_text())["command"]
+    assert "cautious_town_guide_w3" in shipped  # the run those snapshots came from
