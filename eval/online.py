@@ -221,7 +221,7 @@ def _draw(key, lay: _Layout, day, time, plant, world, max_peds):
 
 
 def make_online_sim(town: Town, demand, dp: DecisionPoint, *, capacity=None, online=None,
-                    sim=None, driver=None, loss=None):
+                    sim=None, driver=None, loss=None, mesh=None):
     """A jitted batch function for traversals planned on path dp.candidates[0].
 
     f(keys[R], day i32[R], time i32[R], night i32[R], weekday i32[R], weather i32[R],
@@ -232,6 +232,9 @@ def make_online_sim(town: Town, demand, dp: DecisionPoint, *, capacity=None, onl
     `capacity` i32[L]: pedestrian slots per landmark (>= its maximum; room for planted crowds:
     a planted count above it is cut to it). plant i32[R, L]: pedestrians planted per landmark,
     -1 to draw from the demand.
+    `mesh` (a ``jax.sharding.Mesh`` with one axis "runs"): the runs split over its devices,
+    each device driving its own share in its own loops (R a multiple of the devices), as
+    ``crowdsim.simulate_traversals`` does; the same results as on one device.
     """
     from crowdsim.driver import make_rule_based_driver
     from eval.loss import LifeLoss
@@ -300,4 +303,11 @@ def make_online_sim(town: Town, demand, dp: DecisionPoint, *, capacity=None, onl
             res["online_" + name] = stacked[chosen]
         return res
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
+    batched = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None))
+    if mesh is None:
+        return jax.jit(batched)
+    from jax.sharding import PartitionSpec
+
+    runs, shared = PartitionSpec("runs"), PartitionSpec()
+    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=(runs,) * 7 + (shared,),
+                                 out_specs=runs, check_vma=False))

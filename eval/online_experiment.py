@@ -178,10 +178,12 @@ def run_online_experiment(cfg: OnlineExperimentConfig, progress=None) -> dict:
     done = 0
     devices = jax.local_devices()
     place = lambda x: x  # noqa: E731
+    mesh = None
     if len(devices) > 1:  # split each chunk's runs over the host devices (same results)
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-        shard = NamedSharding(Mesh(np.array(devices), ("runs",)), PartitionSpec("runs"))
+        mesh = Mesh(np.array(devices), ("runs",))
+        shard = NamedSharding(mesh, PartitionSpec("runs"))
         place = lambda x: jax.device_put(x, shard)  # noqa: E731
     size = len(devices) * -(-cfg.chunk_size // len(devices))
     fns = {}  # plan path -> (decision point, compiled batch function), shared by the scenarios
@@ -193,7 +195,8 @@ def run_online_experiment(cfg: OnlineExperimentConfig, progress=None) -> dict:
             if p not in fns:
                 dp = decision_point(town, town.path_names[p], cfg.online)
                 fns[p] = dp, make_online_sim(town, demand, dp, capacity=capacity,
-                                             online=cfg.online, loss=loss, driver=driver)
+                                             online=cfg.online, loss=loss, driver=driver,
+                                             mesh=mesh)
             dp, fn = fns[p]
             idx = todo[s][path_of[todo[s]] == p]
             for lo in range(0, len(idx), size):

@@ -201,3 +201,46 @@ def test_crowd_draw_does_not_depend_on_room_for_plants():
     assert len(big.group) == len(small.group) + 52 and not np.asarray(b.active)[~keep].any()
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y)[keep])
+
+
+def test_split_over_four_host_devices_equals_one_device(mini, tmp_path):
+    """make_online_sim(mesh=...) over 4 host CPU devices, each driving its own run in its own
+    loops: every output of the mini town's four runs equals the one-device program's."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    expected = mini[3]
+    script = textwrap.dedent(f"""
+        import jax, numpy as np
+        from jax.sharding import Mesh
+        from bn import accident as acc
+        from crowdsim.rollout import SimConfig
+        from crowdsim.town import parse_town
+        from eval.loss import LifeLoss
+        from eval.online import OnlineConfig, decision_point, make_online_sim
+        from tests.eval.test_online import MINI, PLANTS, ZERO
+        assert jax.device_count() == 4
+        town = parse_town(MINI)
+        online = OnlineConfig(forward_runs=2, sensing_radius_m=60.0, decide_before_m=15.0)
+        sim = SimConfig(fps=5, horizon_factor=1.5)
+        dp = decision_point(town, "B", online, sim)
+        mesh = Mesh(np.array(jax.devices()), ("runs",))
+        fn = make_online_sim(town, ZERO, dp, online=online, sim=sim, loss=LifeLoss(),
+                             mesh=mesh)
+        table = acc.accident_table(acc.load_accident_network(), dtype=np.float32)
+        n = len(PLANTS)
+        keys = jax.vmap(lambda r: jax.random.fold_in(jax.random.key(0), r))(np.arange(n))
+        z = np.zeros(n, np.int32)
+        plant = np.array(list(PLANTS.values()), np.int32)
+        out = fn(keys, z + 1, z + 3, z, z, z, plant, table)
+        np.savez({str(tmp_path / "split.npz")!r}, **{{k: np.asarray(v) for k, v in out.items()}})
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    subprocess.run([sys.executable, "-c", script], check=True, env=env, timeout=600)
+    split = np.load(tmp_path / "split.npz")
+    assert set(split.files) == set(expected)
+    for name, value in expected.items():
+        assert np.array_equal(split[name], value), name
