@@ -383,8 +383,9 @@ def diagnose_town(key, town, grid, n_runs: int, driver, obs_config: ObsConfig, *
             "decision_s": geo.decision_s, "records": records, "stalls": stalls}
 
 
-def stall_table(stalls: list[dict]) -> str:
-    """The time-outs' :func:`stall_profile` summed: one line of seconds and shares."""
+def stall_table(stalls: list[dict], unit: str = "runs") -> str:
+    """The time-outs' :func:`stall_profile` summed: one line of seconds and shares (`unit`:
+    what a time-out is, "runs" or "episodes")."""
     if not stalls:
         return "time-outs: none"
     total = sum(x["seconds"] for x in stalls)
@@ -393,7 +394,7 @@ def stall_table(stalls: list[dict]) -> str:
     longest = np.median([x["longest_stop_s"] for x in stalls])
     shares = ", ".join(f"{k} {100 * v / stopped:.0f}%" for k, v in nearest.items()
                        if stopped > 0)
-    return (f"time-outs: {len(stalls)} runs, the car stood still {stopped:.0f} s of their "
+    return (f"time-outs: {len(stalls)} {unit}, the car stood still {stopped:.0f} s of their "
             f"{total:.0f} s ({100 * stopped / total:.0f}%), longest stop per run median "
             f"{longest:.1f} s; the nearest walker ahead within {STALL_NEAR_M:g} m while it "
             f"stood: {shares or '-'}")
@@ -427,7 +428,8 @@ def _episode_program(env, driver, n_decisions: int):
                           "ped_active": peds.active, "touching": new.touching & ~done,
                           "on_road": ped_lib.on_carriageway(
                               peds.pos, ped_lib.carriageways(peds, params.scene)),
-                          "valid": ~done}
+                          "wait_s": peds.wait_s, "waiting": peds.waiting, "leg": peds.leg,
+                          "arrived": new.car.arrived, "valid": ~done}
                 collision = collision | (info["collision"] & ~done)
                 contacts = contacts + jnp.where(done, 0, info["contacts"])
                 done = done | terminated | info["truncated"]
@@ -447,15 +449,19 @@ def _episode_program(env, driver, n_decisions: int):
 def diagnose_intersection(key, scenario: str, n_episodes: int, driver, obs_config: ObsConfig,
                           *, chunk_size: int = 32,
                           progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Classify every collision of `n_episodes` episodes of `scenario` driven by `driver`.
+    """Classify every collision of `n_episodes` episodes of `scenario` driven by `driver`, and
+    profile what the car stood still for in those that time out.
 
     Episode i starts from ``fold_in(key, i)`` (:func:`crowdsim.evaluate.evaluate`'s episodes).
     Returns {"episodes", "collisions": episodes that ended in a collision, "contacts": walkers
     that started touching the car (the env's ``info["contacts"]``), "records": one dict per
     contact ("world": "intersection", "scenario", "episode", and :func:`classify_contacts`'s
-    fields)}. `progress(scenario, done, total)` after each chunk of episodes.
+    fields), "time_outs": episodes that reached the step limit without a collision or
+    arriving, "stalls": one :func:`stall_profile` per time-out ("episode" added)}.
+    `progress(scenario, done, total)` after each chunk of episodes.
     """
     import crowdsim
+    from crowdsim.render import walker_states
 
     env, params = crowdsim.make(scenario)
     hold = frames_per_decision(driver)
@@ -466,7 +472,7 @@ def diagnose_intersection(key, scenario: str, n_episodes: int, driver, obs_confi
     ep_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(np.arange(n_episodes,
                                                                           dtype=np.uint32))
     n_collisions = n_contacts = 0
-    records = []
+    records, stalls = [], []
     for lo in range(0, n_episodes, chunk_size):
         idx = np.arange(lo, min(lo + chunk_size, n_episodes))
         pick = np.concatenate([idx, np.full(chunk_size - len(idx), idx[0])])
@@ -482,10 +488,24 @@ def diagnose_intersection(key, scenario: str, n_episodes: int, driver, obs_confi
                                       ep["touching"][:n], ep["on_road"][:n], geo)
             records += [{"world": "intersection", "scenario": scenario,
                          "episode": int(idx[b]), **c} for c in found]
+        valid = np.asarray(frames["valid"])[: len(idx)]
+        lengths = valid.sum(axis=1)
+        arrived = np.asarray(frames["arrived"])[np.arange(len(idx)), np.maximum(lengths - 1, 0)]
+        timed_out = ~collision & ~arrived & (lengths >= int(params.max_steps_in_episode))
+        for b in np.flatnonzero(timed_out):
+            ep = jax.device_get(jax.tree.map(lambda x, b=b: x[b], frames))
+            n = int(lengths[b])
+            state = walker_states(ep["on_road"][:n], ep["wait_s"][:n], ep["waiting"][:n],
+                                  ep["leg"][:n], fps=sim.fps, timeout_s=sim.walkers.timeout_s)
+            stalls.append({"episode": int(idx[b]),
+                           **stall_profile(ep["car_xy"][:n], ep["car_yaw"][:n],
+                                           ep["car_speed"][:n], ep["ped_xy"][:n],
+                                           ep["ped_active"][:n], state, sim.fps)})
         if progress is not None:
             progress(scenario, int(idx[-1]) + 1, n_episodes)
     return {"episodes": int(n_episodes), "collisions": n_collisions, "contacts": n_contacts,
-            "decision_s": geo.decision_s, "records": records}
+            "time_outs": len(stalls), "decision_s": geo.decision_s, "records": records,
+            "stalls": stalls}
 
 
 # ---------------------------------------------------------------------------------- summary
@@ -655,7 +675,9 @@ def main(argv=None) -> int:
           f"{VehicleParams().brake_max:g} m/s^2 + {decision_s:.3f} s (its decision interval, "
           f"{hold} frame(s))")
     print(table(groups, notes))
-    print(stall_table(town_res["stalls"]))
+    print(f"town {stall_table(town_res['stalls'])}")
+    for s, r in inter.items():
+        print(f"{s} {stall_table(r['stalls'], unit='episodes')}")
     summary = {name: summarize(recs) for name, recs in groups.items()}
     doc = {
         "driver": args.driver, "checkpoint": args.checkpoint, "seed": args.seed,
@@ -667,8 +689,9 @@ def main(argv=None) -> int:
         "grid": asdict(obs_config), "classes": CLASS_NAMES,
         "town": {k: v for k, v in town_res.items() if k not in ("records", "stalls")},
         "time_outs": town_res["stalls"],
-        "intersections": {s: {k: v for k, v in r.items() if k != "records"}
+        "intersections": {s: {k: v for k, v in r.items() if k not in ("records", "stalls")}
                           for s, r in inter.items()},
+        "intersection_time_outs": {s: r["stalls"] for s, r in inter.items()},
         "summary": summary,
         "collisions": town_res["records"] + [c for r in inter.values() for c in r["records"]],
     }

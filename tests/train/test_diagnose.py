@@ -123,6 +123,15 @@ def test_the_command_classifies_every_collision_of_the_sample(tmp_path, capsys):
     res = evaluate(env, params, rule_based_policy(), jax.random.key(seed), 8, chunk_size=8)
     episodes = sorted({r["episode"] for r in recs if r.get("scenario") == "intersection-3way"})
     assert episodes == np.flatnonzero(res.collision).tolist() and episodes
+    # the time-outs profiled are the env evaluation's time-outs, each a whole episode long
+    stalls = doc["intersection_time_outs"]["intersection-3way"]
+    assert [x["episode"] for x in stalls] == np.flatnonzero(res.timeout).tolist() and stalls
+    assert doc["intersections"]["intersection-3way"]["time_outs"] == len(stalls)
+    for stall in stalls:
+        assert stall["seconds"] == pytest.approx(int(params.max_steps_in_episode) / FPS)
+        assert 0 <= stall["stopped_s"] <= stall["seconds"]
+        assert sum(stall["nearest"].values()) == pytest.approx(stall["stopped_s"])
+    assert "intersection-3way time-outs:" in out
     for r in recs:
         assert r["class"] in ("a", "b", "c") and r["at"] in ("front", "side")
         assert isinstance(r["on_carriageway"], bool) and r["car_speed_mps"] >= 0
