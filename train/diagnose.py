@@ -260,10 +260,11 @@ class CautiousDriver(GuideDriver):
 
 
 def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None,
-                guide_fast: float | None = None):
+                guide_fast: float | None = None, guide_yield_kerb: bool = False):
     """(driver, grid ObsConfig) for `name` in :data:`DRIVERS`: the driver, and the grid of the
     controller (at `checkpoint`, default the shipped one) that "in the grid" refers to.
-    `guide_fast` m/s: the guide's cruise speed (default :class:`train.guide.GuideParams`'s)."""
+    `guide_fast` m/s: the guide's cruise speed (default :class:`train.guide.GuideParams`'s);
+    `guide_yield_kerb`: the guide's ``yield_kerb`` (no braking for kerb-waiting walkers)."""
     from train.config import TrainConfig
     from train.controller import load_controller
     from train.driver import make_dqn_driver, resolve_checkpoint
@@ -285,6 +286,7 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
     g = GuideParams(gap_m=cfg.guide_gap_m, predict_s=cfg.guide_predict_s)
     if guide_fast is not None:
         g = g.replace(fast=float(guide_fast))
+    g = g.replace(yield_kerb=bool(guide_yield_kerb))
     kind = CautiousDriver if name == "cautious" else GuideDriver
     return kind(vehicle, g, frames_per_decision=ctrl.action_repeat), ctrl.grid_config
 
@@ -585,6 +587,8 @@ def _parser() -> argparse.ArgumentParser:
 
     ap.add_argument("--guide-fast", type=float, default=None,
                     help=f"the guide's cruise speed, m/s (default {GuideParams().fast:g})")
+    ap.add_argument("--guide-yields-at-kerb", action="store_true",
+                    help="the guide does not brake for walkers waiting at the kerb")
     ap.add_argument("--out", default=None,
                     help=f"output folder (default {DEFAULT_OUT}/DRIVER)")
     return ap
@@ -603,6 +607,8 @@ def _check(args):
         raise UsageError(f"--runs: must be a positive integer (got {args.runs})")
     if args.episodes < 0:
         raise UsageError(f"--episodes: must be 0 or more (got {args.episodes})")
+    if args.guide_yields_at_kerb and args.driver not in ("guide", "cautious"):
+        raise UsageError("--guide-yields-at-kerb: only for --driver guide or cautious")
     if args.guide_fast is not None and args.driver != "guide":
         raise UsageError(f"--guide-fast: only for --driver guide (got --driver {args.driver})")
     if args.guide_fast is not None and not (math.isfinite(args.guide_fast)
@@ -638,7 +644,8 @@ def main(argv=None) -> int:
     try:
         town, grid, out = _check(args)
         driver, obs_config = make_driver(args.driver, args.checkpoint,
-                                         guide_fast=args.guide_fast)
+                                         guide_fast=args.guide_fast,
+                                         guide_yield_kerb=args.guide_yields_at_kerb)
     except (UsageError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -681,7 +688,7 @@ def main(argv=None) -> int:
     summary = {name: summarize(recs) for name, recs in groups.items()}
     doc = {
         "driver": args.driver, "checkpoint": args.checkpoint, "seed": args.seed,
-        "guide_fast": args.guide_fast,
+        "guide_fast": args.guide_fast, "guide_yields_at_kerb": args.guide_yields_at_kerb,
         "runs": args.runs, "paths": [grid.path_names[i] for i in np.unique(grid.path_idx)],
         "days": [DAYS[i] for i in np.unique(grid.day_idx)],
         "times": [TIMES[i] for i in np.unique(grid.time_idx)],

@@ -11,7 +11,9 @@ its speed only). Exploration, and so the guide, fades with epsilon to ``eps_end`
 The guide reads the true state, so it is no baseline for the grid-only controller. It drives
 at ``fast`` m/s (capped by the route's advisory speed) while nobody ahead is within ``near_m``
 of the car, creeps at ``creep`` m/s otherwise, and brakes fully when a pedestrian, now or
-``predict_s`` later, is in the corridor ahead closer than the stopping distance plus ``gap_m``.
+``predict_s`` later, is in the corridor ahead closer than the stopping distance plus ``gap_m``
+(with ``yield_kerb``, not for a walker waiting at the kerb: the walker model holds it there
+while the car is within its check distance, so braking for it only makes both wait).
 The corridor follows the route (it bends with the turn), car half width + ``margin_m`` either
 side, and just in front of the bumper (``close_m``) also runs straight along the car's heading
 (coming out of the turn the car points outside the route, so the route corridor alone misses
@@ -40,6 +42,9 @@ class GuideParams:
     gap_m: float = 1.0
     lookahead_m: float = 12.0
     close_m: float = 1.0  # straight corridor this far ahead of the bumper, as well
+    # True: no braking for a walker waiting at the kerb (``wait_s > 0``, off the carriageway),
+    # which the walker model holds there while the car is within its check distance
+    yield_kerb: bool = struct.field(pytree_node=False, default=False)
 
 
 def _along_route(points, route, seg, n_ahead: int):
@@ -90,13 +95,15 @@ def guide_action(car, peds, route, vehicle, g: GuideParams | None = None):
     half_w = 0.5 * vehicle.width_m + g.margin_m
     front = 0.5 * vehicle.length_m + ped_lib.RADIUS_M
     ahead_m = arc_now - car.progress_m  # along the path from the car's centre
-    ahead = peds.active & (ahead_m > -0.5) & (ahead_m < g.lookahead_m)
+    # who can make it brake: with yield_kerb, not a walker that waits at the kerb for the car
+    braking = peds.active & ~((peds.wait_s > 0.0) & ~peds.on_road) if g.yield_kerb else peds.active
+    ahead = braking & (ahead_m > -0.5) & (ahead_m < g.lookahead_m)
     in_way = ahead & ((lat_now < half_w) | (lat_later < half_w))
     gap = jnp.min(jnp.where(in_way, ahead_m - front, jnp.inf), initial=jnp.inf)
     # Close in front of the bumper the car's own heading matters too: coming out of the turn
     # it points outside the route, and its front corner sweeps there.
     now, later = to_local(peds.pos, car.pos, car.yaw), to_local(later_pos, car.pos, car.yaw)
-    close = peds.active & (now[:, 0] > -0.5) & (now[:, 0] < front + g.close_m)
+    close = braking & (now[:, 0] > -0.5) & (now[:, 0] < front + g.close_m)
     in_front = close & ((jnp.abs(now[:, 1]) < half_w) | (jnp.abs(later[:, 1]) < half_w))
     gap = jnp.minimum(gap, jnp.min(jnp.where(in_front, now[:, 0] - front, jnp.inf),
                                    initial=jnp.inf))

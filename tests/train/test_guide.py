@@ -76,3 +76,26 @@ def test_guide_runs_batched_in_the_trainer_config():
     _, st = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 5), params)
     a = np.asarray(jax.jit(jax.vmap(env_guide, (0, None)))(st, params))
     assert a.shape == (5,) and ((a >= 0) & (a < 4)).all()
+
+
+@jax.jit
+def _waiting_at_kerb(st, wait_s, on_road):
+    """`st` with walker 0 waiting at the kerb for `wait_s` s (off the carriageway unless
+    `on_road`)."""
+    peds = st.peds.replace(wait_s=st.peds.wait_s.at[0].set(wait_s),
+                           waiting=st.peds.waiting.at[0].set(wait_s > 0),
+                           on_road=st.peds.on_road.at[0].set(on_road))
+    return st.replace(peds=peds)
+
+
+def test_with_yield_kerb_a_walker_waiting_at_the_kerb_does_not_make_it_brake():
+    """4 m ahead in the corridor at 3 m/s: the default guide brakes for anyone; with yield_kerb
+    it creeps past a walker that waits at the kerb (wait_s > 0, off the carriageway), and still
+    brakes for one that has not started waiting or stands on the carriageway."""
+    st, params = _state_with_ped((4.0, 0.0), 3.0)
+    g, yields = GuideParams(), GuideParams(yield_kerb=True)
+    kerb = _waiting_at_kerb(st, np.float32(1.0), False)
+    assert int(guide_jit(kerb, params, g)) == 0
+    assert int(guide_jit(kerb, params, yields)) == 3  # near: creep (4 m/s) from 3 m/s
+    assert int(guide_jit(_waiting_at_kerb(st, np.float32(0.0), False), params, yields)) == 0
+    assert int(guide_jit(_waiting_at_kerb(st, np.float32(1.0), True), params, yields)) == 0
