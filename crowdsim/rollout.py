@@ -554,16 +554,26 @@ def _compiled_advance(structure, config, mesh=None):
 
     if mesh is None:
         return jax.jit(advance)
-    from jax.sharding import PartitionSpec
-
     n_devices = mesh.size
 
     def per_device(lanes, world, leaves, keep_running):
         return advance(lanes, world, leaves, keep_running // n_devices)
 
-    runs, shared = PartitionSpec("runs"), PartitionSpec()
-    return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=(runs, shared, shared, shared),
-                                 out_specs=runs, check_vma=False))
+    return jit_per_device(per_device, mesh, (True, False, False, False))
+
+
+def jit_per_device(fn, mesh, split: tuple[bool, ...]):
+    """jit of `fn` with each device of `mesh` (one axis, "runs") running it on its own share
+    of the arguments whose `split` entry is True (their leading axis, a multiple of the
+    devices; the others are given whole to every device) and nothing shared between the
+    devices: its outputs are the devices' shares along their leading axis. Loops inside
+    `fn` run per device, so none waits for another (no cross-device check on their
+    conditions)."""
+    from jax.sharding import PartitionSpec
+
+    specs = tuple(PartitionSpec("runs") if s else PartitionSpec() for s in split)
+    return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("runs"),
+                                 check_vma=False))
 
 
 def _retired_lanes(n_lanes: int, n_seconds: int, n_slots: int, world: World) -> _Lane:

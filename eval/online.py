@@ -306,8 +306,6 @@ def make_online_sim(town: Town, demand, dp: DecisionPoint, *, capacity=None, onl
     batched = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None))
     if mesh is None:
         return jax.jit(batched)
-    from jax.sharding import PartitionSpec
+    from crowdsim.rollout import jit_per_device
 
-    runs, shared = PartitionSpec("runs"), PartitionSpec()
-    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=(runs,) * 7 + (shared,),
-                                 out_specs=runs, check_vma=False))
+    return jit_per_device(batched, mesh, (True,) * 7 + (False,))

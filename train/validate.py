@@ -105,8 +105,9 @@ def collided(row: dict) -> int:
 def score(row: dict, collision_weight: float = COLLISION_WEIGHT) -> float:
     """3-way success - w (1 - 3-way collision-free) - w x the share of town runs with a
     collision, of a :func:`validate` row (fractions): higher is better."""
-    three = row["three_way"]
-    return (three["success"] - collision_weight * (1.0 - three["collision_free"])
+    from train.select import score as episode_score
+
+    return (episode_score(row["three_way"], collision_weight)
             - collision_weight * (1.0 - row["town_collision_free"]))
 
 
