@@ -51,7 +51,10 @@ def test_large_margin_loss_matches_numpy(q, data, margin):
     assert (per >= 0).all()  # zero exactly where the teacher's action leads by the margin
     lead = np.array([q[b, a[b]] - max(q[b, k] for k in range(4) if k != a[b])
                      for b in range(len(q))])
-    np.testing.assert_array_equal(per == 0, lead >= margin)
+    # away from a tie of the lead and the margin (where float32's rounding of q + margin
+    # decides: q 1.0 plus a margin of 2.2e-16 rounds to 1.0)
+    clear = np.abs(lead.astype(np.float64) - margin) > 1e-4 * (1.0 + np.abs(q).max(axis=1))
+    np.testing.assert_array_equal((per == 0)[clear], (lead >= margin)[clear])
 
 
 def test_teacher_labels_by_world():
