@@ -110,6 +110,11 @@ class TrainConfig:
     # and how far ahead (s) it predicts the pedestrians' positions.
     guide_gap_m: float = 1.0
     guide_predict_s: float = 0.5
+    # True: the guide does not brake for a walker waiting at the kerb (the walker model holds
+    # such a walker there while the car is near, so braking for it only stalls both); it
+    # still brakes for every walker on the carriageway. It reaches the learner through the
+    # guide's exploratory actions and the teacher's labels that read the guide's.
+    guide_yield_kerb: bool = False
     # Learning from a teacher (train.teacher; DQfD's large-margin loss): with teacher_weight
     # > 0 every stored transition carries a privileged driver's action for its state (it
     # reads the true car and pedestrians), and the loss adds teacher_weight x the mean of
@@ -204,6 +209,7 @@ def validate(c: TrainConfig) -> None:
         ("double", isinstance(c.double, bool), "True or False"),
         ("prioritized", isinstance(c.prioritized, bool), "True or False"),
         ("value_rescale", isinstance(c.value_rescale, bool), "True or False"),
+        ("guide_yield_kerb", isinstance(c.guide_yield_kerb, bool), "True or False"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",

@@ -445,7 +445,8 @@ def make_guide(config: TrainConfig, env=None):
     in one env state (of `env`: in a mixed-world env, in the world of the state's episode)."""
     from train.guide import GuideParams, env_guide
 
-    g_params = GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s)
+    g_params = GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s,
+                           yield_kerb=config.guide_yield_kerb)
     return in_its_world(env, lambda st, p: env_guide(st, p, g_params))
 
 

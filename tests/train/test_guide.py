@@ -99,3 +99,16 @@ def test_with_yield_kerb_a_walker_waiting_at_the_kerb_does_not_make_it_brake():
     assert int(guide_jit(kerb, params, yields)) == 3  # near: creep (4 m/s) from 3 m/s
     assert int(guide_jit(_waiting_at_kerb(st, np.float32(0.0), False), params, yields)) == 0
     assert int(guide_jit(_waiting_at_kerb(st, np.float32(1.0), True), params, yields)) == 0
+
+
+def test_the_trainers_guide_yields_at_the_kerb_with_guide_yield_kerb():
+    """train.dqn.make_guide builds the guide from the config: with guide_yield_kerb it creeps
+    past the kerb-waiting walker (as GuideParams(yield_kerb=True) does), without it it brakes."""
+    from train.config import TrainConfig
+    from train.dqn import make_guide
+
+    st, params = _state_with_ped((4.0, 0.0), 3.0)
+    kerb = _waiting_at_kerb(st, np.float32(1.0), False)
+    plain = jax.jit(make_guide(TrainConfig()))
+    yields = jax.jit(make_guide(TrainConfig(guide_yield_kerb=True)))
+    assert int(plain(kerb, params)) == 0 and int(yields(kerb, params)) == 3

@@ -106,6 +106,7 @@ def test_the_recipe_files_load_and_the_shipped_one_is_the_default():
 @pytest.mark.parametrize("text, field", [('{"gama": 0.9}', "gama"),
                                          ('{"gamma": 2.0}', "gamma"),
                                          ('{"num_envs": 0}', "num_envs"),
+                                         ('{"guide_yield_kerb": 1}', "guide_yield_kerb"),
                                          ('[1, 2]', "config")])
 def test_a_bad_recipe_file_is_one_error_naming_the_field(tmp_path, text, field):
     f = tmp_path / "bad.json"
