@@ -133,17 +133,35 @@ def test_the_incumbent_as_a_candidate_is_one_error_naming_it(capsys, monkeypatch
     assert "--incumbent" in capsys.readouterr().err
 
 
-def test_the_rule_on_the_shipped_confirmation_picks_the_shipped_snapshot():
-    """train/data/confirmation.json, seed 20261224: the candidates and the old controller as
-    validated; the rule picks the snapshot that was copied to controller.msgpack."""
+def test_the_rule_on_the_teacher_confirmation_picks_the_teacher_snapshot():
+    """train/data/teacher_confirmation.json, seed 20261224: the candidates and the controller
+    then in use as validated; the rule picks the snapshot that became
+    teacher_controller.msgpack."""
     from train.controller import DATA_DIR
 
-    rows = json.loads((DATA_DIR / "confirmation.json").read_text())
+    rows = json.loads((DATA_DIR / "teacher_confirmation.json").read_text())
     day = [r for r in rows if r["seed"] == 20261224]
     incumbent = next(r for r in day if r["controller"].endswith("batch128_controller.msgpack"))
     candidates = [r for r in day if r is not incumbent]
     choice = val.choose(candidates, incumbent)
     assert choice["controller"] == "RUN3/snapshots/iter00025000_seed2.msgpack"
     assert max(candidates, key=val.score) is not choice  # the higher score collides more
-    shipped = json.loads((DATA_DIR / "controller.json").read_text())["command"]
-    assert "cautious_town_guide_w3" in shipped  # the run those snapshots came from
+    teacher = json.loads((DATA_DIR / "teacher_controller.json").read_text())["command"]
+    assert "cautious_town_guide_w3" in teacher  # the run those snapshots came from
+
+
+def test_the_rule_on_the_shipped_confirmation_picks_the_shipped_snapshot():
+    """train/data/confirmation.json: on each validation seed the rule, applied to the
+    candidates and the incumbent as validated there, picks the snapshot that was copied to
+    controller.msgpack, and the file's own recorded choice is that one."""
+    from train.controller import DATA_DIR
+
+    days = json.loads((DATA_DIR / "confirmation.json").read_text())
+    assert sorted(d["seed"] for d in days) == [20261223, 20261224]
+    for day in days:
+        assert day["incumbent"]["controller"] == "train/data/teacher_controller.msgpack"
+        choice = val.choose(day["candidates"], day["incumbent"])
+        assert choice["controller"] == day["choice"] == "RUN4/snapshots/iter00015000_seed1.msgpack"
+    shipped = json.loads((DATA_DIR / "controller.json").read_text())
+    assert (shipped["iteration"], shipped["seed_index"]) == (15000, 1)
+    assert "town_stage3_yield.json" in shipped["command"]
