@@ -280,10 +280,9 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
         from crowdsim.driver import make_rule_based_driver
 
         return make_rule_based_driver(vehicle=vehicle), ctrl.grid_config
-    from train.guide import GuideParams
+    from train.dqn import guide_params
 
-    cfg = TrainConfig()  # the guide as training used it
-    g = GuideParams(gap_m=cfg.guide_gap_m, predict_s=cfg.guide_predict_s)
+    g = guide_params(TrainConfig())  # the guide as the default recipe trains with it
     if guide_fast is not None:
         g = g.replace(fast=float(guide_fast))
     g = g.replace(yield_kerb=bool(guide_yield_kerb))

@@ -440,13 +440,20 @@ def in_its_world(env, of_state: Callable) -> Callable:
     return of_state
 
 
+def guide_params(config: TrainConfig):
+    """The creeping guide's :class:`train.guide.GuideParams` that `config` trains with."""
+    from train.guide import GuideParams
+
+    return GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s,
+                       yield_kerb=config.guide_yield_kerb)
+
+
 def make_guide(config: TrainConfig, env=None):
     """``guide(env_state, env_params) -> i32[]``: the creeping guide's action (:mod:`train.guide`)
     in one env state (of `env`: in a mixed-world env, in the world of the state's episode)."""
-    from train.guide import GuideParams, env_guide
+    from train.guide import env_guide
 
-    g_params = GuideParams(gap_m=config.guide_gap_m, predict_s=config.guide_predict_s,
-                           yield_kerb=config.guide_yield_kerb)
+    g_params = guide_params(config)
     return in_its_world(env, lambda st, p: env_guide(st, p, g_params))
 
 
