@@ -39,6 +39,16 @@ the runs, so this is the limit per device):
    bounds the learned engine's run-seconds/s (printed against the rule driver's, measured
    here) and the time the network's arithmetic alone needs for ``--experiment-runs`` runs,
    at the town's speed limit (no run can be shorter) and at ``--mean-travel-s`` if given.
+6. The learned driver's floor as this machine runs the frames now: a learned run-second holds
+   at least the engine second of a driver that decides nothing (its frames and the second's
+   samples) plus the network's own dense products for its decisions (the heads' conv as its
+   im2col product and two FC layers, at XLA's matmul speed for those shapes, each decision's
+   inputs its own), whatever else a decision costs. The rule and learned drivers' seconds,
+   the still driver's and the products are timed in turn, least of the rounds, so that they
+   see the same drift of a shared machine. Printed: the bound on the learned engine's
+   run-seconds/s against the rule driver's (a faster frame step lowers it: both seconds lose
+   the same frames), the products' speed at which it would reach 0.7x, and the least engine
+   time of the experiment's runs on this machine's cores.
 
 Run: .venv/bin/python benchmarks/bench_roofline.py [--runs 64] [--repeats 5]
      [--experiment-runs 14700] [--mean-travel-s S] [--out FILE]
@@ -49,6 +59,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import re
 import sys
 import time
@@ -332,6 +343,51 @@ def network_flops(controller, batch: int) -> float:
     return xla_cost(compiled)["flops"] / batch
 
 
+def no_decision(view) -> jax.Array:
+    """A driver that decides nothing (full brake at every frame): its engine second is the
+    frames and the second's samples alone, a part of every driver's second."""
+    return jnp.int32(0)
+
+
+def network_products(controller, batch: int, decisions: int):
+    """(fn, args, flops): a jitted program of nothing but the dense matrix products of
+    `decisions` batched decisions of the ``small`` network's heads on `batch` egos, at the
+    shapes of their layers, and the FLOPs it does (2 M K N per product). The conv kernel
+    f32[k, k, C, F] is its im2col product f32[batch x positions, k k C] @ f32[k k C, F] (the
+    positions: the first FC layer's inputs less the speed, over F), each FC kernel f32[K, N]
+    f32[batch, K] @ f32[K, N]. Each decision has inputs of its own (a scan over stacked
+    inputs), so nothing is hoisted out of the loop or shared between decisions. None for a
+    network without the patch layer (the engine builds the grid for those)."""
+    from train.networks import SmallQNetwork, head_names
+
+    if not isinstance(controller.network, SmallQNetwork):
+        return None
+    p = controller.params["params"]
+    shapes = []  # (M, K, N) of every product of one decision
+    for head in head_names(controller.network):
+        layers = p[head]
+        conv = layers["Conv_0"]["kernel"]
+        k, _, c, f = conv.shape
+        fc = [layers[name]["kernel"] for name in sorted(n for n in layers if n.startswith("Dense"))]
+        positions = (fc[0].shape[0] - 1) // f
+        shapes.append((batch * positions, k * k * c, f))
+        shapes += [(batch, w.shape[0], w.shape[1]) for w in fc]
+    keys = jax.random.split(jax.random.key(0), 2 * len(shapes))
+    xs = [jax.random.normal(keys[2 * i], (decisions, m, kk), jnp.float32)
+          for i, (m, kk, _) in enumerate(shapes)]
+    ws = [jax.random.normal(keys[2 * i + 1], (kk, n), jnp.float32)
+          for i, (_, kk, n) in enumerate(shapes)]
+
+    def products(xs, ws):
+        def one(_, x):
+            return None, [a @ w for a, w in zip(x, ws)]
+
+        return jax.lax.scan(one, None, xs)[1]
+
+    flops = decisions * sum(2 * m * kk * n for m, kk, n in shapes)
+    return jax.jit(products), (xs, ws), float(flops)
+
+
 def network_floor(controller, rule: dict, learned: dict, limits: dict, fps: int,
                   town, experiment_runs: int, mean_travel_s: float | None) -> dict:
     """Lower bounds on the learned driver's engine time on this machine. A run-second holds
@@ -382,6 +438,95 @@ def print_floor(f: dict) -> None:
                 else "the given mean travel time")
         print(f"  {f['experiment_runs']} runs of {t:.1f} s ({what}): the network's "
               f"arithmetic alone takes {f['experiment_floor_s'][k]:.1f} s")
+
+
+def interleaved_min(calls: dict, rounds: int) -> dict:
+    """{name: the least seconds of one call} of compiled calls ``{name: (fn, args)}``, each
+    called once per round, in turn, for `rounds` rounds after one warm-up call: on a shared
+    machine whose speed drifts from minute to minute, the kernels compared see the same
+    drift."""
+    for fn, fn_args in calls.values():
+        jax.block_until_ready(fn(*fn_args))
+    best = {name: float("inf") for name in calls}
+    for _ in range(rounds):
+        for name, (fn, fn_args) in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*fn_args))
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
+
+
+def measured_floor(controller, drivers: dict, decisions: int, lanes, world, config, args,
+                   town) -> dict:
+    """Lower bounds on the learned driver's engine time from what this machine does now, on
+    the same lanes and device: a learned run-second holds at least the engine second of a
+    driver that decides nothing (:func:`no_decision`: the frames and the second's samples) and
+    the network's own products for its `decisions` decisions (:func:`network_products`, at
+    XLA's matmul speed for those shapes), whatever else its decision costs. The rule and
+    learned drivers' seconds, the still driver's and the products are timed in turn
+    (:func:`interleaved_min`, ``4 x args.repeats`` rounds). Returns those times (one second of
+    all the lanes), the cores each kept busy, the bound on the learned engine's run-seconds/s
+    against the rule driver's, and the least engine time of ``args.experiment_runs`` runs on
+    this machine's cores (its CPU time shared perfectly among them) at the speed limit and
+    at ``args.mean_travel_s``."""
+    runs = int(lanes.path_i.shape[0])
+    seconds = {name: jax.jit(second_step(d, config)).lower(lanes, world).compile()
+               for name, d in (drivers | {"still": no_decision}).items()}
+    calls = {name: (fn, (lanes, world)) for name, fn in seconds.items()}
+    fn, fn_args, flops = network_products(controller, runs, decisions)
+    calls["products"] = (fn, fn_args)
+    t = interleaved_min(calls, 4 * args.repeats)
+    cores = {name: cores_used(f, *f_args) for name, (f, f_args) in calls.items()}
+    speed_limit = rollout.SimConfig().vehicle.speed_limit
+    free_flow_s = float(np.mean([p.length_m for p in town.paths])) / speed_limit
+    travel = {"speed_limit": free_flow_s} | (
+        {"given": args.mean_travel_s} if args.mean_travel_s else {})
+    return floor_from_times(t, cores, flops, runs, decisions, os.cpu_count() or 1, travel,
+                            args.experiment_runs)
+
+
+def floor_from_times(t: dict, cores: dict, flops: float, runs: int, decisions: int,
+                     n_cores: int, travel: dict, experiment_runs: int) -> dict:
+    """:func:`measured_floor`'s bounds from its times `t` (seconds of one call: "rule",
+    "learned", "still": one engine second of `runs` lanes; "products": the network's products
+    of `decisions` decisions of all of them, `flops` FLOPs), the cores each call kept busy,
+    this machine's `n_cores` and `travel` ({name: seconds per run})."""
+    second_s = t["still"] + t["products"]
+    cpu_s = t["still"] * cores["still"] + t["products"] * cores["products"]
+    return {"runs": runs, "decisions_per_run_second": decisions, "seconds_s": t,
+            "cores_used": cores, "products_flops": flops,
+            "products_flops_per_s": flops / t["products"],
+            "learned_run_seconds_per_s_limit": runs / second_s,
+            "rule_run_seconds_per_s": runs / t["rule"],
+            "learned_run_seconds_per_s": runs / t["learned"],
+            "learned_over_rule": t["rule"] / t["learned"],
+            "learned_over_rule_limit": t["rule"] / second_s,
+            # the products' speed at which the bound would reach 0.7x (inf: not even free)
+            "products_flops_per_s_for_0_7x": (flops / (t["rule"] / 0.7 - t["still"])
+                                              if t["rule"] / 0.7 > t["still"] else float("inf")),
+            "cores": n_cores, "experiment_runs": experiment_runs, "mean_travel_s": travel,
+            "experiment_floor_s": {k: experiment_runs * tr * cpu_s / runs / n_cores
+                                   for k, tr in travel.items()}}
+
+
+def print_measured_floor(f: dict) -> None:
+    t, c = f["seconds_s"], f["cores_used"]
+    print(f"\n[the learned driver's floor as this machine runs] one second of {f['runs']} "
+          f"runs, least of interleaved calls: rule driver {1e3 * t['rule']:.3f} ms, learned "
+          f"{1e3 * t['learned']:.3f} ms; a driver that decides nothing {1e3 * t['still']:.3f} "
+          f"ms ({c['still']:.1f} cores) + the network's products of "
+          f"{f['decisions_per_run_second']} decisions {1e3 * t['products']:.3f} ms "
+          f"({f['products_flops_per_s'] / 1e9:.1f} GFLOP/s, {c['products']:.1f} cores)")
+    print(f"  the learned engine at most {f['learned_run_seconds_per_s_limit']:.0f} "
+          f"run-seconds/s (now {f['learned_run_seconds_per_s']:.0f}) against the rule driver's "
+          f"{f['rule_run_seconds_per_s']:.0f}: at most {f['learned_over_rule_limit']:.3f}x "
+          f"(now {f['learned_over_rule']:.3f}x); 0.7x would need the products at "
+          f"{f['products_flops_per_s_for_0_7x'] / 1e9:.1f} GFLOP/s and nothing else in a decision")
+    for k, tr in f["mean_travel_s"].items():
+        what = ("every path at the speed limit" if k == "speed_limit"
+                else "the given mean travel time")
+        print(f"  {f['experiment_runs']} runs of {tr:.1f} s ({what}) on {f['cores']} cores: at "
+              f"least {f['experiment_floor_s'][k]:.1f} s of engine time")
 
 
 # ---------------------------------------------------------------- report
@@ -469,6 +614,10 @@ def run(args) -> dict:
                                  limits, config.fps, town, args.experiment_runs,
                                  args.mean_travel_s)
     print_floor(out["floor"])
+    out["measured_floor"] = measured_floor(
+        drivers["learned"].controller, drivers, out["learned"]["cost"]["decisions_per_second"],
+        lanes, world, config, args, town)
+    print_measured_floor(out["measured_floor"])
     return out
 
 

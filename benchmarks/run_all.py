@@ -243,9 +243,26 @@ def bench_roofline(sizes: dict) -> list[dict]:
                   f"{f['experiment_floor_s']['speed_limit']:.1f} s of network arithmetic",
         "baseline": f"rule driver: {f['rule_run_seconds_per_s']:.4g} run-seconds/s (same run)",
         "ratio": f["learned_over_rule_limit"],
-        "targets": [target("0.7x the rule driver within reach",
-                           f["learned_over_rule_limit"] >= 0.7)],
+        "targets": [],
         "figures": f,
+    })
+    m = d["measured_floor"]
+    rows.append({
+        "name": "the learned driver's floor as this machine runs (bench_roofline)",
+        "sizes": f"{d['traversal']}, {m['runs']} runs, one device: the frames and samples of a "
+                 f"driver that decides nothing + the network's products of "
+                 f"{m['decisions_per_run_second']} decisions (XLA's dots, "
+                 f"{m['products_flops_per_s'] / 1e9:.1f} GFLOP/s)",
+        "figure": f"learned engine at most {m['learned_run_seconds_per_s_limit']:.4g} "
+                  f"run-seconds/s (now {m['learned_run_seconds_per_s']:.4g}); "
+                  f"{m['experiment_runs']} runs at the speed limit at least "
+                  f"{m['experiment_floor_s']['speed_limit']:.1f} s of engine time",
+        "baseline": f"rule driver: {m['rule_run_seconds_per_s']:.4g} run-seconds/s (interleaved "
+                    f"with the others)",
+        "ratio": m["learned_over_rule_limit"],
+        "targets": [target("0.7x the rule driver within reach",
+                           m["learned_over_rule_limit"] >= 0.7)],
+        "figures": m,
     })
     return rows
 

@@ -52,3 +52,55 @@ def test_the_floor_adds_the_frames_roofline_and_the_networks_arithmetic():
     assert floor["mean_travel_s"]["speed_limit"] == pytest.approx(mean_length / 10.0)
     assert floor["experiment_floor_s"]["speed_limit"] == pytest.approx(
         100 * mean_length / 10.0 * 15e-6)
+
+
+def test_the_network_products_are_the_heads_dense_products_of_every_decision():
+    import jax.numpy as jnp
+    import numpy as np
+
+    fn, (xs, ws), flops = bench_roofline.network_products(load_controller(None), batch=3,
+                                                          decisions=2)
+    # conv as im2col [3 x 20, 144] @ [144, 32], FC [3, 641] @ [641, 128], [3, 128] @ [128, 4]
+    assert [x.shape for x in xs] == [(2, 60, 144), (2, 3, 641), (2, 3, 128)]
+    assert [w.shape for w in ws] == [(144, 32), (641, 128), (128, 4)]
+    assert flops == 2 * 3 * 349_440  # the hand count of the test above, per ego and decision
+    out = fn(xs, ws)
+    for x, w, y in zip(xs, ws, out):
+        want = np.einsum("dmk,kn->dmn", np.asarray(x, np.float64), np.asarray(w, np.float64))
+        np.testing.assert_allclose(np.asarray(y), want, rtol=1e-4, atol=1e-3)
+    assert all(y.dtype == jnp.float32 for y in out)
+
+
+def test_the_measured_floor_adds_a_still_drivers_second_and_the_products():
+    # 64 runs: the rule driver's second 10 ms, the learned 30 ms, a driver deciding nothing
+    # 8 ms on 1.5 cores, the network's products 6 ms on 2 cores (1.2e9 FLOP: 200 GFLOP/s)
+    t = {"rule": 0.010, "learned": 0.030, "still": 0.008, "products": 0.006}
+    cores = {"rule": 1.0, "learned": 1.0, "still": 1.5, "products": 2.0}
+    f = bench_roofline.floor_from_times(t, cores, 1.2e9, runs=64, decisions=15, n_cores=2,
+                                        travel={"given": 100.0}, experiment_runs=1000)
+    assert f["learned_run_seconds_per_s_limit"] == pytest.approx(64 / 0.014)
+    assert f["learned_over_rule_limit"] == pytest.approx(0.010 / 0.014)
+    assert f["learned_over_rule"] == pytest.approx(1 / 3)
+    assert f["products_flops_per_s"] == pytest.approx(2e11)
+    # 0.7x: a second of 10 / 0.7 = 14.2857 ms, so the products in 6.2857 ms
+    assert f["products_flops_per_s_for_0_7x"] == pytest.approx(1.2e9 / (0.010 / 0.7 - 0.008))
+    # CPU time per run-second (8 x 1.5 + 6 x 2 = 24 ms for 64 runs) over 2 cores
+    assert f["experiment_floor_s"]["given"] == pytest.approx(1000 * 100 * 0.024 / 64 / 2)
+    slower = dict(t, still=0.0145)  # the still driver alone past 10 / 0.7 ms: never 0.7x
+    assert bench_roofline.floor_from_times(slower, cores, 1.2e9, 64, 15, 2, {}, 1)[
+        "products_flops_per_s_for_0_7x"] == float("inf")
+
+
+def test_interleaved_min_calls_each_in_turn_and_keeps_its_least_time():
+    order = []
+
+    def call(name):
+        def fn(x):
+            order.append(name)
+            return x
+        return fn
+
+    best = bench_roofline.interleaved_min({"a": (call("a"), (1,)), "b": (call("b"), (2,))},
+                                          rounds=3)
+    assert order == ["a", "b"] * 4  # one warm-up call each, then 3 rounds in turn
+    assert set(best) == {"a", "b"} and all(0 <= v < float("inf") for v in best.values())
