@@ -78,11 +78,18 @@ def rule_based_action(
     brake = (gap < stopping) | (ttc < params.ttc_brake_s)
     slow = ttc < params.ttc_slow_s
 
-    target = jnp.minimum(params.cruise_speed, view.route.advisory_speed[car.seg])
-    cruise = jnp.where(
+    cruise = cruise_action(car, view.route, params)
+    return jnp.where(brake, FULL_BRAKE, jnp.where(slow, DECELERATE, cruise)).astype(jnp.int32)
+
+
+def cruise_action(car, route, params: RuleDriverParams):
+    """The rule driver's action on an empty road (an integer array): up to its cruise speed,
+    or the route's advisory speed where that is lower (the turns)."""
+    v = car.speed
+    target = jnp.minimum(params.cruise_speed, route.advisory_speed[car.seg])
+    return jnp.where(
         v < target - 1.0, ACCELERATE_2, jnp.where(v < target, ACCELERATE_1, DECELERATE)
     )
-    return jnp.where(brake, FULL_BRAKE, jnp.where(slow, DECELERATE, cruise)).astype(jnp.int32)
 
 
 def make_rule_based_driver(

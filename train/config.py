@@ -120,8 +120,11 @@ class TrainConfig:
     # reads the true car and pedestrians), and the loss adds teacher_weight x the mean of
     # max_a [Q(s, a) + teacher_margin x (a != teacher's)] - Q(s, teacher's); 0: none (the
     # paper's Double DQN loss alone). The teacher in the town, teacher_in_town: "rule" (the
-    # rule-based driver of the Monte Carlo runs) or "cautious" (in every state the lower
-    # throttle of the rule driver and the creeping guide, train.guide); at the intersections
+    # rule-based driver of the Monte Carlo runs), "cautious" (in every state the lower
+    # throttle of the rule driver and the creeping guide, train.guide), "lookahead" (the
+    # fastest action from which braking stays clear of every walker in the true world,
+    # train.lookahead) or "cautious_lookahead" (the lowest throttle of those three); at the
+    # intersections
     # teacher_at_intersections: "guide", "rule" (which collides in about a tenth of the 3-way
     # episodes), "cautious" or "none" (no label there).
     teacher_weight: float = 0.0
@@ -199,7 +202,9 @@ def validate(c: TrainConfig) -> None:
         ("obs_dtype", c.obs_dtype in ("float16", "float32"), "'float16' or 'float32'"),
         ("replay_obs", c.replay_obs in ("grid", "compact"), "'grid' or 'compact'"),
         ("reward", c.reward in ("progress", "safe", "env"), "'progress', 'safe' or 'env'"),
-        ("teacher_in_town", c.teacher_in_town in ("rule", "cautious"), "'rule' or 'cautious'"),
+        ("teacher_in_town",
+         c.teacher_in_town in ("rule", "cautious", "lookahead", "cautious_lookahead"),
+         "'rule', 'cautious', 'lookahead' or 'cautious_lookahead'"),
         ("teacher_at_intersections",
          c.teacher_at_intersections in ("guide", "rule", "cautious", "none"),
          "'guide', 'rule', 'cautious' or 'none'"),

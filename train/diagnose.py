@@ -54,13 +54,18 @@ time-to-collision driver) and ``guide`` (:func:`train.guide.guide_action`, privi
 the true state; held for the controller's training interval, ``action_repeat``, and with the
 training config's ``guide_gap_m`` / ``guide_predict_s``, as in training; ``--guide-fast`` sets
 its cruise speed) and ``cautious`` (the lower throttle of the rule driver and the guide in every
-state, held as the guide's: the cautious teacher of :mod:`train.teacher`). The grid of "in the
-grid" is always the controller's (``--checkpoint``, default the shipped one).
+state, held as the guide's: the cautious teacher of :mod:`train.teacher`) and ``lookahead``
+(:mod:`train.lookahead`, privileged: the fastest action from which braking stays clear of
+every walker in the true world, its plans held for ``action_repeat`` frames, keeping
+:data:`train.teacher.LOOKAHEAD_CLEARANCE_M` while the car moves: the look-ahead teacher).
+The grid of "in the grid" is always the controller's (``--checkpoint``, default the shipped
+one).
 
 Command line (prints the table, writes ``DIR/diagnosis.json`` with one record per collision;
 default ``DIR``: ``results/diagnose/DRIVER``)::
 
-    python -m train.diagnose [--driver dqn|rule|guide|cautious] [--checkpoint FILE] [--seed S]
+    python -m train.diagnose [--driver dqn|rule|guide|cautious|lookahead] [--checkpoint FILE]
+                             [--seed S]
                              [--runs R] [--paths A B C] [--days ...] [--times ...]
                              [--episodes N] [--guide-fast M/S] [--out DIR]
 """
@@ -86,7 +91,7 @@ from crowdsim.observation import ObsConfig
 from crowdsim.vehicle import VehicleParams
 
 VALIDATION_SEED = 20261221  # never the experiment's seed 0
-DRIVERS = ("dqn", "rule", "guide", "cautious")
+DRIVERS = ("dqn", "rule", "guide", "cautious", "lookahead")
 SCENARIOS = ("intersection-3way", "intersection-4way")
 AVOIDABLE, SPEED, OTHER = "a", "b", "c"
 CLASS_NAMES = {AVOIDABLE: "avoidable (policy)", SPEED: "speed choice", OTHER: "other"}
@@ -260,11 +265,13 @@ class CautiousDriver(GuideDriver):
 
 
 def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None,
-                guide_fast: float | None = None, guide_yield_kerb: bool = False):
+                guide_fast: float | None = None, guide_yield_kerb: bool = False, town=None):
     """(driver, grid ObsConfig) for `name` in :data:`DRIVERS`: the driver, and the grid of the
     controller (at `checkpoint`, default the shipped one) that "in the grid" refers to.
     `guide_fast` m/s: the guide's cruise speed (default :class:`train.guide.GuideParams`'s);
-    `guide_yield_kerb`: the guide's ``yield_kerb`` (no braking for kerb-waiting walkers)."""
+    `guide_yield_kerb`: the guide's ``yield_kerb`` (no braking for kerb-waiting walkers);
+    `town`: the town whose carriageways the look-ahead driver steps (default: the shipped
+    one)."""
     from train.config import TrainConfig
     from train.controller import load_controller
     from train.driver import make_dqn_driver, resolve_checkpoint
@@ -280,6 +287,17 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
         from crowdsim.driver import make_rule_based_driver
 
         return make_rule_based_driver(vehicle=vehicle), ctrl.grid_config
+    if name == "lookahead":
+        import crowdsim
+        from crowdsim.rollout import SimConfig, build_world
+        from train.lookahead import LookaheadDriver
+        from train.teacher import LOOKAHEAD_CLEARANCE_M
+
+        config = SimConfig(vehicle=vehicle)
+        world = build_world(town or crowdsim.load_town(), crowdsim.load_demand(), config)
+        return LookaheadDriver(world.roads, world.points, config,
+                               frames_per_decision=ctrl.action_repeat,
+                               clearance_m=LOOKAHEAD_CLEARANCE_M), ctrl.grid_config
     from train.dqn import guide_params
 
     g = guide_params(TrainConfig())  # the guide as the default recipe trains with it
@@ -417,7 +435,9 @@ def _episode_program(env, driver, n_decisions: int):
 
         def decision(carry, _):
             state, done, collision, contacts = carry
-            action = driver(DriverInput(car=state.car, route=params.route, peds=state.peds))
+            act = (driver.in_world(params.scene.roads, params.scene.points, state.time)
+                   if hasattr(driver, "in_world") else driver)  # the world's own scene
+            action = act(DriverInput(car=state.car, route=params.route, peds=state.peds))
 
             def frame(c, _):
                 state, done, collision, contacts = c
@@ -644,7 +664,7 @@ def main(argv=None) -> int:
         town, grid, out = _check(args)
         driver, obs_config = make_driver(args.driver, args.checkpoint,
                                          guide_fast=args.guide_fast,
-                                         guide_yield_kerb=args.guide_yields_at_kerb)
+                                         guide_yield_kerb=args.guide_yields_at_kerb, town=town)
     except (UsageError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

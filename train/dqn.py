@@ -473,13 +473,17 @@ def make_labeller(config: TrainConfig, env=None) -> Callable | None:
     env's episode is a town traversal); None without a teacher (``teacher_weight`` 0)."""
     if config.teacher_weight == 0:
         return None
-    from train.teacher import env_teacher, teacher_labels
+    from train.teacher import env_lookahead, env_teacher, needs_lookahead, teacher_labels
 
     v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
+    looks = needs_lookahead(config.teacher_in_town, config.teacher_at_intersections)
+    v_look = jax.vmap(in_its_world(
+        env, lambda st, p: env_lookahead(st, p, config.action_repeat)), in_axes=(0, None))
 
     def labels(env_states, env_params, guide, town):
+        look = v_look(env_states, env_params) if looks else None
         return teacher_labels(town, v_rule(env_states, env_params), guide,
-                              config.teacher_in_town, config.teacher_at_intersections)
+                              config.teacher_in_town, config.teacher_at_intersections, look)
 
     return labels
 

@@ -11,7 +11,10 @@ true state), chosen per world by ``TrainConfig.teacher_in_town`` and
 ``TrainConfig.teacher_at_intersections`` from: the rule-based time-to-collision driver of the
 Monte Carlo runs (:func:`crowdsim.driver.rule_based_action`, "rule"), the creeping guide
 (:mod:`train.guide`, "guide"), the cautious teacher ("cautious": in every state the lower
-throttle of those two, so it brakes whenever either would) or none (label -1). With
+throttle of those two, so it brakes whenever either would), in the town the look-ahead driver
+(:mod:`train.lookahead`, "lookahead": the fastest action from which braking stays clear of
+every walker in the true world), the lowest throttle of the cautious teacher's and the
+look-ahead's ("cautious_lookahead") or none (label -1). With
 ``TrainConfig.teacher_weight > 0`` every stored transition carries its label for the state the
 decision was taken in, so the labels cover the learner's own states as in DAgger (Ross et al.
 2011), not only a demonstrator's. The trained network still sees the grid and its speed only,
@@ -34,11 +37,33 @@ def env_teacher(env_state, env_params, rule: RuleDriverParams | None = None) -> 
     return rule_based_action(view, rule or RuleDriverParams(), env_params.sim.vehicle)
 
 
-def teacher_labels(in_town, rule, guide, in_town_teacher: str, at_intersections: str):
+def env_lookahead(env_state, env_params, hold: int) -> jax.Array:
+    """i32[]: :func:`train.lookahead.lookahead_action` in one env state (plain, or wrapped by
+    :class:`train.shaping.TrainingEnv`) of a world with `env_params`, its plans holding each
+    action `hold` frames (the learner's decision interval), keeping
+    :data:`LOOKAHEAD_CLEARANCE_M` from the walkers while the car moves."""
+    from train.lookahead import lookahead_action
+
+    inner = getattr(env_state, "inner", env_state)
+    scene = env_params.scene
+    return lookahead_action(inner.car, inner.peds, scene.route, scene.roads, scene.points,
+                            env_params.sim, hold=hold, clearance_m=LOOKAHEAD_CLEARANCE_M,
+                            first_frame=inner.time)
+
+
+# The look-ahead teacher's room to every walker while the car moves (metres): more than the
+# 0.2 m a walker keeps from the car body, so that a learner that copies it a little late
+# still does not touch anyone.
+LOOKAHEAD_CLEARANCE_M = 0.5
+
+
+def teacher_labels(in_town, rule, guide, in_town_teacher: str, at_intersections: str,
+                   lookahead=None):
     """i32[B]: each env's label: where `in_town` (bool[B]) by `in_town_teacher`, elsewhere by
     `at_intersections`, each one of "rule" (`rule`, i32[B], the rule driver's actions),
     "guide" (`guide`, i32[B], the creeping guide's), "cautious" (the lower of the two: actions
-    are ordered by throttle, 0 full brake) or "none" (-1, no label)."""
+    are ordered by throttle, 0 full brake), "lookahead" (`lookahead`, i32[B], the look-ahead
+    driver's), "cautious_lookahead" (the lowest of the three) or "none" (-1, no label)."""
     def teacher(name):
         if name == "rule":
             return rule
@@ -46,6 +71,10 @@ def teacher_labels(in_town, rule, guide, in_town_teacher: str, at_intersections:
             return guide
         if name == "cautious":
             return jnp.minimum(rule, guide)
+        if name == "lookahead":
+            return lookahead
+        if name == "cautious_lookahead":
+            return jnp.minimum(jnp.minimum(rule, guide), lookahead)
         return jnp.full_like(rule, -1)
 
     return jnp.where(in_town, teacher(in_town_teacher), teacher(at_intersections))
@@ -53,7 +82,13 @@ def teacher_labels(in_town, rule, guide, in_town_teacher: str, at_intersections:
 
 def needs_guide(in_town_teacher: str, at_intersections: str) -> bool:
     """Whether :func:`teacher_labels` reads the creeping guide's actions."""
-    return bool({in_town_teacher, at_intersections} & {"guide", "cautious"})
+    return bool({in_town_teacher, at_intersections} & {"guide", "cautious",
+                                                        "cautious_lookahead"})
+
+
+def needs_lookahead(in_town_teacher: str, at_intersections: str) -> bool:
+    """Whether :func:`teacher_labels` reads the look-ahead driver's actions."""
+    return bool({in_town_teacher, at_intersections} & {"lookahead", "cautious_lookahead"})
 
 
 def large_margin_loss(q, teacher_action, margin, weights) -> jax.Array:

@@ -180,9 +180,9 @@ def test_every_world_runs_one_walker_model():
 # Per decision interval, a traversal of the engine fixture's grid and a run of it that the
 # shipped learned controller drives into a pedestrian within its first N_SECONDS (found with
 # train.diagnose.diagnose_town on runs 0-191 of every traversal of that grid, key(11): deciding
-# every frame, A Sat 17:00 run 152 at 80.5 s, the only contact before 100 s; every 3 frames,
-# A Sat 13:00 run 12 at 63.7 s, the first). Run 0 of the same traversal is compared too.
-LEARNED_RUNS = {1: (("A", "Sat", "17:00"), (152, 0)), 3: (("A", "Sat", "13:00"), (12, 0))}
+# every frame, C Sat 13:00 run 133 at 45.6 s, the only contact before 100 s; every 3 frames,
+# C Sat 13:00 run 75 at 18.4 s, the first). Run 0 of the same traversal is compared too.
+LEARNED_RUNS = {1: (("C", "Sat", "13:00"), (133, 0)), 3: (("C", "Sat", "13:00"), (75, 0))}
 N_SECONDS = 100
 
 

@@ -14,7 +14,13 @@ from crowdsim.driver import (
     rule_based_action,
 )
 from tests.train.test_guide import _state_with_ped
-from train.teacher import env_teacher, large_margin_loss, needs_guide, teacher_labels
+from train.teacher import (
+    env_teacher,
+    large_margin_loss,
+    needs_guide,
+    needs_lookahead,
+    teacher_labels,
+)
 
 
 def test_large_margin_loss_by_hand():
@@ -69,6 +75,17 @@ def test_teacher_labels_by_world():
     assert teacher_labels(in_town, rule, guide, "rule", "cautious").tolist() == [0, 1, 2, 0]
     assert not needs_guide("rule", "rule") and not needs_guide("rule", "none")
     assert needs_guide("rule", "guide") and needs_guide("cautious", "none")
+    # the look-ahead driver's labels, and the lowest of the three
+    look = jnp.array([1, 0, 3, 2])
+    assert teacher_labels(in_town, rule, guide, "lookahead", "none", look).tolist() == [
+        1, -1, 3, -1]
+    assert teacher_labels(in_town, rule, guide, "cautious_lookahead", "guide",
+                          look).tolist() == [0, 3, 2, 0]
+    assert teacher_labels(in_town, jnp.array([3, 3, 3, 3]), guide, "cautious_lookahead",
+                          "none", look).tolist() == [1, -1, 3, -1]
+    assert needs_guide("cautious_lookahead", "none") and not needs_guide("lookahead", "none")
+    assert needs_lookahead("cautious_lookahead", "none") and needs_lookahead("rule", "lookahead")
+    assert not needs_lookahead("cautious", "guide")
 
 
 teacher_jit = jax.jit(env_teacher)

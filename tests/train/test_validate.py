@@ -150,6 +150,22 @@ def test_the_rule_on_the_teacher_confirmation_picks_the_teacher_snapshot():
     assert "cautious_town_guide_w3" in teacher  # the run those snapshots came from
 
 
+def test_the_rule_on_the_yield_confirmation_picks_the_yield_snapshot():
+    """train/data/yield_confirmation.json: on each validation seed the rule picks the snapshot
+    that became yield_controller.msgpack (the stage 3 whose town teacher is the cautious
+    driver), and the file's own recorded choice is that one."""
+    from train.controller import DATA_DIR
+
+    days = json.loads((DATA_DIR / "yield_confirmation.json").read_text())
+    for day in days:
+        assert day["incumbent"]["controller"] == "train/data/teacher_controller.msgpack"
+        choice = val.choose(day["candidates"], day["incumbent"])
+        assert choice["controller"] == day["choice"] == "RUN4/snapshots/iter00015000_seed1.msgpack"
+    kept = json.loads((DATA_DIR / "yield_controller.json").read_text())
+    assert (kept["iteration"], kept["seed_index"]) == (15000, 1)
+    assert "town_stage3_yield.json" in kept["command"]
+
+
 def test_the_rule_on_the_shipped_confirmation_picks_the_shipped_snapshot():
     """train/data/confirmation.json: on each validation seed the rule, applied to the
     candidates and the incumbent as validated there, picks the snapshot that was copied to
@@ -159,9 +175,9 @@ def test_the_rule_on_the_shipped_confirmation_picks_the_shipped_snapshot():
     days = json.loads((DATA_DIR / "confirmation.json").read_text())
     assert sorted(d["seed"] for d in days) == [20261223, 20261224]
     for day in days:
-        assert day["incumbent"]["controller"] == "train/data/teacher_controller.msgpack"
+        assert day["incumbent"]["controller"] == "train/data/yield_controller.msgpack"
         choice = val.choose(day["candidates"], day["incumbent"])
-        assert choice["controller"] == day["choice"] == "RUN4/snapshots/iter00015000_seed1.msgpack"
+        assert choice["controller"] == day["choice"] == "RUN5/snapshots/iter00015000_seed2.msgpack"
     shipped = json.loads((DATA_DIR / "controller.json").read_text())
-    assert (shipped["iteration"], shipped["seed_index"]) == (15000, 1)
-    assert "town_stage3_yield.json" in shipped["command"]
+    assert (shipped["iteration"], shipped["seed_index"]) == (15000, 2)
+    assert "town_stage3_cautious_lookahead.json" in shipped["command"]
