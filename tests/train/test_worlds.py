@@ -117,11 +117,13 @@ def test_world_pool_refuses_a_zero_fraction():
         world_pool(params, town_fraction=0.0, n_town=2, stretch_m=50.0, seed=0)
 
 
-def test_a_training_chunk_on_the_mixed_pool_runs():
+@pytest.mark.parametrize("town_teacher", ["cautious", "cautious_lookahead"])
+def test_a_training_chunk_on_the_mixed_pool_runs(town_teacher):
     """A short chunk of the trainer on the 3-way intersection and town stretches: finite
-    losses, and town episodes counted. With the cautious teacher in the town and none at the
-    intersections the first iteration's stored labels are, in the envs that started in the
-    town, the lower throttle of the rule driver and the guide on that env's state, -1 in the
+    losses, and town episodes counted. With the cautious teacher in the town (with the
+    look-ahead's brakes: "cautious_lookahead") and none at the intersections the first
+    iteration's stored labels are, in the envs that started in the town, the lower throttle of
+    the rule driver and the guide (and the look-ahead driver) on that env's state, -1 in the
     others."""
     from train.config import TrainConfig
     from train.dqn import in_its_world, make_env, make_guide, make_train
@@ -131,7 +133,7 @@ def test_a_training_chunk_on_the_mixed_pool_runs():
                       learning_starts=64, batch_size=8, num_seeds=1, reward="safe",
                       town_fraction=0.5, town_pool=2, town_stretch_m=30.0,
                       checkpoint_every_chunks=0, teacher_weight=1.0,
-                      teacher_in_town="cautious", teacher_at_intersections="none")
+                      teacher_in_town=town_teacher, teacher_at_intersections="none")
     tr = make_train(cfg)
     first = jax.jit(tr.init)(jax.random.key(0))
     state, m = jax.jit(tr.run_chunk)(first)
@@ -145,5 +147,12 @@ def test_a_training_chunk_on_the_mixed_pool_runs():
     rule = np.asarray(jax.jit(jax.vmap(in_its_world(env, env_teacher), (0, None)))(
         first.env_state, pool))
     guide = np.asarray(jax.jit(jax.vmap(make_guide(cfg, env), (0, None)))(first.env_state, pool))
+    want = np.minimum(rule, guide)
+    if town_teacher == "cautious_lookahead":
+        from train.teacher import env_lookahead
+
+        look = jax.jit(jax.vmap(in_its_world(
+            env, lambda st, p: env_lookahead(st, p, cfg.action_repeat)), (0, None)))
+        want = np.minimum(want, np.asarray(look(first.env_state, pool)))
     stored = np.asarray(state.replay.storage.teacher_action[:cfg.num_envs])
-    np.testing.assert_array_equal(stored, np.where(in_town, np.minimum(rule, guide), -1))
+    np.testing.assert_array_equal(stored, np.where(in_town, want, -1))
