@@ -388,6 +388,26 @@ def network_products(controller, batch: int, decisions: int):
     return jax.jit(products), (xs, ws), float(flops)
 
 
+def experiment_travel(town, mean_travel_s: float | None) -> dict:
+    """{name: seconds per run} the experiment's floors are printed at: "speed_limit" (the
+    paths' mean length at the town's speed limit: no run can be shorter) and, when given,
+    "given" (`mean_travel_s`)."""
+    speed_limit = rollout.SimConfig().vehicle.speed_limit
+    free_flow_s = float(np.mean([p.length_m for p in town.paths])) / speed_limit
+    return {"speed_limit": free_flow_s} | ({"given": mean_travel_s} if mean_travel_s else {})
+
+
+def print_experiment_floor(f: dict, where: str, what: str) -> None:
+    """One line per travel time of `f` ("mean_travel_s", "experiment_floor_s",
+    "experiment_runs"): `f['experiment_runs']` runs of that length `where` take at least
+    `what`."""
+    for k, t in f["mean_travel_s"].items():
+        which = ("every path at the speed limit" if k == "speed_limit"
+                 else "the given mean travel time")
+        print(f"  {f['experiment_runs']} runs of {t:.1f} s ({which}){where}: {what} "
+              f"{f['experiment_floor_s'][k]:.1f} s")
+
+
 def network_floor(controller, rule: dict, learned: dict, limits: dict, fps: int,
                   town, experiment_runs: int, mean_travel_s: float | None) -> dict:
     """Lower bounds on the learned driver's engine time on this machine. A run-second holds
@@ -408,9 +428,7 @@ def network_floor(controller, rule: dict, learned: dict, limits: dict, fps: int,
                   frame["bytes"] / limits["cache_bytes_per_s"]) / runs
     best_run_second_s = decisions * per_decision_s + fps * frame_s
     rule_run_s_per_s = runs / rule["roofline"]["wall_s"]
-    speed_limit = rollout.SimConfig().vehicle.speed_limit
-    free_flow_s = float(np.mean([p.length_m for p in town.paths])) / speed_limit
-    travel = {"speed_limit": free_flow_s} | ({"given": mean_travel_s} if mean_travel_s else {})
+    travel = experiment_travel(town, mean_travel_s)
     return {"network_flops_per_decision": flops,
             "decision_limit_at_matmul_rate": 1.0 / per_decision_s,
             "decisions_per_run_second_s": decisions * per_decision_s,
@@ -433,11 +451,7 @@ def print_floor(f: dict) -> None:
           f"engine at most {f['learned_run_seconds_per_s_limit']:.0f} run-seconds/s against the "
           f"rule driver's {f['rule_run_seconds_per_s']:.0f} measured: at most "
           f"{f['learned_over_rule_limit']:.3f}x")
-    for k, t in f["mean_travel_s"].items():
-        what = ("every path at the speed limit" if k == "speed_limit"
-                else "the given mean travel time")
-        print(f"  {f['experiment_runs']} runs of {t:.1f} s ({what}): the network's "
-              f"arithmetic alone takes {f['experiment_floor_s'][k]:.1f} s")
+    print_experiment_floor(f, "", "the network's arithmetic alone takes")
 
 
 def interleaved_min(calls: dict, rounds: int) -> dict:
@@ -477,10 +491,7 @@ def measured_floor(controller, drivers: dict, decisions: int, lanes, world, conf
     calls["products"] = (fn, fn_args)
     t = interleaved_min(calls, 4 * args.repeats)
     cores = {name: cores_used(f, *f_args) for name, (f, f_args) in calls.items()}
-    speed_limit = rollout.SimConfig().vehicle.speed_limit
-    free_flow_s = float(np.mean([p.length_m for p in town.paths])) / speed_limit
-    travel = {"speed_limit": free_flow_s} | (
-        {"given": args.mean_travel_s} if args.mean_travel_s else {})
+    travel = experiment_travel(town, args.mean_travel_s)
     return floor_from_times(t, cores, flops, runs, decisions, os.cpu_count() or 1, travel,
                             args.experiment_runs)
 
@@ -522,11 +533,7 @@ def print_measured_floor(f: dict) -> None:
           f"{f['rule_run_seconds_per_s']:.0f}: at most {f['learned_over_rule_limit']:.3f}x "
           f"(now {f['learned_over_rule']:.3f}x); 0.7x would need the products at "
           f"{f['products_flops_per_s_for_0_7x'] / 1e9:.1f} GFLOP/s and nothing else in a decision")
-    for k, tr in f["mean_travel_s"].items():
-        what = ("every path at the speed limit" if k == "speed_limit"
-                else "the given mean travel time")
-        print(f"  {f['experiment_runs']} runs of {tr:.1f} s ({what}) on {f['cores']} cores: at "
-              f"least {f['experiment_floor_s'][k]:.1f} s of engine time")
+    print_experiment_floor(f, f" on {f['cores']} cores", "engine time at least")
 
 
 # ---------------------------------------------------------------- report

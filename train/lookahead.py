@@ -44,9 +44,9 @@ class _LookScene:
 
 
 def nearest(peds: ped_lib.Pedestrians, car_pos, slots: int):
-    """(the `slots` active walkers nearest `car_pos` f32[2] as a Pedestrians of `slots` slots,
-    the distance f32[] from the car's centre to the nearest active walker left out, inf when
-    none is)."""
+    """(the `slots` slots nearest `car_pos` f32[2], active walkers first, as a Pedestrians of
+    `slots` slots (all of them when there are no more), the distance f32[] from the car's
+    centre to the nearest active walker left out, inf when none is)."""
     d2 = jnp.where(peds.active, ped_lib.squared_norm(peds.pos - car_pos), jnp.inf)
     n = peds.pos.shape[0]
     if slots >= n:

@@ -150,34 +150,35 @@ def test_the_rule_on_the_teacher_confirmation_picks_the_teacher_snapshot():
     assert "cautious_town_guide_w3" in teacher  # the run those snapshots came from
 
 
-def test_the_rule_on_the_yield_confirmation_picks_the_yield_snapshot():
-    """train/data/yield_confirmation.json: on each validation seed the rule picks the snapshot
-    that became yield_controller.msgpack (the stage 3 whose town teacher is the cautious
-    driver), and the file's own recorded choice is that one."""
+def _check_confirmation(name: str, incumbent: str, snapshot: str, kept: str,
+                        iteration_seed: tuple[int, int], recipe: str) -> None:
+    """train/data/`name`: on validation seeds 20261223 and 20261224 the rule, applied to the
+    candidates and the `incumbent` as validated there, picks `snapshot`, the file's own
+    recorded choice is that one, and its copy `kept` (a controller JSON in train/data) is
+    that iteration and seed of a run of `recipe`."""
     from train.controller import DATA_DIR
 
-    days = json.loads((DATA_DIR / "yield_confirmation.json").read_text())
+    days = json.loads((DATA_DIR / name).read_text())
+    assert sorted(d["seed"] for d in days) == [20261223, 20261224]
     for day in days:
-        assert day["incumbent"]["controller"] == "train/data/teacher_controller.msgpack"
+        assert day["incumbent"]["controller"] == incumbent
         choice = val.choose(day["candidates"], day["incumbent"])
-        assert choice["controller"] == day["choice"] == "RUN4/snapshots/iter00015000_seed1.msgpack"
-    kept = json.loads((DATA_DIR / "yield_controller.json").read_text())
-    assert (kept["iteration"], kept["seed_index"]) == (15000, 1)
-    assert "town_stage3_yield.json" in kept["command"]
+        assert choice["controller"] == day["choice"] == snapshot
+    meta = json.loads((DATA_DIR / kept).read_text())
+    assert (meta["iteration"], meta["seed_index"]) == iteration_seed
+    assert recipe in meta["command"]
+
+
+def test_the_rule_on_the_yield_confirmation_picks_the_yield_snapshot():
+    """yield_confirmation.json picks the snapshot that became yield_controller.msgpack (the
+    stage 3 whose town teacher is the cautious driver)."""
+    _check_confirmation("yield_confirmation.json", "train/data/teacher_controller.msgpack",
+                        "RUN4/snapshots/iter00015000_seed1.msgpack", "yield_controller.json",
+                        (15000, 1), "town_stage3_yield.json")
 
 
 def test_the_rule_on_the_shipped_confirmation_picks_the_shipped_snapshot():
-    """train/data/confirmation.json: on each validation seed the rule, applied to the
-    candidates and the incumbent as validated there, picks the snapshot that was copied to
-    controller.msgpack, and the file's own recorded choice is that one."""
-    from train.controller import DATA_DIR
-
-    days = json.loads((DATA_DIR / "confirmation.json").read_text())
-    assert sorted(d["seed"] for d in days) == [20261223, 20261224]
-    for day in days:
-        assert day["incumbent"]["controller"] == "train/data/yield_controller.msgpack"
-        choice = val.choose(day["candidates"], day["incumbent"])
-        assert choice["controller"] == day["choice"] == "RUN5/snapshots/iter00015000_seed2.msgpack"
-    shipped = json.loads((DATA_DIR / "controller.json").read_text())
-    assert (shipped["iteration"], shipped["seed_index"]) == (15000, 2)
-    assert "town_stage3_cautious_lookahead.json" in shipped["command"]
+    """confirmation.json picks the snapshot that was copied to controller.msgpack."""
+    _check_confirmation("confirmation.json", "train/data/yield_controller.msgpack",
+                        "RUN5/snapshots/iter00015000_seed2.msgpack", "controller.json",
+                        (15000, 2), "town_stage3_cautious_lookahead.json")
