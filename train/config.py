@@ -126,11 +126,16 @@ class TrainConfig:
     # train.lookahead) or "cautious_lookahead" (the lowest throttle of those three); at the
     # intersections
     # teacher_at_intersections: "guide", "rule" (which collides in about a tenth of the 3-way
-    # episodes), "cautious" or "none" (no label there).
+    # episodes), "cautious", "guide_lookahead" (the lower throttle of the guide and the
+    # look-ahead) or "none" (no label there). The look-ahead keeps
+    # train.teacher.LOOKAHEAD_CLEARANCE_M from every walker while the car moves, or with
+    # lookahead_clear_on_road_only from those on the carriageway only (a walker waiting at
+    # the kerb waits for the car while it is near: a clearance from it stalls both).
     teacher_weight: float = 0.0
     teacher_margin: float = 1.0
     teacher_in_town: str = "rule"
     teacher_at_intersections: str = "guide"
+    lookahead_clear_on_road_only: bool = False
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). One decision
     # (one transition, one "env step" below) spans action_repeat frames of the 15 FPS
     # simulator. reward: "progress" (train.shaping.ProgressReward), "safe"
@@ -206,8 +211,9 @@ def validate(c: TrainConfig) -> None:
          c.teacher_in_town in ("rule", "cautious", "lookahead", "cautious_lookahead"),
          "'rule', 'cautious', 'lookahead' or 'cautious_lookahead'"),
         ("teacher_at_intersections",
-         c.teacher_at_intersections in ("guide", "rule", "cautious", "none"),
-         "'guide', 'rule', 'cautious' or 'none'"),
+         c.teacher_at_intersections in ("guide", "rule", "cautious", "guide_lookahead",
+                                        "none"),
+         "'guide', 'rule', 'cautious', 'guide_lookahead' or 'none'"),
         ("obs_subcell", isinstance(c.obs_subcell, bool), "True or False"),
         ("obs_velocity", isinstance(c.obs_velocity, bool), "True or False"),
         ("obs_path", isinstance(c.obs_path, bool), "True or False"),
@@ -215,6 +221,8 @@ def validate(c: TrainConfig) -> None:
         ("prioritized", isinstance(c.prioritized, bool), "True or False"),
         ("value_rescale", isinstance(c.value_rescale, bool), "True or False"),
         ("guide_yield_kerb", isinstance(c.guide_yield_kerb, bool), "True or False"),
+        ("lookahead_clear_on_road_only", isinstance(c.lookahead_clear_on_road_only, bool),
+         "True or False"),
     ]
     for name in ("num_envs", "total_steps", "chunk_steps", "buffer_size", "batch_size",
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",

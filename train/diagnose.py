@@ -265,13 +265,15 @@ class CautiousDriver(GuideDriver):
 
 
 def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None,
-                guide_fast: float | None = None, guide_yield_kerb: bool = False, town=None):
+                guide_fast: float | None = None, guide_yield_kerb: bool = False, town=None,
+                clear_on_road_only: bool = False):
     """(driver, grid ObsConfig) for `name` in :data:`DRIVERS`: the driver, and the grid of the
     controller (at `checkpoint`, default the shipped one) that "in the grid" refers to.
     `guide_fast` m/s: the guide's cruise speed (default :class:`train.guide.GuideParams`'s);
     `guide_yield_kerb`: the guide's ``yield_kerb`` (no braking for kerb-waiting walkers);
     `town`: the town whose carriageways the look-ahead driver steps (default: the shipped
-    one)."""
+    one); `clear_on_road_only`: the look-ahead's clearance from walkers on the carriageway only
+    (:func:`train.lookahead.plan_is_safe`)."""
     from train.config import TrainConfig
     from train.controller import load_controller
     from train.driver import make_dqn_driver, resolve_checkpoint
@@ -297,7 +299,8 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
         world = build_world(town or crowdsim.load_town(), crowdsim.load_demand(), config)
         return LookaheadDriver(world.roads, world.points, config,
                                frames_per_decision=ctrl.action_repeat,
-                               clearance_m=LOOKAHEAD_CLEARANCE_M), ctrl.grid_config
+                               clearance_m=LOOKAHEAD_CLEARANCE_M,
+                               clear_on_road_only=clear_on_road_only), ctrl.grid_config
     from train.dqn import guide_params
 
     g = guide_params(TrainConfig())  # the guide as the default recipe trains with it
@@ -608,6 +611,9 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"the guide's cruise speed, m/s (default {GuideParams().fast:g})")
     ap.add_argument("--guide-yields-at-kerb", action="store_true",
                     help="the guide does not brake for walkers waiting at the kerb")
+    ap.add_argument("--clear-on-road-only", action="store_true",
+                    help="the look-ahead keeps its clearance from walkers on the carriageway "
+                         "only (not from those waiting at the kerb)")
     ap.add_argument("--out", default=None,
                     help=f"output folder (default {DEFAULT_OUT}/DRIVER)")
     return ap
@@ -628,6 +634,9 @@ def _check(args):
         raise UsageError(f"--episodes: must be 0 or more (got {args.episodes})")
     if args.guide_yields_at_kerb and args.driver not in ("guide", "cautious"):
         raise UsageError("--guide-yields-at-kerb: only for --driver guide or cautious")
+    if args.clear_on_road_only and args.driver != "lookahead":
+        raise UsageError(f"--clear-on-road-only: only for --driver lookahead (got --driver "
+                         f"{args.driver})")
     if args.guide_fast is not None and args.driver != "guide":
         raise UsageError(f"--guide-fast: only for --driver guide (got --driver {args.driver})")
     if args.guide_fast is not None and not (math.isfinite(args.guide_fast)
@@ -664,7 +673,8 @@ def main(argv=None) -> int:
         town, grid, out = _check(args)
         driver, obs_config = make_driver(args.driver, args.checkpoint,
                                          guide_fast=args.guide_fast,
-                                         guide_yield_kerb=args.guide_yields_at_kerb, town=town)
+                                         guide_yield_kerb=args.guide_yields_at_kerb, town=town,
+                                         clear_on_road_only=args.clear_on_road_only)
     except (UsageError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -708,6 +718,7 @@ def main(argv=None) -> int:
     doc = {
         "driver": args.driver, "checkpoint": args.checkpoint, "seed": args.seed,
         "guide_fast": args.guide_fast, "guide_yields_at_kerb": args.guide_yields_at_kerb,
+        "clear_on_road_only": args.clear_on_road_only,
         "runs": args.runs, "paths": [grid.path_names[i] for i in np.unique(grid.path_idx)],
         "days": [DAYS[i] for i in np.unique(grid.day_idx)],
         "times": [TIMES[i] for i in np.unique(grid.time_idx)],

@@ -68,16 +68,19 @@ def reach_m(car_speed, horizon_s: float, hold_s: float, vehicle) -> jax.Array:
 
 
 def plan_is_safe(car, peds, action, scene, config, hold: int, frames: int, first_frame,
-                 clearance_m: float = 0.0):
+                 clearance_m: float = 0.0, clear_on_road_only: bool = False):
     """bool[]: holding `action` (i32[]) for `hold` frames, then full brake up to `frames`
     frames in all, keeps every walker of `peds` in `scene` more than `clearance_m` metres from
-    the car body while the car moves, and untouched once it stands (the frame step of the
-    world, frame numbers from `first_frame`)."""
+    the car body while the car moves (with `clear_on_road_only`, only the walkers whose disc
+    touches a carriageway: one off it, waiting at the kerb or on the sidewalk, cannot be
+    reached by the car body, which stays on the carriageway), and untouched once it stands
+    (the frame step of the world, frame numbers from `first_frame`)."""
     def frame(c, i):
         car, peds, hit = c
         act = jnp.where(i < hold, action, 0)
         car, peds, gap = world_lib.frame_step(car, peds, first_frame + i, act, scene, config)
-        keep = jnp.where(car.speed > 0.0, jnp.float32(clearance_m), 0.0)
+        kept_from = peds.on_road if clear_on_road_only else True
+        keep = jnp.where((car.speed > 0.0) & kept_from, jnp.float32(clearance_m), 0.0)
         return (car, peds, hit | jnp.any(gap <= keep)), None
 
     (_, _, hit), _ = jax.lax.scan(frame, (car, peds, jnp.bool_(False)), jnp.arange(frames))
@@ -86,13 +89,13 @@ def plan_is_safe(car, peds, action, scene, config, hold: int, frames: int, first
 
 def lookahead_action(car, peds, route, roads, points, config, *, hold: int = 3,
                      horizon_s: float = 2.5, slots: int = 48, clearance_m: float = 0.0,
-                     first_frame=0) -> jax.Array:
+                     clear_on_road_only: bool = False, first_frame=0) -> jax.Array:
     """i32[]: the fastest action, at most the rule driver's on an empty road (its cruise
     speed and the turns' advisory speeds, :func:`crowdsim.driver.cruise_action`), whose plan
     (hold it `hold` frames, then brake) is safe for ``hold + horizon_s * fps`` frames among the
-    `slots` walkers nearest the car, keeping `clearance_m` from them while it moves
-    (:func:`plan_is_safe`); 0 (full brake) when none is, or when a walker left out could be
-    within reach (:func:`reach_m`).
+    `slots` walkers nearest the car, keeping `clearance_m` from them while it moves (from those
+    on the carriageway only with `clear_on_road_only`; :func:`plan_is_safe`); 0 (full brake)
+    when none is, or when a walker left out could be within reach (:func:`reach_m`).
 
     car, peds: the state (crowdsim Vehicle, Pedestrians); route: the car's Route; roads f32[G,
     R, 6] and points f32[G, K, 2]: the scene's carriageways and walker destinations; config: a
@@ -104,7 +107,8 @@ def lookahead_action(car, peds, route, roads, points, config, *, hold: int = 3,
     scene = _LookScene(route=route, roads=roads, points=points)
     moving = jnp.arange(1, N_ACTIONS)
     safe = jax.vmap(lambda a: plan_is_safe(car, near, a, scene, config, hold, frames,
-                                           first_frame, clearance_m))(moving)
+                                           first_frame, clearance_m,
+                                           clear_on_road_only))(moving)
     cap = cruise_action(car, route, config.rule_driver)
     best = jnp.max(jnp.where(safe & (moving <= cap), moving, 0))
     return jnp.where(covered, best, 0).astype(jnp.int32)
@@ -125,6 +129,7 @@ class LookaheadDriver:
     horizon_s: float = 2.5
     slots: int = 48
     clearance_m: float = 0.0
+    clear_on_road_only: bool = False  # the clearance from walkers on the carriageway only
     reaction_frames: int = 0  # the plans hold each action at least this long (a late reply)
 
     def __call__(self, view: DriverInput) -> jax.Array:
@@ -139,6 +144,8 @@ class LookaheadDriver:
                                     self.config,
                                     hold=max(self.frames_per_decision, self.reaction_frames),
                                     horizon_s=self.horizon_s, slots=self.slots,
-                                    clearance_m=self.clearance_m, first_frame=frame)
+                                    clearance_m=self.clearance_m,
+                                    clear_on_road_only=self.clear_on_road_only,
+                                    first_frame=frame)
 
         return act

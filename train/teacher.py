@@ -14,7 +14,8 @@ Monte Carlo runs (:func:`crowdsim.driver.rule_based_action`, "rule"), the creepi
 throttle of those two, so it brakes whenever either would), in the town the look-ahead driver
 (:mod:`train.lookahead`, "lookahead": the fastest action from which braking stays clear of
 every walker in the true world), the lowest throttle of the cautious teacher's and the
-look-ahead's ("cautious_lookahead") or none (label -1). With
+look-ahead's ("cautious_lookahead"), at the intersections the lower throttle of the guide's and
+the look-ahead's ("guide_lookahead"), or none (label -1). With
 ``TrainConfig.teacher_weight > 0`` every stored transition carries its label for the state the
 decision was taken in, so the labels cover the learner's own states as in DAgger (Ross et al.
 2011), not only a demonstrator's. The trained network still sees the grid and its speed only,
@@ -37,18 +38,20 @@ def env_teacher(env_state, env_params, rule: RuleDriverParams | None = None) -> 
     return rule_based_action(view, rule or RuleDriverParams(), env_params.sim.vehicle)
 
 
-def env_lookahead(env_state, env_params, hold: int) -> jax.Array:
+def env_lookahead(env_state, env_params, hold: int, clear_on_road_only: bool = False
+                  ) -> jax.Array:
     """i32[]: :func:`train.lookahead.lookahead_action` in one env state (plain, or wrapped by
     :class:`train.shaping.TrainingEnv`) of a world with `env_params`, its plans holding each
     action `hold` frames (the learner's decision interval), keeping
-    :data:`LOOKAHEAD_CLEARANCE_M` from the walkers while the car moves."""
+    :data:`LOOKAHEAD_CLEARANCE_M` from the walkers while the car moves (from those on the
+    carriageway only with `clear_on_road_only`)."""
     from train.lookahead import lookahead_action
 
     inner = getattr(env_state, "inner", env_state)
     scene = env_params.scene
     return lookahead_action(inner.car, inner.peds, scene.route, scene.roads, scene.points,
                             env_params.sim, hold=hold, clearance_m=LOOKAHEAD_CLEARANCE_M,
-                            first_frame=inner.time)
+                            clear_on_road_only=clear_on_road_only, first_frame=inner.time)
 
 
 # The look-ahead teacher's room to every walker while the car moves (metres): more than the
@@ -63,7 +66,8 @@ def teacher_labels(in_town, rule, guide, in_town_teacher: str, at_intersections:
     `at_intersections`, each one of "rule" (`rule`, i32[B], the rule driver's actions),
     "guide" (`guide`, i32[B], the creeping guide's), "cautious" (the lower of the two: actions
     are ordered by throttle, 0 full brake), "lookahead" (`lookahead`, i32[B], the look-ahead
-    driver's), "cautious_lookahead" (the lowest of the three) or "none" (-1, no label)."""
+    driver's), "cautious_lookahead" (the lowest of the three), "guide_lookahead" (the lower of
+    the guide's and the look-ahead's) or "none" (-1, no label)."""
     def teacher(name):
         if name == "rule":
             return rule
@@ -75,6 +79,8 @@ def teacher_labels(in_town, rule, guide, in_town_teacher: str, at_intersections:
             return lookahead
         if name == "cautious_lookahead":
             return jnp.minimum(jnp.minimum(rule, guide), lookahead)
+        if name == "guide_lookahead":
+            return jnp.minimum(guide, lookahead)
         return jnp.full_like(rule, -1)
 
     return jnp.where(in_town, teacher(in_town_teacher), teacher(at_intersections))
@@ -83,12 +89,14 @@ def teacher_labels(in_town, rule, guide, in_town_teacher: str, at_intersections:
 def needs_guide(in_town_teacher: str, at_intersections: str) -> bool:
     """Whether :func:`teacher_labels` reads the creeping guide's actions."""
     return bool({in_town_teacher, at_intersections} & {"guide", "cautious",
-                                                        "cautious_lookahead"})
+                                                        "cautious_lookahead",
+                                                        "guide_lookahead"})
 
 
 def needs_lookahead(in_town_teacher: str, at_intersections: str) -> bool:
     """Whether :func:`teacher_labels` reads the look-ahead driver's actions."""
-    return bool({in_town_teacher, at_intersections} & {"lookahead", "cautious_lookahead"})
+    return bool({in_town_teacher, at_intersections} & {"lookahead", "cautious_lookahead",
+                                                        "guide_lookahead"})
 
 
 def large_margin_loss(q, teacher_action, margin, weights) -> jax.Array:

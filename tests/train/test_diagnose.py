@@ -143,6 +143,8 @@ def test_the_command_classifies_every_collision_of_the_sample(tmp_path, capsys):
     (["--driver", "guide", "--guide-fast", "nan"], "--guide-fast: must be a speed > 0"),
     (["--driver", "rule", "--guide-yields-at-kerb"],
      "--guide-yields-at-kerb: only for --driver guide or cautious"),
+    (["--driver", "guide", "--clear-on-road-only"],
+     "--clear-on-road-only: only for --driver lookahead"),
 ])
 def test_a_bad_guide_speed_is_named_before_any_work(argv, named, tmp_path, capsys):
     assert dg.main(argv + ["--out", str(tmp_path / "out")]) == 2

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import crowdsim
+from crowdsim import pedestrians as ped_lib
 from crowdsim import world as world_lib
 from crowdsim.driver import cruise_action
 from train.lookahead import LookaheadDriver, lookahead_action, nearest
@@ -89,6 +90,31 @@ def test_a_walker_just_ahead_means_brake_and_an_empty_road_means_cruise():
     empty = st.replace(peds=st.peds.replace(active=off, present=off))
     want = int(cruise_action(st.car, params.route, params.sim.rule_driver))
     assert int(look_jit(empty, params, HOLD)) == want
+
+
+def test_the_clearance_on_the_carriageway_only_passes_a_walker_off_it():
+    (st,), params = _states(1, 3.0)
+    scene = params.scene
+    c, s = jnp.cos(st.car.yaw), jnp.sin(st.car.yaw)
+    right = jnp.array([s, -c])
+    # the first spot to the car's right, 6 m ahead, whose walker is off the carriageway
+    for lateral in np.arange(0.0, 6.0, 0.05):
+        spot = st.car.pos + 6.0 * jnp.array([c, s]) + lateral * right
+        if not bool(ped_lib.touches_road(spot[None], st.peds.group[:1], scene)[0]):
+            break
+    else:
+        raise AssertionError("the carriageway reaches 6 m to the car's right")
+    one = _walkers_at(st.peds, spot[None])
+    one = one.replace(on_road=jnp.zeros_like(one.on_road))  # off the carriageway, all of it
+    gap_m = lateral - 0.5 * params.sim.vehicle.width_m - ped_lib.RADIUS_M
+    assert gap_m > 0.0
+    act = jax.jit(functools.partial(lookahead_action, hold=HOLD, slots=scene.n_slots,
+                                    clearance_m=gap_m + 0.5), static_argnums=(5,),
+                  static_argnames=("clear_on_road_only",))
+    args = (st.car, one, scene.route, scene.roads, scene.points, params.sim)
+    assert int(act(*args, first_frame=st.time)) == 0  # kept more than its gap from it: brake
+    cap = int(cruise_action(st.car, params.route, params.sim.rule_driver))
+    assert int(act(*args, clear_on_road_only=True, first_frame=st.time)) == cap
 
 
 def test_nearest_keeps_the_closest_active_walkers_and_says_how_far_the_next_is():

@@ -86,6 +86,10 @@ def test_teacher_labels_by_world():
     assert needs_guide("cautious_lookahead", "none") and not needs_guide("lookahead", "none")
     assert needs_lookahead("cautious_lookahead", "none") and needs_lookahead("rule", "lookahead")
     assert not needs_lookahead("cautious", "guide")
+    # at the intersections, the lower throttle of the guide's and the look-ahead's
+    assert teacher_labels(in_town, rule, guide, "cautious_lookahead", "guide_lookahead",
+                          look).tolist() == [0, 0, 2, 0]
+    assert needs_guide("rule", "guide_lookahead") and needs_lookahead("rule", "guide_lookahead")
 
 
 teacher_jit = jax.jit(env_teacher)

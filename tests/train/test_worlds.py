@@ -117,14 +117,17 @@ def test_world_pool_refuses_a_zero_fraction():
         world_pool(params, town_fraction=0.0, n_town=2, stretch_m=50.0, seed=0)
 
 
-@pytest.mark.parametrize("town_teacher", ["cautious", "cautious_lookahead"])
-def test_a_training_chunk_on_the_mixed_pool_runs(town_teacher):
+@pytest.mark.parametrize("town_teacher, at_intersections, on_road_only", [
+    ("cautious", "none", False), ("cautious_lookahead", "none", False),
+    ("cautious_lookahead", "guide_lookahead", True)])
+def test_a_training_chunk_on_the_mixed_pool_runs(town_teacher, at_intersections, on_road_only):
     """A short chunk of the trainer on the 3-way intersection and town stretches: finite
     losses, and town episodes counted. With the cautious teacher in the town (with the
     look-ahead's brakes: "cautious_lookahead") and none at the intersections the first
     iteration's stored labels are, in the envs that started in the town, the lower throttle of
     the rule driver and the guide (and the look-ahead driver) on that env's state, -1 in the
-    others."""
+    others; with "guide_lookahead" at the intersections, there the lower throttle of the guide
+    and the look-ahead (its clearance from walkers on the carriageway only, as configured)."""
     from train.config import TrainConfig
     from train.dqn import in_its_world, make_env, make_guide, make_train
     from train.teacher import env_teacher
@@ -133,7 +136,8 @@ def test_a_training_chunk_on_the_mixed_pool_runs(town_teacher):
                       learning_starts=64, batch_size=8, num_seeds=1, reward="safe",
                       town_fraction=0.5, town_pool=2, town_stretch_m=30.0,
                       checkpoint_every_chunks=0, teacher_weight=1.0,
-                      teacher_in_town=town_teacher, teacher_at_intersections="none")
+                      teacher_in_town=town_teacher, teacher_at_intersections=at_intersections,
+                      lookahead_clear_on_road_only=on_road_only)
     tr = make_train(cfg)
     first = jax.jit(tr.init)(jax.random.key(0))
     state, m = jax.jit(tr.run_chunk)(first)
@@ -147,12 +151,15 @@ def test_a_training_chunk_on_the_mixed_pool_runs(town_teacher):
     rule = np.asarray(jax.jit(jax.vmap(in_its_world(env, env_teacher), (0, None)))(
         first.env_state, pool))
     guide = np.asarray(jax.jit(jax.vmap(make_guide(cfg, env), (0, None)))(first.env_state, pool))
-    want = np.minimum(rule, guide)
+    want, elsewhere = np.minimum(rule, guide), np.full_like(rule, -1)
     if town_teacher == "cautious_lookahead":
         from train.teacher import env_lookahead
 
-        look = jax.jit(jax.vmap(in_its_world(
-            env, lambda st, p: env_lookahead(st, p, cfg.action_repeat)), (0, None)))
-        want = np.minimum(want, np.asarray(look(first.env_state, pool)))
+        look = np.asarray(jax.jit(jax.vmap(in_its_world(
+            env, lambda st, p: env_lookahead(st, p, cfg.action_repeat, on_road_only)),
+            (0, None)))(first.env_state, pool))
+        want = np.minimum(want, look)
+        if at_intersections == "guide_lookahead":
+            elsewhere = np.minimum(guide, look)
     stored = np.asarray(state.replay.storage.teacher_action[:cfg.num_envs])
-    np.testing.assert_array_equal(stored, np.where(in_town, want, -1))
+    np.testing.assert_array_equal(stored, np.where(in_town, want, elsewhere))
