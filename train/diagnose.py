@@ -57,7 +57,8 @@ its cruise speed) and ``cautious`` (the lower throttle of the rule driver and th
 state, held as the guide's: the cautious teacher of :mod:`train.teacher`) and ``lookahead``
 (:mod:`train.lookahead`, privileged: the fastest action from which braking stays clear of
 every walker in the true world, its plans held for ``action_repeat`` frames, keeping
-:data:`train.teacher.LOOKAHEAD_CLEARANCE_M` while the car moves: the look-ahead teacher).
+:data:`train.teacher.LOOKAHEAD_CLEARANCE_M` while the car moves: the look-ahead teacher; with
+``--clear-on-road-only`` from the walkers on the carriageway only).
 The grid of "in the grid" is always the controller's (``--checkpoint``, default the shipped
 one).
 
@@ -67,7 +68,8 @@ default ``DIR``: ``results/diagnose/DRIVER``)::
     python -m train.diagnose [--driver dqn|rule|guide|cautious|lookahead] [--checkpoint FILE]
                              [--seed S]
                              [--runs R] [--paths A B C] [--days ...] [--times ...]
-                             [--episodes N] [--guide-fast M/S] [--out DIR]
+                             [--episodes N] [--guide-fast M/S] [--guide-yields-at-kerb]
+                             [--clear-on-road-only] [--out DIR]
 """
 
 from __future__ import annotations
