@@ -133,6 +133,10 @@ class TrainConfig:
     # the kerb waits for the car while it is near: a clearance from it stalls both).
     teacher_weight: float = 0.0
     teacher_margin: float = 1.0
+    # The margin of an action with more throttle than the teacher's, in units of
+    # teacher_margin: 1 is DQfD's loss; more makes the estimate's errors fall on the side of
+    # braking (train.teacher.large_margin_loss).
+    teacher_faster_margin_scale: float = 1.0
     teacher_in_town: str = "rule"
     teacher_at_intersections: str = "guide"
     lookahead_clear_on_road_only: bool = False
@@ -255,6 +259,8 @@ def validate(c: TrainConfig) -> None:
         ("guide_predict_s", finite(c.guide_predict_s) and c.guide_predict_s >= 0, ">= 0"),
         ("teacher_weight", finite(c.teacher_weight) and c.teacher_weight >= 0, ">= 0"),
         ("teacher_margin", finite(c.teacher_margin) and c.teacher_margin >= 0, ">= 0"),
+        ("teacher_faster_margin_scale",
+         finite(c.teacher_faster_margin_scale) and c.teacher_faster_margin_scale >= 1, ">= 1"),
         ("progress_per_m", finite(c.progress_per_m), "a finite number"),
         ("time_cost", finite(c.time_cost), "a finite number"),
         ("finish_bonus", finite(c.finish_bonus), "a finite number"),

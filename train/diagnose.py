@@ -58,15 +58,17 @@ state, held as the guide's: the cautious teacher of :mod:`train.teacher`) and ``
 (:mod:`train.lookahead`, privileged: the fastest action from which braking stays clear of
 every walker in the true world, its plans held for ``action_repeat`` frames, keeping
 :data:`train.teacher.LOOKAHEAD_CLEARANCE_M` while the car moves: the look-ahead teacher; with
-``--clear-on-road-only`` from the walkers on the carriageway only).
+``--clear-on-road-only`` from the walkers on the carriageway only), and the teachers that add
+the look-ahead's brakes: ``guide_lookahead`` (the lower throttle of the guide and the
+look-ahead) and ``cautious_lookahead`` (of the cautious driver and the look-ahead).
 The grid of "in the grid" is always the controller's (``--checkpoint``, default the shipped
 one).
 
 Command line (prints the table, writes ``DIR/diagnosis.json`` with one record per collision;
 default ``DIR``: ``results/diagnose/DRIVER``)::
 
-    python -m train.diagnose [--driver dqn|rule|guide|cautious|lookahead] [--checkpoint FILE]
-                             [--seed S]
+    python -m train.diagnose [--driver dqn|rule|guide|cautious|lookahead|guide_lookahead|
+                                       cautious_lookahead] [--checkpoint FILE] [--seed S]
                              [--runs R] [--paths A B C] [--days ...] [--times ...]
                              [--episodes N] [--guide-fast M/S] [--guide-yields-at-kerb]
                              [--clear-on-road-only] [--out DIR]
@@ -93,7 +95,10 @@ from crowdsim.observation import ObsConfig
 from crowdsim.vehicle import VehicleParams
 
 VALIDATION_SEED = 20261221  # never the experiment's seed 0
-DRIVERS = ("dqn", "rule", "guide", "cautious", "lookahead")
+DRIVERS = ("dqn", "rule", "guide", "cautious", "lookahead", "guide_lookahead",
+           "cautious_lookahead")
+GUIDED = ("guide", "cautious", "guide_lookahead", "cautious_lookahead")  # read the guide
+LOOKING = ("lookahead", "guide_lookahead", "cautious_lookahead")  # read the look-ahead
 SCENARIOS = ("intersection-3way", "intersection-4way")
 AVOIDABLE, SPEED, OTHER = "a", "b", "c"
 CLASS_NAMES = {AVOIDABLE: "avoidable (policy)", SPEED: "speed choice", OTHER: "other"}
@@ -266,6 +271,31 @@ class CautiousDriver(GuideDriver):
         return jnp.minimum(rule, super().__call__(view))
 
 
+@dataclass(frozen=True, eq=False)
+class WithLookahead:
+    """The lower throttle of a privileged driver (`base`: a :class:`GuideDriver` or
+    :class:`CautiousDriver`) and the look-ahead (`look`, a
+    :class:`train.lookahead.LookaheadDriver`) in every state, in the town or in another world's
+    scene (``in_world``), deciding every ``base.frames_per_decision`` frames: the teachers
+    "guide_lookahead" and "cautious_lookahead" of :mod:`train.teacher`."""
+
+    base: object
+    look: object
+
+    @property
+    def frames_per_decision(self) -> int:
+        return self.base.frames_per_decision
+
+    def __call__(self, view: DriverInput) -> jax.Array:
+        return self.in_world(self.look.roads, self.look.points, 0)(view)
+
+    def in_world(self, roads, points, frame):
+        """The driver (``DriverInput -> i32[]``) in the scene of `roads`, `points` at `frame`
+        (:meth:`train.lookahead.LookaheadDriver.in_world`)."""
+        look = self.look.in_world(roads, points, frame)
+        return lambda view: jnp.minimum(self.base(view), look(view))
+
+
 def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None,
                 guide_fast: float | None = None, guide_yield_kerb: bool = False, town=None,
                 clear_on_road_only: bool = False):
@@ -291,7 +321,8 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
         from crowdsim.driver import make_rule_based_driver
 
         return make_rule_based_driver(vehicle=vehicle), ctrl.grid_config
-    if name == "lookahead":
+    look = None
+    if name in LOOKING:
         import crowdsim
         from crowdsim.rollout import SimConfig, build_world
         from train.lookahead import LookaheadDriver
@@ -299,18 +330,21 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
 
         config = SimConfig(vehicle=vehicle)
         world = build_world(town or crowdsim.load_town(), crowdsim.load_demand(), config)
-        return LookaheadDriver(world.roads, world.points, config,
+        look = LookaheadDriver(world.roads, world.points, config,
                                frames_per_decision=ctrl.action_repeat,
                                clearance_m=LOOKAHEAD_CLEARANCE_M,
-                               clear_on_road_only=clear_on_road_only), ctrl.grid_config
+                               clear_on_road_only=clear_on_road_only)
+        if name == "lookahead":
+            return look, ctrl.grid_config
     from train.dqn import guide_params
 
     g = guide_params(TrainConfig())  # the guide as the default recipe trains with it
     if guide_fast is not None:
         g = g.replace(fast=float(guide_fast))
     g = g.replace(yield_kerb=bool(guide_yield_kerb))
-    kind = CautiousDriver if name == "cautious" else GuideDriver
-    return kind(vehicle, g, frames_per_decision=ctrl.action_repeat), ctrl.grid_config
+    kind = CautiousDriver if name in ("cautious", "cautious_lookahead") else GuideDriver
+    base = kind(vehicle, g, frames_per_decision=ctrl.action_repeat)
+    return (base if look is None else WithLookahead(base, look)), ctrl.grid_config
 
 
 def frames_per_decision(driver) -> int:
@@ -634,11 +668,11 @@ def _check(args):
         raise UsageError(f"--runs: must be a positive integer (got {args.runs})")
     if args.episodes < 0:
         raise UsageError(f"--episodes: must be 0 or more (got {args.episodes})")
-    if args.guide_yields_at_kerb and args.driver not in ("guide", "cautious"):
-        raise UsageError("--guide-yields-at-kerb: only for --driver guide or cautious")
-    if args.clear_on_road_only and args.driver != "lookahead":
-        raise UsageError(f"--clear-on-road-only: only for --driver lookahead (got --driver "
-                         f"{args.driver})")
+    if args.guide_yields_at_kerb and args.driver not in GUIDED:
+        raise UsageError(f"--guide-yields-at-kerb: only for --driver {' or '.join(GUIDED)}")
+    if args.clear_on_road_only and args.driver not in LOOKING:
+        raise UsageError(f"--clear-on-road-only: only for --driver {' or '.join(LOOKING)} (got "
+                         f"--driver {args.driver})")
     if args.guide_fast is not None and args.driver != "guide":
         raise UsageError(f"--guide-fast: only for --driver guide (got --driver {args.driver})")
     if args.guide_fast is not None and not (math.isfinite(args.guide_fast)

@@ -341,7 +341,8 @@ def make_update(config: TrainConfig, network, optimizer, replay: PrioritizedRepl
             loss, priority = loss + c_loss, priority + jnp.abs(c_err)
         if config.teacher_weight > 0:
             loss = loss + config.teacher_weight * large_margin_loss(
-                out[:, :n], batch.teacher_action, config.teacher_margin, weights)
+                out[:, :n], batch.teacher_action, config.teacher_margin, weights,
+                config.teacher_faster_margin_scale)
         return loss, (priority, jnp.mean(q_taken))
 
     def update(learner: Learner, rstate: ReplayState, key, beta, collision_price=0.0):

@@ -99,17 +99,24 @@ def needs_lookahead(in_town_teacher: str, at_intersections: str) -> bool:
                                                         "guide_lookahead"})
 
 
-def large_margin_loss(q, teacher_action, margin, weights) -> jax.Array:
+def large_margin_loss(q, teacher_action, margin, weights, faster_scale: float = 1.0
+                      ) -> jax.Array:
     """f32[]: the weighted mean over the batch of DQfD's J_E (module docstring), a
     transition without a label (teacher_action -1) counting 0.
 
     q: f32[B, A] Q-values; teacher_action: i32[B] (-1: no label); margin: float (Q units,
-    >= 0); weights: f32[B] (the replay's importance weights, or ones).
+    >= 0); weights: f32[B] (the replay's importance weights, or ones); faster_scale: the
+    margin of an action with more throttle than the teacher's (actions are ordered by
+    throttle, 0 full brake) is ``faster_scale x margin``: 1 is DQfD's loss, more makes an
+    action faster than the teacher's lose by more than a slower one, so that the estimate's
+    errors fall on the side of braking.
     """
     n = q.shape[-1]
     labelled = teacher_action >= 0
     a = jnp.maximum(teacher_action, 0)
-    penalty = margin * (1.0 - jax.nn.one_hot(a, n, dtype=q.dtype))
+    faster = jnp.arange(n)[None, :] > a[:, None]
+    scale = jnp.where(faster, jnp.asarray(faster_scale, q.dtype), jnp.asarray(1.0, q.dtype))
+    penalty = margin * scale * (1.0 - jax.nn.one_hot(a, n, dtype=q.dtype))
     q_teacher = jnp.take_along_axis(q, a[:, None], axis=-1)[:, 0]
     per = jnp.where(labelled, jnp.max(q + penalty, axis=-1) - q_teacher, 0.0)
     return jnp.mean(weights * per)

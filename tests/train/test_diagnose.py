@@ -4,9 +4,12 @@ tiny sample (its records are the engine's and the env's collisions)."""
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import crowdsim
+from crowdsim.driver import DriverInput
 from crowdsim.observation import ObsConfig
 from crowdsim.vehicle import VehicleParams
 from train import diagnose as dg
@@ -150,6 +153,37 @@ def test_a_bad_guide_speed_is_named_before_any_work(argv, named, tmp_path, capsy
     assert dg.main(argv + ["--out", str(tmp_path / "out")]) == 2
     assert named in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_teachers_with_the_look_ahead_brake_whenever_either_driver_does():
+    """guide_lookahead / cautious_lookahead: in every state the lower throttle of the guide
+    (the cautious driver) and the look-ahead, its clearance as asked; held as the guide's."""
+    from train.guide import guide_action
+
+    env, params = crowdsim.make("intersection-3way")
+    both, _ = dg.make_driver("guide_lookahead", guide_yield_kerb=True, clear_on_road_only=True)
+    cautious, _ = dg.make_driver("cautious_lookahead")
+    assert both.base.params.yield_kerb and both.look.clear_on_road_only
+    assert isinstance(cautious.base, dg.CautiousDriver) and not cautious.look.clear_on_road_only
+    assert both.frames_per_decision == both.base.frames_per_decision == 3
+
+    @jax.jit
+    def actions(st):
+        view = DriverInput(car=st.car, route=params.route, peds=st.peds)
+        scene = params.scene
+        return (both.in_world(scene.roads, scene.points, st.time)(view),
+                both.look.in_world(scene.roads, scene.points, st.time)(view),
+                guide_action(st.car, st.peds, params.route, both.base.vehicle, both.base.params))
+
+    _, st = env.reset(jax.random.key(5), params)
+    step = jax.jit(env.step)
+    seen = set()
+    for i in range(60):
+        got, look, guide = map(int, actions(st))
+        assert got == min(look, guide)
+        seen.add((look, guide))
+        _, st, *_ = step(jax.random.key(i), st, jnp.int32(3), params)
+    assert len(seen) >= 2
 
 
 def test_the_guide_cruises_at_the_speed_asked():

@@ -37,24 +37,33 @@ def test_large_margin_loss_by_hand():
     # No margin: zero wherever the teacher's action is (one of) the greedy ones.
     np.testing.assert_allclose(float(large_margin_loss(q, a, 0.0, jnp.ones(3))),
                                (1.0 + 0.0 + 0.0) / 3, rtol=1e-6)
+    # Faster actions than the teacher's lose by 3 margins: teacher 0: max(1, 5, 3.5, 3) - 1
+    # = 4; teacher 1: max(2, 2, 3.5, 3) - 2 = 1.5; teacher 3 has none faster: 0.7 as before.
+    np.testing.assert_allclose(float(large_margin_loss(q, a, 1.0, w, faster_scale=3.0)),
+                               (0.5 * 4.0 + 1.5 + 2.0 * 0.7) / 3, rtol=1e-6)
 
 
 @settings(max_examples=60, deadline=None)
 @given(q=st.lists(st.lists(st.floats(-50, 50, width=32), min_size=4, max_size=4),
                   min_size=1, max_size=6),
-       data=st.data(), margin=st.floats(0.0, 5.0, width=32))
-def test_large_margin_loss_matches_numpy(q, data, margin):
+       data=st.data(), margin=st.floats(0.0, 5.0, width=32),
+       faster_scale=st.sampled_from([1.0, 2.5]))
+def test_large_margin_loss_matches_numpy(q, data, margin, faster_scale):
     q = np.asarray(q, np.float32)
     a = np.asarray(data.draw(st.lists(st.integers(0, 3), min_size=len(q), max_size=len(q))))
     w = np.asarray(data.draw(st.lists(st.floats(0.0, 2.0, width=32), min_size=len(q),
                                       max_size=len(q))), np.float32)
     per = np.empty(len(q))
     for b in range(len(q)):
-        rivals = [q[b, k] + margin for k in range(4) if k != a[b]]
+        rivals = [q[b, k] + margin * (faster_scale if k > a[b] else 1.0)
+                  for k in range(4) if k != a[b]]
         per[b] = max(q[b, a[b]], *rivals) - q[b, a[b]]
-    got = float(large_margin_loss(jnp.asarray(q), jnp.asarray(a), margin, jnp.asarray(w)))
+    got = float(large_margin_loss(jnp.asarray(q), jnp.asarray(a), margin, jnp.asarray(w),
+                                  faster_scale))
     np.testing.assert_allclose(got, np.mean(w * per), rtol=1e-5, atol=1e-4)
     assert (per >= 0).all()  # zero exactly where the teacher's action leads by the margin
+    if faster_scale != 1.0:
+        return
     lead = np.array([q[b, a[b]] - max(q[b, k] for k in range(4) if k != a[b])
                      for b in range(len(q))])
     # away from a tie of the lead and the margin (where float32's rounding of q + margin
