@@ -58,7 +58,8 @@ state, held as the guide's: the cautious teacher of :mod:`train.teacher`) and ``
 (:mod:`train.lookahead`, privileged: the fastest action from which braking stays clear of
 every walker in the true world, its plans held for ``action_repeat`` frames, keeping
 :data:`train.teacher.LOOKAHEAD_CLEARANCE_M` while the car moves: the look-ahead teacher; with
-``--clear-on-road-only`` from the walkers on the carriageway only), and the teachers that add
+``--clear-on-road-only`` from the walkers on the carriageway only; ``--clearance`` sets it),
+and the teachers that add
 the look-ahead's brakes: ``guide_lookahead`` (the lower throttle of the guide and the
 look-ahead) and ``cautious_lookahead`` (of the cautious driver and the look-ahead).
 The grid of "in the grid" is always the controller's (``--checkpoint``, default the shipped
@@ -71,7 +72,7 @@ default ``DIR``: ``results/diagnose/DRIVER``)::
                                        cautious_lookahead] [--checkpoint FILE] [--seed S]
                              [--runs R] [--paths A B C] [--days ...] [--times ...]
                              [--episodes N] [--guide-fast M/S] [--guide-yields-at-kerb]
-                             [--clear-on-road-only] [--out DIR]
+                             [--clear-on-road-only] [--clearance M] [--out DIR]
 """
 
 from __future__ import annotations
@@ -298,14 +299,15 @@ class WithLookahead:
 
 def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None,
                 guide_fast: float | None = None, guide_yield_kerb: bool = False, town=None,
-                clear_on_road_only: bool = False):
+                clear_on_road_only: bool = False, clearance_m: float | None = None):
     """(driver, grid ObsConfig) for `name` in :data:`DRIVERS`: the driver, and the grid of the
     controller (at `checkpoint`, default the shipped one) that "in the grid" refers to.
     `guide_fast` m/s: the guide's cruise speed (default :class:`train.guide.GuideParams`'s);
     `guide_yield_kerb`: the guide's ``yield_kerb`` (no braking for kerb-waiting walkers);
     `town`: the town whose carriageways the look-ahead driver steps (default: the shipped
     one); `clear_on_road_only`: the look-ahead's clearance from walkers on the carriageway only
-    (:func:`train.lookahead.plan_is_safe`)."""
+    (:func:`train.lookahead.plan_is_safe`); `clearance_m`: its clearance (default
+    :data:`train.teacher.LOOKAHEAD_CLEARANCE_M`, the teachers')."""
     from train.config import TrainConfig
     from train.controller import load_controller
     from train.driver import make_dqn_driver, resolve_checkpoint
@@ -332,7 +334,8 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
         world = build_world(town or crowdsim.load_town(), crowdsim.load_demand(), config)
         look = LookaheadDriver(world.roads, world.points, config,
                                frames_per_decision=ctrl.action_repeat,
-                               clearance_m=LOOKAHEAD_CLEARANCE_M,
+                               clearance_m=(LOOKAHEAD_CLEARANCE_M if clearance_m is None
+                                            else float(clearance_m)),
                                clear_on_road_only=clear_on_road_only)
         if name == "lookahead":
             return look, ctrl.grid_config
@@ -650,6 +653,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--clear-on-road-only", action="store_true",
                     help="the look-ahead keeps its clearance from walkers on the carriageway "
                          "only (not from those waiting at the kerb)")
+    ap.add_argument("--clearance", type=float, default=None,
+                    help="the look-ahead's clearance from the walkers while the car moves, "
+                         "metres (default: the teachers', train.teacher.LOOKAHEAD_CLEARANCE_M)")
     ap.add_argument("--out", default=None,
                     help=f"output folder (default {DEFAULT_OUT}/DRIVER)")
     return ap
@@ -673,6 +679,12 @@ def _check(args):
     if args.clear_on_road_only and args.driver not in LOOKING:
         raise UsageError(f"--clear-on-road-only: only for --driver {' or '.join(LOOKING)} (got "
                          f"--driver {args.driver})")
+    if args.clearance is not None and args.driver not in LOOKING:
+        raise UsageError(f"--clearance: only for --driver {' or '.join(LOOKING)} (got --driver "
+                         f"{args.driver})")
+    if args.clearance is not None and not (math.isfinite(args.clearance)
+                                           and args.clearance >= 0):
+        raise UsageError(f"--clearance: must be a distance >= 0 m (got {args.clearance})")
     if args.guide_fast is not None and args.driver != "guide":
         raise UsageError(f"--guide-fast: only for --driver guide (got --driver {args.driver})")
     if args.guide_fast is not None and not (math.isfinite(args.guide_fast)
@@ -710,7 +722,8 @@ def main(argv=None) -> int:
         driver, obs_config = make_driver(args.driver, args.checkpoint,
                                          guide_fast=args.guide_fast,
                                          guide_yield_kerb=args.guide_yields_at_kerb, town=town,
-                                         clear_on_road_only=args.clear_on_road_only)
+                                         clear_on_road_only=args.clear_on_road_only,
+                                         clearance_m=args.clearance)
     except (UsageError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -754,7 +767,7 @@ def main(argv=None) -> int:
     doc = {
         "driver": args.driver, "checkpoint": args.checkpoint, "seed": args.seed,
         "guide_fast": args.guide_fast, "guide_yields_at_kerb": args.guide_yields_at_kerb,
-        "clear_on_road_only": args.clear_on_road_only,
+        "clear_on_road_only": args.clear_on_road_only, "clearance_m": args.clearance,
         "runs": args.runs, "paths": [grid.path_names[i] for i in np.unique(grid.path_idx)],
         "days": [DAYS[i] for i in np.unique(grid.day_idx)],
         "times": [TIMES[i] for i in np.unique(grid.time_idx)],

@@ -179,11 +179,12 @@ def test_every_world_runs_one_walker_model():
 
 # Per decision interval, a traversal of the engine fixture's grid and a run of it that the
 # shipped learned controller drives into a pedestrian within its first N_SECONDS (found with
-# train.diagnose.diagnose_town on runs 0-191 of every traversal of that grid, key(11): deciding
-# every frame, C Sat 13:00 run 133 at 45.6 s, the only contact before 100 s; every 3 frames,
-# C Sat 13:00 run 75 at 18.4 s, the first). Run 0 of the same traversal is compared too.
-LEARNED_RUNS = {1: (("C", "Sat", "13:00"), (133, 0)), 3: (("C", "Sat", "13:00"), (75, 0))}
-N_SECONDS = 100
+# train.diagnose.diagnose_town on runs 0-383 of every traversal of that grid, key(11): deciding
+# every frame, A Sat 13:00 run 226 at 101.5 s, the only contact of those 3,072 runs; every 3
+# frames, A Mon 17:00 run 264 at 60.5 s, the first). Run 0 of the same traversal is compared
+# too.
+LEARNED_RUNS = {1: (("A", "Sat", "13:00"), (226, 0)), 3: (("A", "Mon", "17:00"), (264, 0))}
+N_SECONDS = 105
 
 
 def _frame_record(car, peds):

@@ -14,6 +14,7 @@ from crowdsim.observation import ObsConfig
 from crowdsim.vehicle import VehicleParams
 from train import diagnose as dg
 from train.guide import GuideParams
+from train.teacher import LOOKAHEAD_CLEARANCE_M
 
 FPS = 15
 # The paper's grid, 16 m ahead of the car's centre; stopping time = v / 6 + 3 / 15 s.
@@ -148,6 +149,8 @@ def test_the_command_classifies_every_collision_of_the_sample(tmp_path, capsys):
      "--guide-yields-at-kerb: only for --driver guide or cautious"),
     (["--driver", "guide", "--clear-on-road-only"],
      "--clear-on-road-only: only for --driver lookahead"),
+    (["--driver", "rule", "--clearance", "0.2"], "--clearance: only for --driver lookahead"),
+    (["--driver", "lookahead", "--clearance", "-1"], "--clearance: must be a distance >= 0"),
 ])
 def test_a_bad_guide_speed_is_named_before_any_work(argv, named, tmp_path, capsys):
     assert dg.main(argv + ["--out", str(tmp_path / "out")]) == 2
@@ -162,9 +165,10 @@ def test_the_teachers_with_the_look_ahead_brake_whenever_either_driver_does():
 
     env, params = crowdsim.make("intersection-3way")
     both, _ = dg.make_driver("guide_lookahead", guide_yield_kerb=True, clear_on_road_only=True)
-    cautious, _ = dg.make_driver("cautious_lookahead")
+    cautious, _ = dg.make_driver("cautious_lookahead", clearance_m=0.25)
     assert both.base.params.yield_kerb and both.look.clear_on_road_only
     assert isinstance(cautious.base, dg.CautiousDriver) and not cautious.look.clear_on_road_only
+    assert cautious.look.clearance_m == 0.25 and both.look.clearance_m == LOOKAHEAD_CLEARANCE_M
     assert both.frames_per_decision == both.base.frames_per_decision == 3
 
     @jax.jit

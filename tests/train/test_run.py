@@ -133,14 +133,18 @@ def test_the_stage3_recipe_starts_from_the_stage2_network():
     assert stage2.grid_config == stage1.grid_config
 
 
-def test_the_shipped_controller_is_the_look_ahead_teacher_recipe():
+def test_the_shipped_controller_is_the_brake_margin_recipe():
     """train/configs/town_stage3_batch128.json is the stage-3 recipe with batch 128 and nothing
     else changed; train/configs/town_stage3_teacher.json is that with the cautious teacher in
     the town and the guide at the intersections at weight 3, and nothing else changed;
     train/configs/town_stage3_yield.json is that with a guide that yields at the kerb;
     train/configs/town_stage3_cautious_lookahead.json is that with the look-ahead driver's
-    brakes in the town teacher. The shipped controller's description holds exactly the last
-    config, the yield snapshot's the yield recipe's, the teacher snapshot's the teacher
+    brakes in the town teacher; train/configs/town_stage3_guide_lookahead.json that with the
+    look-ahead's brakes at the intersections too, its clearance from walkers on the
+    carriageway only; train/configs/town_stage3_brake_margin.json that with a faster action
+    than the teacher's losing by three margins. The shipped controller's description holds
+    exactly the last config, the look-ahead snapshot's the cautious_lookahead recipe's, the
+    yield snapshot's the yield recipe's, the teacher snapshot's the teacher
     recipe's, and the batch-128 snapshot's exactly the batch-128 recipe's."""
     from pathlib import Path
 
@@ -158,8 +162,14 @@ def test_the_shipped_controller_is_the_look_ahead_teacher_recipe():
     assert yielding == dataclasses.replace(recipe, guide_yield_kerb=True)
     looking = load_config(configs / "town_stage3_cautious_lookahead.json")
     assert looking == dataclasses.replace(yielding, teacher_in_town="cautious_lookahead")
+    both = load_config(configs / "town_stage3_guide_lookahead.json")
+    assert both == dataclasses.replace(looking, teacher_at_intersections="guide_lookahead",
+                                       lookahead_clear_on_road_only=True)
+    braking = load_config(configs / "town_stage3_brake_margin.json")
+    assert braking == dataclasses.replace(both, teacher_faster_margin_scale=3.0)
     data = root / "train" / "data"
-    for path, config in (("controller.msgpack", looking),
+    for path, config in (("controller.msgpack", braking),
+                         ("lookahead_controller.msgpack", looking),
                          ("yield_controller.msgpack", yielding),
                          ("teacher_controller.msgpack", recipe),
                          ("batch128_controller.msgpack", batch128)):

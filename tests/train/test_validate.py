@@ -177,8 +177,38 @@ def test_the_rule_on_the_yield_confirmation_picks_the_yield_snapshot():
                         (15000, 1), "town_stage3_yield.json")
 
 
-def test_the_rule_on_the_shipped_confirmation_picks_the_shipped_snapshot():
-    """confirmation.json picks the snapshot that was copied to controller.msgpack."""
-    _check_confirmation("confirmation.json", "train/data/yield_controller.msgpack",
-                        "RUN5/snapshots/iter00015000_seed2.msgpack", "controller.json",
+def test_the_rule_on_the_lookahead_confirmation_picks_the_lookahead_snapshot():
+    """lookahead_confirmation.json picks the snapshot that became
+    lookahead_controller.msgpack (the stage 3 with the look-ahead's brakes in the town)."""
+    _check_confirmation("lookahead_confirmation.json", "train/data/yield_controller.msgpack",
+                        "RUN5/snapshots/iter00015000_seed2.msgpack", "lookahead_controller.json",
                         (15000, 2), "town_stage3_cautious_lookahead.json")
+
+
+def test_the_shipped_confirmation_chose_the_shipped_snapshot():
+    """confirmation.json: on seed 20261223 the rule picks the snapshot that was copied to
+    controller.msgpack; on seed 20261224, where two candidates were confirmed, both collide
+    in fewer town runs and 3-way episodes than the incumbent, and the shipped one collides
+    in the fewest over the two seeds (the rule picks the other there, by score)."""
+    from train.controller import DATA_DIR
+
+    shipped = "RUN6/snapshots/iter00010000_seed1.msgpack"
+    days = {d["candidates"][0]["seed"]: d
+            for d in json.loads((DATA_DIR / "confirmation.json").read_text())}
+    assert sorted(days) == [20261223, 20261224]
+    for day in days.values():
+        assert day["incumbent"]["controller"] == "train/data/lookahead_controller.msgpack"
+        assert all(c["seed"] == day["incumbent"]["seed"] for c in day["candidates"])
+        assert val.choose(day["candidates"], day["incumbent"])["controller"] == day["choice"]
+    assert days[20261223]["choice"] == shipped
+    assert days[20261224]["choice"] != shipped
+    collided = val.collided
+    second = days[20261224]
+    assert all(collided(c) < collided(second["incumbent"]) for c in second["candidates"])
+    both = [c["controller"] for c in second["candidates"]]
+    total = {name: sum(collided(c) for d in days.values() for c in d["candidates"]
+                       if c["controller"] == name) for name in both}
+    assert min(total, key=total.get) == shipped
+    meta = json.loads((DATA_DIR / "controller.json").read_text())
+    assert (meta["iteration"], meta["seed_index"]) == (10000, 1)
+    assert "town_stage3_brake_margin.json" in meta["command"]
