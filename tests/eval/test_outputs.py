@@ -116,7 +116,10 @@ def test_end_to_end_outputs_exist_and_parse(tmp_path):
     for k, x in listed.items():
         assert sum(x["collisions"]) == int(label[k]["collisions"])
         assert len(x["runs"]) == int(label[k]["runs_with_collision"])
-    assert "zero collisions" in report and "python -m eval render" in report
+    assert "zero collisions" in report
+    # the replay command of a run with a collision, or "none." when no run had one
+    assert ("python -m eval render" in report) == bool(dqn["collision_runs"])
+    assert ("Runs with a collision, dqn driver: none." in report) == (not dqn["collision_runs"])
 
     # The table's runs are simulate_traversals' runs with the dqn driver and the same key ...
     import jax
