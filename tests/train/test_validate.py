@@ -193,8 +193,7 @@ def test_the_shipped_confirmation_chose_the_shipped_snapshot():
     from train.controller import DATA_DIR
 
     shipped = "RUN6/snapshots/iter00010000_seed1.msgpack"
-    days = {d["candidates"][0]["seed"]: d
-            for d in json.loads((DATA_DIR / "confirmation.json").read_text())}
+    days = {d["seed"]: d for d in json.loads((DATA_DIR / "confirmation.json").read_text())}
     assert sorted(days) == [20261223, 20261224]
     for day in days.values():
         assert day["incumbent"]["controller"] == "train/data/lookahead_controller.msgpack"
