@@ -123,7 +123,8 @@ class TrainConfig:
     # rule-based driver of the Monte Carlo runs), "cautious" (in every state the lower
     # throttle of the rule driver and the creeping guide, train.guide), "lookahead" (the
     # fastest action from which braking stays clear of every walker in the true world,
-    # train.lookahead) or "cautious_lookahead" (the lowest throttle of those three); at the
+    # train.lookahead), "cautious_lookahead" (the lowest throttle of those three) or
+    # "guide_lookahead" (the lower throttle of the guide and the look-ahead); at the
     # intersections
     # teacher_at_intersections: "guide", "rule" (which collides in about a tenth of the 3-way
     # episodes), "cautious", "guide_lookahead" (the lower throttle of the guide and the
@@ -140,6 +141,10 @@ class TrainConfig:
     teacher_in_town: str = "rule"
     teacher_at_intersections: str = "guide"
     lookahead_clear_on_road_only: bool = False
+    # The look-ahead teacher's plans hold each action at least this many frames before they
+    # brake (0: the decision interval, action_repeat): with 2 x action_repeat its actions stay
+    # safe for a learner that copies them one decision late.
+    lookahead_reaction_frames: int = 0
     # Decisions and the reward the learner sees (train.shaping.TrainingEnv). One decision
     # (one transition, one "env step" below) spans action_repeat frames of the 15 FPS
     # simulator. reward: "progress" (train.shaping.ProgressReward), "safe"
@@ -212,8 +217,9 @@ def validate(c: TrainConfig) -> None:
         ("replay_obs", c.replay_obs in ("grid", "compact"), "'grid' or 'compact'"),
         ("reward", c.reward in ("progress", "safe", "env"), "'progress', 'safe' or 'env'"),
         ("teacher_in_town",
-         c.teacher_in_town in ("rule", "cautious", "lookahead", "cautious_lookahead"),
-         "'rule', 'cautious', 'lookahead' or 'cautious_lookahead'"),
+         c.teacher_in_town in ("rule", "cautious", "lookahead", "cautious_lookahead",
+                               "guide_lookahead"),
+         "'rule', 'cautious', 'lookahead', 'cautious_lookahead' or 'guide_lookahead'"),
         ("teacher_at_intersections",
          c.teacher_at_intersections in ("guide", "rule", "cautious", "guide_lookahead",
                                         "none"),
@@ -232,7 +238,8 @@ def validate(c: TrainConfig) -> None:
                  "updates_per_iteration", "target_update_every", "num_seeds", "action_repeat",
                  "compact_slots", "town_pool", "n_step"):
         checks.append((name, _positive_int(getattr(c, name)), "a positive integer"))
-    for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed"):
+    for name in ("learning_starts", "eps_decay_steps", "checkpoint_every_chunks", "seed",
+                 "lookahead_reaction_frames"):
         v = getattr(c, name)
         checks.append((name, isinstance(v, int) and not isinstance(v, bool) and v >= 0,
                        "a non-negative integer"))

@@ -58,7 +58,9 @@ state, held as the guide's: the cautious teacher of :mod:`train.teacher`) and ``
 (:mod:`train.lookahead`, privileged: the fastest action from which braking stays clear of
 every walker in the true world, its plans held for ``action_repeat`` frames, keeping
 :data:`train.teacher.LOOKAHEAD_CLEARANCE_M` while the car moves: the look-ahead teacher; with
-``--clear-on-road-only`` from the walkers on the carriageway only; ``--clearance`` sets it),
+``--clear-on-road-only`` from the walkers on the carriageway only; ``--clearance`` sets it;
+``--reaction-frames N``: its plans hold each action N frames before braking, at least the
+decision interval, as ``TrainConfig.lookahead_reaction_frames`` in training),
 and the teachers that add
 the look-ahead's brakes: ``guide_lookahead`` (the lower throttle of the guide and the
 look-ahead) and ``cautious_lookahead`` (of the cautious driver and the look-ahead).
@@ -72,7 +74,8 @@ default ``DIR``: ``results/diagnose/DRIVER``)::
                                        cautious_lookahead] [--checkpoint FILE] [--seed S]
                              [--runs R] [--paths A B C] [--days ...] [--times ...]
                              [--episodes N] [--guide-fast M/S] [--guide-yields-at-kerb]
-                             [--clear-on-road-only] [--clearance M] [--out DIR]
+                             [--clear-on-road-only] [--clearance M] [--reaction-frames N]
+                             [--out DIR]
 """
 
 from __future__ import annotations
@@ -299,7 +302,8 @@ class WithLookahead:
 
 def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None,
                 guide_fast: float | None = None, guide_yield_kerb: bool = False, town=None,
-                clear_on_road_only: bool = False, clearance_m: float | None = None):
+                clear_on_road_only: bool = False, clearance_m: float | None = None,
+                reaction_frames: int = 0):
     """(driver, grid ObsConfig) for `name` in :data:`DRIVERS`: the driver, and the grid of the
     controller (at `checkpoint`, default the shipped one) that "in the grid" refers to.
     `guide_fast` m/s: the guide's cruise speed (default :class:`train.guide.GuideParams`'s);
@@ -307,7 +311,8 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
     `town`: the town whose carriageways the look-ahead driver steps (default: the shipped
     one); `clear_on_road_only`: the look-ahead's clearance from walkers on the carriageway only
     (:func:`train.lookahead.plan_is_safe`); `clearance_m`: its clearance (default
-    :data:`train.teacher.LOOKAHEAD_CLEARANCE_M`, the teachers')."""
+    :data:`train.teacher.LOOKAHEAD_CLEARANCE_M`, the teachers'); `reaction_frames`: its plans
+    hold each action at least this many frames (:class:`train.lookahead.LookaheadDriver`)."""
     from train.config import TrainConfig
     from train.controller import load_controller
     from train.driver import make_dqn_driver, resolve_checkpoint
@@ -336,7 +341,8 @@ def make_driver(name: str, checkpoint=None, vehicle: VehicleParams | None = None
                                frames_per_decision=ctrl.action_repeat,
                                clearance_m=(LOOKAHEAD_CLEARANCE_M if clearance_m is None
                                             else float(clearance_m)),
-                               clear_on_road_only=clear_on_road_only)
+                               clear_on_road_only=clear_on_road_only,
+                               reaction_frames=int(reaction_frames))
         if name == "lookahead":
             return look, ctrl.grid_config
     from train.dqn import guide_params
@@ -656,6 +662,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--clearance", type=float, default=None,
                     help="the look-ahead's clearance from the walkers while the car moves, "
                          "metres (default: the teachers', train.teacher.LOOKAHEAD_CLEARANCE_M)")
+    ap.add_argument("--reaction-frames", type=int, default=0,
+                    help="the look-ahead's plans hold each action this many frames before "
+                         "braking (default 0: its decision interval)")
     ap.add_argument("--out", default=None,
                     help=f"output folder (default {DEFAULT_OUT}/DRIVER)")
     return ap
@@ -685,6 +694,11 @@ def _check(args):
     if args.clearance is not None and not (math.isfinite(args.clearance)
                                            and args.clearance >= 0):
         raise UsageError(f"--clearance: must be a distance >= 0 m (got {args.clearance})")
+    if args.reaction_frames and args.driver not in LOOKING:
+        raise UsageError(f"--reaction-frames: only for --driver {' or '.join(LOOKING)} (got "
+                         f"--driver {args.driver})")
+    if args.reaction_frames < 0:
+        raise UsageError(f"--reaction-frames: must be 0 or more (got {args.reaction_frames})")
     if args.guide_fast is not None and args.driver != "guide":
         raise UsageError(f"--guide-fast: only for --driver guide (got --driver {args.driver})")
     if args.guide_fast is not None and not (math.isfinite(args.guide_fast)
@@ -723,7 +737,8 @@ def main(argv=None) -> int:
                                          guide_fast=args.guide_fast,
                                          guide_yield_kerb=args.guide_yields_at_kerb, town=town,
                                          clear_on_road_only=args.clear_on_road_only,
-                                         clearance_m=args.clearance)
+                                         clearance_m=args.clearance,
+                                         reaction_frames=args.reaction_frames)
     except (UsageError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -768,6 +783,7 @@ def main(argv=None) -> int:
         "driver": args.driver, "checkpoint": args.checkpoint, "seed": args.seed,
         "guide_fast": args.guide_fast, "guide_yields_at_kerb": args.guide_yields_at_kerb,
         "clear_on_road_only": args.clear_on_road_only, "clearance_m": args.clearance,
+        "reaction_frames": args.reaction_frames,
         "runs": args.runs, "paths": [grid.path_names[i] for i in np.unique(grid.path_idx)],
         "days": [DAYS[i] for i in np.unique(grid.day_idx)],
         "times": [TIMES[i] for i in np.unique(grid.time_idx)],

@@ -479,8 +479,9 @@ def make_labeller(config: TrainConfig, env=None) -> Callable | None:
     v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
     looks = needs_lookahead(config.teacher_in_town, config.teacher_at_intersections)
     v_look = jax.vmap(in_its_world(
-        env, lambda st, p: env_lookahead(st, p, config.action_repeat,
-                                         config.lookahead_clear_on_road_only)),
+        env, lambda st, p: env_lookahead(
+            st, p, max(config.action_repeat, config.lookahead_reaction_frames),
+            config.lookahead_clear_on_road_only)),
         in_axes=(0, None))
 
     def labels(env_states, env_params, guide, town):

@@ -14,8 +14,8 @@ Monte Carlo runs (:func:`crowdsim.driver.rule_based_action`, "rule"), the creepi
 throttle of those two, so it brakes whenever either would), in the town the look-ahead driver
 (:mod:`train.lookahead`, "lookahead": the fastest action from which braking stays clear of
 every walker in the true world), the lowest throttle of the cautious teacher's and the
-look-ahead's ("cautious_lookahead"), at the intersections the lower throttle of the guide's and
-the look-ahead's ("guide_lookahead"), or none (label -1). With
+look-ahead's ("cautious_lookahead"), the lower throttle of the guide's and the look-ahead's
+("guide_lookahead", in either world), or none (label -1, at the intersections). With
 ``TrainConfig.teacher_weight > 0`` every stored transition carries its label for the state the
 decision was taken in, so the labels cover the learner's own states as in DAgger (Ross et al.
 2011), not only a demonstrator's. The trained network still sees the grid and its speed only,

@@ -151,6 +151,9 @@ def test_the_command_classifies_every_collision_of_the_sample(tmp_path, capsys):
      "--clear-on-road-only: only for --driver lookahead"),
     (["--driver", "rule", "--clearance", "0.2"], "--clearance: only for --driver lookahead"),
     (["--driver", "lookahead", "--clearance", "-1"], "--clearance: must be a distance >= 0"),
+    (["--driver", "guide", "--reaction-frames", "6"],
+     "--reaction-frames: only for --driver lookahead"),
+    (["--driver", "lookahead", "--reaction-frames", "-1"], "--reaction-frames: must be 0 or more"),
 ])
 def test_a_bad_guide_speed_is_named_before_any_work(argv, named, tmp_path, capsys):
     assert dg.main(argv + ["--out", str(tmp_path / "out")]) == 2
@@ -165,10 +168,11 @@ def test_the_teachers_with_the_look_ahead_brake_whenever_either_driver_does():
 
     env, params = crowdsim.make("intersection-3way")
     both, _ = dg.make_driver("guide_lookahead", guide_yield_kerb=True, clear_on_road_only=True)
-    cautious, _ = dg.make_driver("cautious_lookahead", clearance_m=0.25)
+    cautious, _ = dg.make_driver("cautious_lookahead", clearance_m=0.25, reaction_frames=6)
     assert both.base.params.yield_kerb and both.look.clear_on_road_only
     assert isinstance(cautious.base, dg.CautiousDriver) and not cautious.look.clear_on_road_only
     assert cautious.look.clearance_m == 0.25 and both.look.clearance_m == LOOKAHEAD_CLEARANCE_M
+    assert cautious.look.reaction_frames == 6 and both.look.reaction_frames == 0
     assert both.frames_per_decision == both.base.frames_per_decision == 3
 
     @jax.jit

@@ -201,6 +201,8 @@ def test_tiny_config_learns_the_toy_task(tiny):
                                           ("teacher_at_intersections", "sea"),
                                           ("teacher_in_town", "guide"),
                                           ("lookahead_clear_on_road_only", 1),
+                                          ("lookahead_reaction_frames", -3),
+                                          ("lookahead_reaction_frames", 1.5),
                                           ("teacher_faster_margin_scale", 0.5)])
 def test_bad_config_names_field(field, value):
     with pytest.raises(ValueError, match=field):

@@ -142,7 +142,10 @@ def test_the_shipped_controller_is_the_brake_margin_recipe():
     brakes in the town teacher; train/configs/town_stage3_guide_lookahead.json that with the
     look-ahead's brakes at the intersections too, its clearance from walkers on the
     carriageway only; train/configs/town_stage3_brake_margin.json that with a faster action
-    than the teacher's losing by three margins. The shipped controller's description holds
+    than the teacher's losing by three margins; train/configs/town_stage3_one_teacher.json
+    that with the intersections' teacher in the town too;
+    train/configs/town_stage3_late_reply.json that with the look-ahead's plans holding each
+    action two decisions. The shipped controller's description holds
     exactly the last config, the look-ahead snapshot's the cautious_lookahead recipe's, the
     yield snapshot's the yield recipe's, the teacher snapshot's the teacher
     recipe's, and the batch-128 snapshot's exactly the batch-128 recipe's."""
@@ -167,6 +170,10 @@ def test_the_shipped_controller_is_the_brake_margin_recipe():
                                        lookahead_clear_on_road_only=True)
     braking = load_config(configs / "town_stage3_brake_margin.json")
     assert braking == dataclasses.replace(both, teacher_faster_margin_scale=3.0)
+    one_teacher = load_config(configs / "town_stage3_one_teacher.json")
+    assert one_teacher == dataclasses.replace(braking, teacher_in_town="guide_lookahead")
+    late = load_config(configs / "town_stage3_late_reply.json")
+    assert late == dataclasses.replace(one_teacher, lookahead_reaction_frames=6)
     data = root / "train" / "data"
     for path, config in (("controller.msgpack", braking),
                          ("lookahead_controller.msgpack", looking),

@@ -119,7 +119,8 @@ def test_world_pool_refuses_a_zero_fraction():
 
 @pytest.mark.parametrize("town_teacher, at_intersections, on_road_only", [
     ("cautious", "none", False), ("cautious_lookahead", "none", False),
-    ("cautious_lookahead", "guide_lookahead", True)])
+    ("cautious_lookahead", "guide_lookahead", True),
+    ("guide_lookahead", "guide_lookahead", True)])
 def test_a_training_chunk_on_the_mixed_pool_runs(town_teacher, at_intersections, on_road_only):
     """A short chunk of the trainer on the 3-way intersection and town stretches: finite
     losses, and town episodes counted. With the cautious teacher in the town (with the
@@ -127,17 +128,21 @@ def test_a_training_chunk_on_the_mixed_pool_runs(town_teacher, at_intersections,
     iteration's stored labels are, in the envs that started in the town, the lower throttle of
     the rule driver and the guide (and the look-ahead driver) on that env's state, -1 in the
     others; with "guide_lookahead" at the intersections, there the lower throttle of the guide
-    and the look-ahead (its clearance from walkers on the carriageway only, as configured)."""
+    and the look-ahead (its clearance from walkers on the carriageway only, as configured), and
+    with it in the town too, the same in every env (there with plans that hold each action
+    two decisions, lookahead_reaction_frames)."""
     from train.config import TrainConfig
     from train.dqn import in_its_world, make_env, make_guide, make_train
     from train.teacher import env_teacher
 
+    reaction = 6 if town_teacher == "guide_lookahead" else 0
     cfg = TrainConfig(num_envs=4, total_steps=400, chunk_steps=400, buffer_size=400,
                       learning_starts=64, batch_size=8, num_seeds=1, reward="safe",
                       town_fraction=0.5, town_pool=2, town_stretch_m=30.0,
                       checkpoint_every_chunks=0, teacher_weight=1.0,
                       teacher_in_town=town_teacher, teacher_at_intersections=at_intersections,
-                      lookahead_clear_on_road_only=on_road_only)
+                      lookahead_clear_on_road_only=on_road_only,
+                      lookahead_reaction_frames=reaction)
     tr = make_train(cfg)
     first = jax.jit(tr.init)(jax.random.key(0))
     state, m = jax.jit(tr.run_chunk)(first)
@@ -152,13 +157,14 @@ def test_a_training_chunk_on_the_mixed_pool_runs(town_teacher, at_intersections,
         first.env_state, pool))
     guide = np.asarray(jax.jit(jax.vmap(make_guide(cfg, env), (0, None)))(first.env_state, pool))
     want, elsewhere = np.minimum(rule, guide), np.full_like(rule, -1)
-    if town_teacher == "cautious_lookahead":
+    if town_teacher != "cautious":
         from train.teacher import env_lookahead
 
+        hold = max(cfg.action_repeat, reaction)
         look = np.asarray(jax.jit(jax.vmap(in_its_world(
-            env, lambda st, p: env_lookahead(st, p, cfg.action_repeat, on_road_only)),
+            env, lambda st, p: env_lookahead(st, p, hold, on_road_only)),
             (0, None)))(first.env_state, pool))
-        want = np.minimum(want, look)
+        want = np.minimum(guide if town_teacher == "guide_lookahead" else want, look)
         if at_intersections == "guide_lookahead":
             elsewhere = np.minimum(guide, look)
     stored = np.asarray(state.replay.storage.teacher_action[:cfg.num_envs])
