@@ -6,6 +6,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import crowdsim
 from crowdsim import pedestrians as ped_lib
@@ -49,12 +50,12 @@ def _walkers_at(peds, pos):
                         exit_dest=peds.exit_dest & ~on)
 
 
-def _plan_is_safe_by_loop(st, params, action: int) -> bool:
-    """Hold `action` for HOLD frames, then brake, 2.5 s in all, one frame at a time: does the
+def _plan_is_safe_by_loop(st, params, action: int, hold: int = HOLD) -> bool:
+    """Hold `action` for `hold` frames, then brake, 2.5 s more, one frame at a time: does the
     car keep LOOKAHEAD_CLEARANCE_M from every walker while it moves, and touch nobody?"""
     car, peds = st.car, st.peds
-    for i in range(HOLD + int(round(2.5 * params.sim.fps))):
-        act = jnp.int32(action if i < HOLD else 0)
+    for i in range(hold + int(round(2.5 * params.sim.fps))):
+        act = jnp.int32(action if i < hold else 0)
         car, peds, gap = frame_jit(car, peds, st.time + i, act, params.scene, params.sim)
         keep = LOOKAHEAD_CLEARANCE_M if float(car.speed) > 0.0 else 0.0
         if bool(jnp.any(gap <= keep)):
@@ -62,15 +63,17 @@ def _plan_is_safe_by_loop(st, params, action: int) -> bool:
     return True
 
 
-def test_the_choice_is_the_fastest_safe_action_of_a_plain_rollout():
+@pytest.mark.parametrize("hold", [HOLD, 2 * HOLD])  # the decision; a plan one decision late
+def test_the_choice_is_the_fastest_safe_action_of_a_plain_rollout(hold):
     states, params = _states(6, 4.0)
     scene = params.scene
-    act = jax.jit(functools.partial(lookahead_action, hold=HOLD, slots=scene.n_slots,
+    act = jax.jit(functools.partial(lookahead_action, hold=hold, slots=scene.n_slots,
                                     clearance_m=LOOKAHEAD_CLEARANCE_M), static_argnums=(5,))
     seen = set()
     for st in states:
         cap = int(cruise_action(st.car, params.route, params.sim.rule_driver))
-        safe = [a for a in (1, 2, 3) if a <= cap and _plan_is_safe_by_loop(st, params, a)]
+        safe = [a for a in (1, 2, 3)
+                if a <= cap and _plan_is_safe_by_loop(st, params, a, hold)]
         want = max(safe, default=0)
         got = act(st.car, st.peds, scene.route, scene.roads, scene.points, params.sim,
                   first_frame=st.time)
