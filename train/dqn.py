@@ -474,13 +474,14 @@ def make_labeller(config: TrainConfig, env=None) -> Callable | None:
     env's episode is a town traversal); None without a teacher (``teacher_weight`` 0)."""
     if config.teacher_weight == 0:
         return None
+    from train.lookahead import plan_hold
     from train.teacher import env_lookahead, env_teacher, needs_lookahead, teacher_labels
 
     v_rule = jax.vmap(in_its_world(env, env_teacher), in_axes=(0, None))
     looks = needs_lookahead(config.teacher_in_town, config.teacher_at_intersections)
     v_look = jax.vmap(in_its_world(
         env, lambda st, p: env_lookahead(
-            st, p, max(config.action_repeat, config.lookahead_reaction_frames),
+            st, p, plan_hold(config.action_repeat, config.lookahead_reaction_frames),
             config.lookahead_clear_on_road_only)),
         in_axes=(0, None))
 

@@ -87,6 +87,12 @@ def plan_is_safe(car, peds, action, scene, config, hold: int, frames: int, first
     return ~hit
 
 
+def plan_hold(frames_per_decision: int, reaction_frames: int = 0) -> int:
+    """Frames a plan holds its action before it brakes: the decision's frames, or
+    `reaction_frames` when longer (plans that stay safe for a driver that replies late)."""
+    return max(int(frames_per_decision), int(reaction_frames))
+
+
 def lookahead_action(car, peds, route, roads, points, config, *, hold: int = 3,
                      horizon_s: float = 2.5, slots: int = 48, clearance_m: float = 0.0,
                      clear_on_road_only: bool = False, first_frame=0) -> jax.Array:
@@ -142,7 +148,7 @@ class LookaheadDriver:
         def act(view: DriverInput) -> jax.Array:
             return lookahead_action(view.car, view.peds, view.route, roads, points,
                                     self.config,
-                                    hold=max(self.frames_per_decision, self.reaction_frames),
+                                    hold=plan_hold(self.frames_per_decision, self.reaction_frames),
                                     horizon_s=self.horizon_s, slots=self.slots,
                                     clearance_m=self.clearance_m,
                                     clear_on_road_only=self.clear_on_road_only,
